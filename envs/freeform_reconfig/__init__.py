@@ -1,0 +1,72 @@
+"""freeform_reconfig: a 2D simulator of freeform modular robots that self-reconfigure.
+
+Faces:
+
+* :func:`parallel_env` -- the PettingZoo ``ParallelEnv`` (see :mod:`freeform_reconfig.env`
+  for the documentation page: spaces, rewards, termination, arguments).
+* :func:`env` -- the same as an AEC env, through PettingZoo's converter.
+* :func:`congruence` -- rigid-motion invariant similarity of any two configurations.
+* :class:`Configuration`, :func:`load_pairs_file`, the built-in :data:`PAIRS`.
+
+Importing the package registers both faces in PettingZoo's registry as
+``"FreeformReconfig-v0"``: ``pettingzoo.make("parallel", "FreeformReconfig-v0", num_modules=24)``.
+"""
+
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from .configuration import (
+    PAIR_FILE_SCHEMA,
+    Configuration,
+    load_pairs_file,
+    write_pairs_file,
+)
+from .env import CONFLICT_KINDS, FreeformReconfigEnv
+from .library import DEFAULT_PAIR, PAIR_DIFFICULTY, PAIRS, RANDOM_PAIR, random_configuration
+from .metrics import CongruenceResult, congruence
+
+ENV_NAME = "FreeformReconfig-v0"
+
+
+def parallel_env(**kwargs) -> FreeformReconfigEnv:
+    """The PettingZoo ParallelEnv; keyword arguments as documented in :mod:`.env`."""
+    return FreeformReconfigEnv(**kwargs)
+
+
+def env(**kwargs):
+    """The AEC face of :func:`parallel_env`, through PettingZoo's converter."""
+    return parallel_to_aec(parallel_env(**kwargs))
+
+
+raw_env = parallel_env
+
+
+def _register_with_pettingzoo() -> None:
+    import pettingzoo
+
+    register = getattr(pettingzoo, "register", None)
+    if register is None:  # PettingZoo without a registry (< 1.27): nothing to do
+        return
+    register("parallel", ENV_NAME, entry_point=parallel_env)
+    register("aec", ENV_NAME, entry_point=env)
+
+
+_register_with_pettingzoo()
+
+__all__ = [
+    "CONFLICT_KINDS",
+    "DEFAULT_PAIR",
+    "ENV_NAME",
+    "PAIRS",
+    "PAIR_DIFFICULTY",
+    "PAIR_FILE_SCHEMA",
+    "RANDOM_PAIR",
+    "Configuration",
+    "CongruenceResult",
+    "FreeformReconfigEnv",
+    "congruence",
+    "env",
+    "load_pairs_file",
+    "parallel_env",
+    "random_configuration",
+    "write_pairs_file",
+]

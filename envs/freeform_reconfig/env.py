@@ -1,0 +1,495 @@
+"""Freeform Reconfig: N freeform modules in 2D reconfigure from a start into a target shape.
+
+=====================  ======================================================================
+Import                 ``freeform_reconfig.parallel_env(**kwargs)``, ``freeform_reconfig.env``
+Versioned name         ``freeform_reconfig_v0`` (PettingZoo registry: ``FreeformReconfig-v0``)
+Actions                continuous
+Parallel API           yes
+Agents                 ``["module_0", ..., "module_{N-1}"]`` (N = ``num_modules``, default 12)
+Action space           ``Box(-1, 1, (2,), float32)``
+Observation space      ``Box(-1, 1, (7 + 6 * max_neighbours,), float32)`` (43 by default)
+Spaces depend on N     no: a policy trained with 12 modules runs with 24
+=====================  ======================================================================
+
+A freeform module (after FreeBOT) is a disk of diameter 1 that bonds to any module its surface
+touches, at any point (no connector alignment), and moves by rolling over a bonded neighbour.
+All modules are identical, share a policy and see only their surroundings (a Dec-POMDP).
+
+Observations
+    Local and fixed-size, see :mod:`freeform_reconfig.observations` for the table: the
+    direction and squashed distance to the module's target slot; its bond count, done flag,
+    share of its target bonds that hold and whether it rolled last step; and the ``max_neighbours`` nearest modules within
+    ``sensing_radius`` (relative position, bonded?, moved last step?, done?, present), nearest
+    first, zero-padded.
+
+Actions
+    A desired velocity (x, y) in the world frame, in units of the largest step
+    (``MAX_STEP_DISTANCE`` = 0.2 module diameters per step). Values outside [-1, 1] are
+    clipped, as Box users expect; NaN, inf or a wrong shape raise a ``ValueError`` naming the
+    agent, and the world is left unchanged. A norm below ``MOVE_DEADBAND`` (0.1) means "hold
+    still". Otherwise the module rolls around a *pivot*: the bonded neighbour that holds still
+    this step whose tangent is best aligned with the desired velocity; the velocity's
+    projection on that tangent sets the rolling speed and direction. A module with no still
+    bonded neighbour cannot move this step (so neighbours must take turns: who holds still
+    lets others move). Done modules hold still whatever their action. An agent missing from
+    the action dict holds still.
+
+Rewards
+    Eq. (1): ``R_i = c_p R_top + c_q R_geo - c_t`` (``topology_coef``, ``geometry_coef``,
+    ``time_penalty``), see :mod:`freeform_reconfig.rewards`. Each step's ``infos[agent]`` holds
+    what the learners need and no agent can compute from its own observation:
+
+    * ``mean_field_reward``: mean reward of the module's neighbours this step (0 with none).
+      Neighbours are the bonded modules and, with ``neighbour_radius`` > 0, all modules whose
+      centres lie within it.
+    * ``global_reward``: mean reward of all modules this step.
+    * ``neighbours``: tuple of the neighbours' module ids (ints).
+    * ``conflicts``: ``{"collision": int, "loop": int, "break": int}`` caused this step.
+    * ``done``: the module is on its slot and holds still.
+    * ``episode_metrics`` (last step only): ``congruence``, ``topological_congruence``,
+      ``conflict_rate``, ``collision_rate``, ``loop_rate``, ``break_rate``,
+      ``reconfiguration_time``, ``success``.
+
+Conflicts (attributed to the module that caused them, see :mod:`freeform_reconfig.world`)
+    collision (a mover penetrates another module and stops), loop (a new bond the target lacks
+    closes a cycle), break (a move would split the structure; it is undone). The conflict rate
+    is the share of modules that caused at least one conflict in the episode; the per-kind
+    rates count each kind alone.
+
+Starting state
+    The start configuration of the pair, as given. Target slots are fixed in the world at
+    reset: the target is translated so that one of its slots lies on module 0's start
+    position, choosing the slot that makes the optimal module-to-slot assignment
+    (``scipy.optimize.linear_sum_assignment`` on centre distances) cheapest. That assignment
+    is the first; with ``reassign_slots`` (default) the modules that are not done re-share
+    the free slots optimally after every step, so whichever module reaches a free slot takes
+    it (rewards of a step use the assignment the step started with). The target is not
+    rotated: its orientation is part of the task.
+
+Termination
+    ``termination="distributed"`` (default): each module decides from local information that
+    it is done when it is within ``slot_tolerance`` of its slot; it then holds still (but stays
+    an agent: RLlib handles agents that leave mid-episode poorly). The episode terminates for
+    all when all are done. ``termination="congruence"``: it terminates when the share of
+    modules on their slots reaches ``congruence_threshold``. Truncation at ``max_steps``. The
+    reconfiguration time is the number of steps the episode took. Congruence (reported at the
+    end) is the rigid-motion invariant :func:`freeform_reconfig.congruence`.
+
+Arguments
+    ``num_modules`` (12), ``pair`` (a library name, a list of names sampled per episode, or
+    ``"random"``; default ``"line_to_L"`` for 12 modules, ``"random"`` otherwise),
+    ``pairs_file`` (JSON/YAML pairs, see ``PAIR_FILE_SCHEMA``; ``pair`` then names pairs of
+    that file, default all), ``max_steps`` (200), ``topology_coef`` (1.0), ``geometry_coef``
+    (1.0), ``time_penalty`` (0.01), ``sensing_radius`` (3.0), ``max_neighbours`` (6),
+    ``neighbour_radius`` (0.0: bonded only), ``termination`` ("distributed"),
+    ``congruence_threshold`` (1.0), ``slot_tolerance`` (0.25), ``reassign_slots`` (True),
+    ``render_mode`` (None, "human",
+    "rgb_array").
+
+Version history
+    v0: first release.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import cdist
+
+from . import library
+from .configuration import Configuration, bonds_of, load_pairs_file
+from .metrics import CONGRUENCE_TOLERANCE, congruence
+from .observations import observation_size, observe
+from .rewards import RewardCoefficients, mean_field_rewards, module_rewards, target_bond_share
+from .world import World
+
+CONFLICT_KINDS = ("collision", "loop", "break")
+TERMINATIONS = ("distributed", "congruence")
+
+
+class FreeformReconfigEnv(ParallelEnv):
+    metadata = {
+        "name": "freeform_reconfig_v0",
+        "render_modes": ["human", "rgb_array"],
+        "render_fps": 10,
+        "is_parallelizable": True,
+    }
+
+    def __init__(
+        self,
+        num_modules: int = 12,
+        pair: str | Sequence[str] | None = None,
+        pairs_file: str | None = None,
+        max_steps: int = 200,
+        topology_coef: float = 1.0,
+        geometry_coef: float = 1.0,
+        time_penalty: float = 0.01,
+        sensing_radius: float = 3.0,
+        max_neighbours: int = 6,
+        neighbour_radius: float = 0.0,
+        termination: str = "distributed",
+        congruence_threshold: float = 1.0,
+        slot_tolerance: float = CONGRUENCE_TOLERANCE,
+        reassign_slots: bool = True,
+        render_mode: str | None = None,
+    ):
+        _require_int("num_modules", num_modules, minimum=2)
+        _require_int("max_steps", max_steps, minimum=1)
+        _require_int("max_neighbours", max_neighbours, minimum=1)
+        _require_number("sensing_radius", sensing_radius, positive=True)
+        _require_number("neighbour_radius", neighbour_radius, positive=False)
+        _require_number("slot_tolerance", slot_tolerance, positive=True)
+        _require_number("congruence_threshold", congruence_threshold, positive=True)
+        if congruence_threshold > 1:
+            raise ValueError(f"congruence_threshold must lie in (0, 1], got {congruence_threshold}")
+        if termination not in TERMINATIONS:
+            raise ValueError(f"termination must be one of {TERMINATIONS}, got {termination!r}")
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                f"got {render_mode!r}"
+            )
+        self.num_modules = num_modules
+        self.max_steps = max_steps
+        self.coefficients = RewardCoefficients(topology_coef, geometry_coef, time_penalty)
+        self.sensing_radius = float(sensing_radius)
+        self.max_neighbours = max_neighbours
+        self.neighbour_radius = float(neighbour_radius)
+        self.termination = termination
+        self.congruence_threshold = float(congruence_threshold)
+        self.slot_tolerance = float(slot_tolerance)
+        self.reassign_slots = bool(reassign_slots)
+        self.render_mode = render_mode
+        self._pairs, self._pair_names = _resolve_pairs(num_modules, pair, pairs_file)
+
+        self.possible_agents = [f"module_{i}" for i in range(num_modules)]
+        self.agents: list[str] = []
+        self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
+        self._observation_space = spaces.Box(
+            -1.0, 1.0, (observation_size(max_neighbours),), dtype=np.float32
+        )
+        self._action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self.np_random = np.random.default_rng()
+        self.world: World | None = None
+        self._renderer = None
+
+    # --- spaces ----------------------------------------------------------------------------
+
+    @functools.cache  # noqa: B019 - one space object for all agents
+    def observation_space(self, agent):
+        return self._observation_space
+
+    @functools.cache  # noqa: B019
+    def action_space(self, agent):
+        return self._action_space
+
+    # --- public state ----------------------------------------------------------------------
+
+    def configuration(self) -> Configuration:
+        """Current positions (N x 2, module diameters) and bond set, module i in row i."""
+        self._require_reset()
+        return Configuration(self.world.positions.copy(), bonds_of(self.world.adjacency))
+
+    def target_configuration(self) -> Configuration:
+        """Target slots placed in the world, row i being module i's slot, and target bonds."""
+        self._require_reset()
+        return Configuration(
+            self._target_slots[self._assignment], bonds_of(self.world.target_adjacency)
+        )
+
+    @property
+    def pair_name(self) -> str:
+        return self._pair_name
+
+    @property
+    def done_mask(self) -> np.ndarray:
+        """Per module: on its slot and holding still."""
+        return self._done
+
+    @property
+    def last_moved(self) -> np.ndarray:
+        """Per module: it rolled in the last step."""
+        return self._moved
+
+    @property
+    def last_conflicts(self) -> np.ndarray:
+        """Per module and kind (``CONFLICT_KINDS``): conflicts it caused in the last step."""
+        return self._step_conflicts
+
+    # --- reset -----------------------------------------------------------------------------
+
+    def reset(self, seed=None, options=None):
+        if seed is not None:
+            self.np_random = np.random.default_rng(seed)
+        name = self._pair_names[self.np_random.integers(len(self._pair_names))]
+        if name == library.RANDOM_PAIR:
+            start, target = library.random_pair(self.num_modules, self.np_random)
+        else:
+            start, target = self._pairs[name]
+        self._pair_name = name
+        self._target_slots, self._assignment = _place_target(start, target)
+        self._target_slot_adjacency = target.adjacency()
+        self.world = World(start.positions, self._module_target_adjacency())
+        self.agents = self.possible_agents.copy()
+        self.steps = 0
+        self._moved = np.zeros(self.num_modules, dtype=bool)
+        self._refresh_geometry()
+        self._done = np.zeros(self.num_modules, dtype=bool)
+        self._update_assignment()
+        self._conflict_counts = np.zeros((self.num_modules, len(CONFLICT_KINDS)), dtype=np.int64)
+        self._step_conflicts = np.zeros_like(self._conflict_counts)
+        observations = self._observations()
+        infos = {agent: {} for agent in self.agents}
+        if self.render_mode == "human":
+            self.render()
+        return observations, infos
+
+    # --- step: validate actions -> move -> bonds and conflicts -> rewards -> obs and infos ---
+
+    def step(self, actions):
+        self._require_reset()
+        if not self.agents:
+            raise RuntimeError("step() called after the episode ended; call reset() first")
+        velocities = self._validated_velocities(actions)
+
+        before_distance, before_share = self._slot_distance, self._bond_share
+        outcome = self.world.step(velocities, may_move=~self._done)
+        self.steps += 1
+        self._moved = outcome.moving
+        self._refresh_geometry()
+
+        conflicts = np.stack([outcome.collisions, outcome.loops, outcome.breaks], axis=1)
+        self._conflict_counts += conflicts
+        self._step_conflicts = conflicts
+
+        rewards = module_rewards(
+            self.coefficients,
+            slot_distance_before=before_distance,
+            slot_distance_after=self._slot_distance,
+            bond_share_before=before_share,
+            bond_share_after=self._bond_share,
+        )
+        neighbours = self._neighbours()
+        mean_field = mean_field_rewards(rewards, neighbours)
+        global_reward = float(rewards.mean())
+
+        self._update_assignment()
+        if self.termination == "distributed":
+            finished = bool(self._done.all())
+        else:
+            share = np.mean(self._slot_distance <= self.slot_tolerance)
+            finished = bool(share >= self.congruence_threshold)
+        truncated = not finished and self.steps >= self.max_steps
+
+        agents = self.agents
+        observations = self._observations()
+        infos = {}
+        for i, agent in enumerate(agents):
+            infos[agent] = {
+                "mean_field_reward": float(mean_field[i]),
+                "global_reward": global_reward,
+                "neighbours": tuple(np.flatnonzero(neighbours[i]).tolist()),
+                "conflicts": dict(zip(CONFLICT_KINDS, conflicts[i].tolist(), strict=True)),
+                "done": bool(self._done[i]),
+            }
+        if finished or truncated:
+            metrics = self.episode_metrics()
+            for agent in agents:
+                infos[agent]["episode_metrics"] = metrics
+            self.agents = []
+        reward_dict = dict(zip(agents, rewards.tolist(), strict=True))
+        terminations = dict.fromkeys(agents, finished)
+        truncations = dict.fromkeys(agents, truncated)
+        if self.render_mode == "human":
+            self.render()
+        return observations, reward_dict, terminations, truncations, infos
+
+    def _validated_velocities(self, actions) -> np.ndarray:
+        if not isinstance(actions, dict):
+            raise ValueError(
+                f"actions must be a dict agent -> action, got {type(actions).__name__}"
+            )
+        velocities = np.zeros((self.num_modules, 2))
+        for agent, action in actions.items():
+            index = self._index.get(agent)
+            if index is None:
+                raise ValueError(f"action for unknown agent {agent!r}")
+            try:
+                value = np.asarray(action, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"action of {agent!r} is not numeric: {action!r}") from None
+            if value.shape != (2,):
+                raise ValueError(
+                    f"action of {agent!r} must have shape (2,), got shape {value.shape}: {action!r}"
+                )
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"action of {agent!r} is not finite: {value.tolist()}")
+            velocities[index] = value
+        np.clip(velocities, -1.0, 1.0, out=velocities)
+        # The box is clipped per axis; the norm is capped too so no direction moves faster.
+        norms = np.linalg.norm(velocities, axis=1, keepdims=True)
+        np.divide(velocities, np.maximum(norms, 1.0), out=velocities)
+        return velocities
+
+    # --- derived state ---------------------------------------------------------------------
+
+    def _refresh_geometry(self) -> None:
+        world = self.world
+        self._offsets = world.positions[None, :, :] - world.positions[:, None, :]  # j minus i
+        self._distances = np.linalg.norm(self._offsets, axis=-1)
+        np.fill_diagonal(self._distances, np.inf)
+        self._slot_offsets = self._target_slots[self._assignment] - world.positions
+        self._slot_distance = np.linalg.norm(self._slot_offsets, axis=1)
+        self._bond_share = target_bond_share(world.adjacency, world.target_adjacency)
+
+    def _module_target_adjacency(self) -> np.ndarray:
+        return self._target_slot_adjacency[np.ix_(self._assignment, self._assignment)]
+
+    def _update_assignment(self) -> None:
+        """Mark modules on their slot done, then (optionally) re-assign the others' slots.
+
+        Modules are identical, so which module fills which slot is ours to choose. With
+        ``reassign_slots`` the modules that are not done share the free slots by an optimal
+        assignment after every step: a module that reaches a free slot first takes it, which
+        frees the order of arrival (a fixed assignment can ask the first arrival to fill the
+        top of a column that is not built yet).
+        """
+        self._done |= self._slot_distance <= self.slot_tolerance
+        if self.reassign_slots and not self._done.all():
+            free_modules = np.flatnonzero(~self._done)
+            free_slots = self._assignment[free_modules]
+            costs = cdist(self.world.positions[free_modules], self._target_slots[free_slots])
+            _, columns = linear_sum_assignment(costs)
+            if np.any(columns != np.arange(len(free_modules))):
+                self._assignment[free_modules] = free_slots[columns]
+                self.world.target_adjacency = self._module_target_adjacency()
+                self._refresh_geometry()
+                self._done |= self._slot_distance <= self.slot_tolerance
+
+    def _neighbours(self) -> np.ndarray:
+        return self.world.adjacency | (self._distances <= self.neighbour_radius)
+
+    def _observations(self) -> dict[str, np.ndarray]:
+        obs = observe(
+            offsets=self._offsets,
+            distances=self._distances,
+            adjacency=self.world.adjacency,
+            slot_offsets=self._slot_offsets,
+            done=self._done,
+            moved=self._moved,
+            target_bond_share=self._bond_share,
+            sensing_radius=self.sensing_radius,
+            max_neighbours=self.max_neighbours,
+        )
+        return dict(zip(self.possible_agents, obs, strict=True))
+
+    def episode_metrics(self) -> dict[str, float]:
+        """Congruence, conflicts and time of the episode so far (reported on the last step)."""
+        self._require_reset()
+        result = congruence(self.configuration(), self.target_configuration())
+        caused = self._conflict_counts > 0
+        metrics = {
+            "congruence": result.congruence,
+            "topological_congruence": result.topological_congruence,
+            "conflict_rate": float(caused.any(axis=1).mean()),
+            "reconfiguration_time": float(self.steps),
+            "success": float(result.congruence >= 1.0),
+        }
+        for k, kind in enumerate(CONFLICT_KINDS):
+            metrics[f"{kind}_rate"] = float(caused[:, k].mean())
+            metrics[f"{kind}_count"] = float(self._conflict_counts[:, k].sum())
+        return metrics
+
+    # --- rendering -------------------------------------------------------------------------
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        from .render import Renderer  # matplotlib only when rendering
+
+        if self._renderer is None:
+            self._renderer = Renderer()
+        frame = self._renderer.draw(self)
+        if self.render_mode == "rgb_array":
+            return frame
+        self._renderer.show(frame)
+        return None
+
+    def close(self):
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def _require_reset(self) -> None:
+        if self.world is None:
+            raise RuntimeError("call reset() before using the environment")
+
+
+# --- helpers --------------------------------------------------------------------------------
+
+
+def _place_target(start: Configuration, target: Configuration):
+    """Target slots placed in the world, and the optimal module -> slot assignment."""
+    best = None
+    for slot in range(target.num_modules):
+        placed = target.positions - target.positions[slot] + start.positions[0]
+        costs = cdist(start.positions, placed)
+        rows, columns = linear_sum_assignment(costs)
+        total = costs[rows, columns].sum()
+        if best is None or total < best[0] - 1e-9:
+            best = (total, placed, columns)
+    _, placed, assignment = best
+    return placed, assignment
+
+
+def _resolve_pairs(num_modules, pair, pairs_file):
+    if pairs_file is not None:
+        pairs = load_pairs_file(pairs_file)
+        where = f"pairs_file {str(pairs_file)!r}"
+    else:
+        pairs = {name: library.pair(name) for name in library.PAIRS}
+        where = "the built-in library"
+    if pair is None:
+        if pairs_file is not None:
+            names = list(pairs)
+        else:
+            names = [library.DEFAULT_PAIR if num_modules == 12 else library.RANDOM_PAIR]
+    elif isinstance(pair, str):
+        names = [pair]
+    else:
+        names = list(pair)
+        if not names:
+            raise ValueError("pair: an empty list of pair names")
+    for name in names:
+        if name == library.RANDOM_PAIR:
+            continue
+        if name not in pairs:
+            raise ValueError(
+                f"pair: unknown pair name {name!r} in {where}; known: "
+                f"{sorted(pairs) + [library.RANDOM_PAIR]}"
+            )
+        size = pairs[name][0].num_modules
+        if size != num_modules:
+            raise ValueError(
+                f"pair {name!r} has {size} modules but num_modules is {num_modules}; use "
+                f"pair='random' for other sizes"
+            )
+    return pairs, names
+
+
+def _require_int(name: str, value, *, minimum: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+
+
+def _require_number(name: str, value, *, positive: bool) -> None:
+    ok = isinstance(value, (int, float, np.number)) and not isinstance(value, bool)
+    ok = ok and np.isfinite(value) and (value > 0 if positive else value >= 0)
+    if not ok:
+        bound = "> 0" if positive else ">= 0"
+        raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")

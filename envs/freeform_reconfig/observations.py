@@ -1,0 +1,83 @@
+"""The local observation of each module: fixed size, independent of the number of modules.
+
+Layout of one module's observation vector (all entries in [-1, 1]):
+
+======  ==========================================================================
+index   meaning
+======  ==========================================================================
+0, 1    unit vector from the module to its target slot (0, 0 when on the slot)
+2       distance to the slot, squashed: tanh(distance / SLOT_DISTANCE_SCALE)
+3       number of bonds / MAX_BONDS
+4       1 if the module is done (on its slot, holding still), else 0
+5       share of the module's target bonds that hold now (1 if it has none)
+6       1 if the module rolled in the last step, else 0
+7 + 6k  for the k-th nearest module within the sensing radius (k < max_neighbours),
+        nearest first: relative x / sensing_radius, relative y / sensing_radius,
+        bonded to me (0/1), moved last step (0/1), done (0/1), present (1; a padded
+        slot is all zeros)
+======  ==========================================================================
+
+Positions are relative (translation invariant) and in the world frame, like the action.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# Slot distances are squashed so that near slots are resolved finely and far ones saturate;
+# two diameters is about where a module starts to arrive.
+SLOT_DISTANCE_SCALE = 2.0
+MAX_BONDS = 6  # kissing number of equal disks: no module has more bonds
+OWN_FEATURES = 7
+NEIGHBOUR_FEATURES = 6
+
+
+def observation_size(max_neighbours: int) -> int:
+    return OWN_FEATURES + NEIGHBOUR_FEATURES * max_neighbours
+
+
+def observe(
+    *,
+    offsets: np.ndarray,
+    distances: np.ndarray,
+    adjacency: np.ndarray,
+    slot_offsets: np.ndarray,
+    done: np.ndarray,
+    moved: np.ndarray,
+    target_bond_share: np.ndarray,
+    sensing_radius: float,
+    max_neighbours: int,
+) -> np.ndarray:
+    """All modules' observations as one (N, observation_size) float32 array.
+
+    ``offsets[i, j]`` is the position of j minus that of i; ``distances`` its norm with an
+    infinite diagonal.
+    """
+    n = len(distances)
+    obs = np.zeros((n, observation_size(max_neighbours)), dtype=np.float32)
+    slot_distance = np.linalg.norm(slot_offsets, axis=1)
+    safe = np.where(slot_distance > 0, slot_distance, 1.0)
+    obs[:, 0:2] = slot_offsets / safe[:, None]
+    obs[:, 2] = np.tanh(slot_distance / SLOT_DISTANCE_SCALE)
+    obs[:, 3] = adjacency.sum(axis=1) / MAX_BONDS
+    obs[:, 4] = done
+    obs[:, 5] = target_bond_share
+    obs[:, 6] = moved
+
+    k = min(max_neighbours, n - 1)
+    if k <= 0:
+        return obs
+    nearest = np.argpartition(distances, k - 1, axis=1)[:, :k]
+    rows = np.arange(n)[:, None]
+    order = np.argsort(distances[rows, nearest], axis=1)
+    nearest = nearest[rows, order]
+    seen = distances[rows, nearest] <= sensing_radius
+    features = np.zeros((n, k, NEIGHBOUR_FEATURES), dtype=np.float32)
+    features[..., 0:2] = offsets[rows, nearest] / sensing_radius
+    features[..., 2] = adjacency[rows, nearest]
+    features[..., 3] = moved[nearest]
+    features[..., 4] = done[nearest]
+    features[..., 5] = 1.0
+    features[~seen] = 0.0
+    obs[:, OWN_FEATURES : OWN_FEATURES + NEIGHBOUR_FEATURES * k] = features.reshape(n, -1)
+    return obs

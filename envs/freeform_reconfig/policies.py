@@ -1,0 +1,53 @@
+"""Reference policies: the floors a learned policy must beat.
+
+Both take the observation dict of a parallel env and return an action dict.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .observations import MAX_BONDS
+
+# Observation entries (see freeform_reconfig.observations): unit direction to the slot, its
+# squashed distance (0 on the slot), and the bond count over MAX_BONDS.
+SLOT_DIRECTION, SLOT_DISTANCE, BOND_COUNT, MOVED = slice(0, 2), 2, 3, 6
+
+
+def greedy_policy(observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Every module asks to roll straight toward its slot; the env picks the pivot.
+
+    Naive: neighbours that all want to move leave each other no pivot, and interior modules
+    that leave split the structure, so this floor stalls on most pairs.
+    """
+    return {
+        agent: (obs[SLOT_DIRECTION] * np.sign(obs[SLOT_DISTANCE])).astype(np.float32)
+        for agent, obs in observations.items()
+    }
+
+
+def scripted_policy(observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Leaves first: a leaf (a single bond) starts rolling toward its slot and keeps rolling
+    while it moves; all others hold still.
+
+    A leaf can leave without splitting the structure and its neighbour holds still as its
+    pivot, so this local rule makes steady progress on shapes with leaves (lines, L, T, ...);
+    it stalls on shapes without any (rings, blobs). The scripted floor a learned policy must
+    beat.
+    """
+    actions = greedy_policy(observations)
+    for agent, obs in observations.items():
+        is_leaf = round(float(obs[BOND_COUNT]) * MAX_BONDS) == 1
+        if not (is_leaf or obs[MOVED]):
+            actions[agent] = np.zeros(2, dtype=np.float32)
+    return actions
+
+
+class RandomPolicy:
+    """Uniform actions in the box, from its own seeded generator."""
+
+    def __init__(self, seed: int | None = None):
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {agent: self.rng.uniform(-1, 1, size=2).astype(np.float32) for agent in observations}

@@ -1,0 +1,251 @@
+"""The pymunk world: modules as disks, bonds by contact, rolling motion, conflict detection.
+
+Motion model (after FreeBOT, in 2D). Each step every module either holds still or rolls: a
+module that wants to move rolls along the surface of one bonded neighbour, its *pivot*, which
+must itself hold still this step. Rolling keeps the centre distance to the pivot constant, so
+the mover never leaves the structure through its pivot; it may gain contacts (new bonds,
+anywhere on its surface) and lose others. Rolling is split into ``SUBSTEPS`` pymunk steps; pymunk
+integrates the movers and detects contacts between the disks' collision shapes, which are
+``COLLISION_MARGIN`` smaller than the modules so that touching (bonded) modules are not in
+contact and any reported contact is a real penetration.
+
+Conflicts, attributed to the moving module(s) that caused them:
+
+* collision: a mover penetrates another module; it stops where it was before that substep.
+* break: the moves of this step would split the bond graph; the movers that lost a bond are
+  put back where they started the step (a real structure would fall apart), and counted.
+* loop: a new bond that the target lacks closes a cycle in the bond graph.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pymunk
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from .configuration import CONTACT_DISTANCE, MODULE_RADIUS, bond_matrix, is_connected
+
+# Largest distance a module centre travels along its arc in one env step, in module diameters.
+# A fifth of a diameter: the farthest module of a 12-module line crosses the structure in
+# about 100 steps, while one step is small enough that a blocked move loses little.
+MAX_STEP_DISTANCE = 0.2
+# Actions with a smaller norm mean "hold still" (and make the module available as a pivot).
+MOVE_DEADBAND = 0.1
+# pymunk steps per env step; each moves a mover at most MAX_STEP_DISTANCE / SUBSTEPS, far below
+# the collision shapes' size, so contacts are never tunnelled through.
+SUBSTEPS = 4
+# Seconds of simulated time per env step (only sets pymunk's velocity units).
+STEP_SECONDS = 0.1
+SUBSTEP_SECONDS = STEP_SECONDS / SUBSTEPS
+# Collision shapes are smaller than the modules by this much, so a contact means the disks
+# interpenetrate by more than 2 * COLLISION_MARGIN (2% of a diameter), which is what a
+# "collision" is; touching neighbours stay out of pymunk's contacts.
+COLLISION_MARGIN = 0.01
+MODULE_COLLISION_TYPE = 1
+
+
+@dataclass
+class StepOutcome:
+    """What happened to each module in one world step (arrays of length N)."""
+
+    moving: np.ndarray  # bool: the module rolled this step (possibly cut short by a collision)
+    pivots: np.ndarray  # int: pivot module of each mover, -1 for modules that held still
+    collisions: np.ndarray  # int: collisions caused this step
+    loops: np.ndarray  # int: non-target loops closed this step
+    breaks: np.ndarray  # int: moves undone because they would split the structure
+    bonds_lost: int
+    bonds_gained: int
+
+
+class World:
+    """Positions of N modules, their bond graph and a pymunk space mirroring them."""
+
+    def __init__(self, positions: np.ndarray, target_adjacency: np.ndarray):
+        """``target_adjacency[i, j]``: modules i and j are bonded in the target (by slot)."""
+        self.positions = np.array(positions, dtype=np.float64)
+        self.num_modules = len(self.positions)
+        self.target_adjacency = target_adjacency
+        self.adjacency = bond_matrix(self.positions)
+        self._build_space()
+
+    # --- scene -----------------------------------------------------------------------------
+
+    def _build_space(self) -> None:
+        self.space = pymunk.Space()
+        self.space.gravity = (0.0, 0.0)
+        self.space.damping = 1.0  # no drag: a mover travels exactly velocity * dt
+        self.bodies: list[pymunk.Body] = []
+        self._module_of_shape: dict[pymunk.Shape, int] = {}
+        for index, (x, y) in enumerate(self.positions):
+            body = pymunk.Body(mass=1.0, moment=pymunk.moment_for_circle(1.0, 0, MODULE_RADIUS))
+            body.position = (float(x), float(y))
+            shape = pymunk.Circle(body, MODULE_RADIUS - COLLISION_MARGIN)
+            shape.collision_type = MODULE_COLLISION_TYPE
+            # A sensor reports contacts without any physical response: we resolve a
+            # penetration ourselves (the mover stops), pymunk must not push anyone.
+            shape.sensor = True
+            self.space.add(body, shape)
+            self.bodies.append(body)
+            self._module_of_shape[shape] = index
+        self._contacts: list[tuple[int, int]] = []
+        self.space.on_collision(
+            MODULE_COLLISION_TYPE, MODULE_COLLISION_TYPE, pre_solve=self._on_contact
+        )
+
+    def _on_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data) -> None:
+        # pre_solve, not begin: it fires on every substep the shapes overlap, while begin
+        # fires once per contact, and a mover we put back can re-enter a cached contact.
+        first, second = arbiter.shapes
+        self._contacts.append((self._module_of_shape[first], self._module_of_shape[second]))
+
+    # --- motion ----------------------------------------------------------------------------
+
+    def choose_pivots(self, velocities: np.ndarray, wants_to_move: np.ndarray):
+        """Pivot and signed tangential speed (in [-1, 1]) for every module that wants to move.
+
+        Among the bonded neighbours that hold still, the pivot is the one whose tangent (the
+        counter-clockwise direction of rolling around it) is best aligned with the desired
+        velocity, so the mover goes where it was asked as directly as the structure allows.
+        """
+        offsets = self.positions[:, None, :] - self.positions[None, :, :]  # i minus j
+        distances = np.linalg.norm(offsets, axis=-1)
+        np.fill_diagonal(distances, 1.0)
+        tangents = np.stack([-offsets[..., 1], offsets[..., 0]], axis=-1) / distances[..., None]
+        tangential = np.einsum("ijk,ik->ij", tangents, velocities)
+        usable = self.adjacency & wants_to_move[:, None] & ~wants_to_move[None, :]
+        score = np.where(usable, np.abs(tangential), -1.0)
+        pivots = np.argmax(score, axis=1)
+        has_pivot = score[np.arange(self.num_modules), pivots] >= 0
+        pivots = np.where(has_pivot, pivots, -1)
+        speeds = np.where(has_pivot, tangential[np.arange(self.num_modules), pivots], 0.0)
+        return pivots, speeds
+
+    def step(self, velocities: np.ndarray, may_move: np.ndarray) -> StepOutcome:
+        """Roll every module that asks to (``|velocity| > MOVE_DEADBAND``) and may move."""
+        n = self.num_modules
+        wants_to_move = may_move & (np.linalg.norm(velocities, axis=1) > MOVE_DEADBAND)
+        pivots, speeds = self.choose_pivots(velocities, wants_to_move)
+        movers = np.nonzero(pivots >= 0)[0]
+        collisions = np.zeros(n, dtype=np.int64)
+        start_positions = self.positions.copy()
+        if len(movers):
+            self._roll(movers, pivots[movers], speeds[movers], collisions)
+        breaks = self._undo_breaks(movers, start_positions)
+        old_adjacency = self.adjacency
+        self.adjacency = bond_matrix(self.positions)
+        moving = np.zeros(n, dtype=bool)
+        moving[movers] = np.any(self.positions[movers] != start_positions[movers], axis=1)
+        loops = self._count_loops(old_adjacency, moving)
+        pivots[~moving] = -1
+        changed = self.adjacency != old_adjacency
+        return StepOutcome(
+            moving=moving,
+            pivots=pivots,
+            collisions=collisions,
+            loops=loops,
+            breaks=breaks,
+            bonds_lost=int(np.count_nonzero(changed & old_adjacency) // 2),
+            bonds_gained=int(np.count_nonzero(changed & self.adjacency) // 2),
+        )
+
+    def _roll(self, movers, pivots, speeds, collisions) -> None:
+        centres = self.positions[pivots]
+        arms = self.positions[movers] - centres
+        radii = np.linalg.norm(arms, axis=1)
+        angles = np.arctan2(arms[:, 1], arms[:, 0])
+        # arc length = speed * MAX_STEP_DISTANCE, so the angle turned is that over the radius
+        turn_per_substep = speeds * MAX_STEP_DISTANCE / radii / SUBSTEPS
+        rolling = np.ones(len(movers), dtype=bool)
+        current = self.positions[movers].copy()
+        for substep in range(1, SUBSTEPS + 1):
+            theta = angles + turn_per_substep * substep
+            goal = centres + radii[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=1)
+            velocity = (goal - current) / SUBSTEP_SECONDS
+            for k in np.nonzero(rolling)[0]:
+                self.bodies[movers[k]].velocity = (velocity[k, 0], velocity[k, 1])
+            self._contacts.clear()
+            self.space.step(SUBSTEP_SECONDS)
+            for k in np.nonzero(rolling)[0]:
+                self.bodies[movers[k]].velocity = (0.0, 0.0)
+            if self._contacts:
+                blocked = np.isin(movers, np.asarray(self._contacts).ravel()) & rolling
+                self._stop(movers, blocked, rolling, current, goal, collisions)
+            current[rolling] = goal[rolling]
+            if not rolling.any():
+                break
+        self.positions[movers] = current
+
+    def _stop(self, movers, blocked, rolling, current, goal, collisions) -> None:
+        """Put blocked movers back where this substep found them, and stop them.
+
+        A mover put back can land on another mover that moved toward that spot in the same
+        substep (pymunk only saw the first one's new place), so those are stopped too, until
+        no stopped module overlaps anyone.
+        """
+        positions = np.where(rolling[:, None], goal, current)
+        while blocked.any():
+            rolling &= ~blocked
+            collisions[movers[blocked]] += 1
+            positions[blocked] = current[blocked]
+            for k in np.nonzero(blocked)[0]:
+                self.bodies[movers[k]].position = (current[k, 0], current[k, 1])
+            gaps = np.linalg.norm(positions[rolling][:, None] - positions[~rolling][None], axis=-1)
+            landed_on = np.zeros_like(blocked)
+            landed_on[rolling] = (gaps < CONTACT_DISTANCE - 2 * COLLISION_MARGIN).any(axis=1)
+            blocked = landed_on
+
+    def _undo_breaks(self, movers: np.ndarray, start_positions: np.ndarray) -> np.ndarray:
+        """Put back movers until the structure is connected again; count the break on them."""
+        breaks = np.zeros(self.num_modules, dtype=np.int64)
+        if len(movers) == 0:
+            return breaks
+        old_adjacency = self.adjacency
+        adjacency = bond_matrix(self.positions)
+        undone = np.zeros(self.num_modules, dtype=bool)
+        first_round = True
+        while not is_connected(adjacency):
+            # Movers that lost a bond caused the split; undoing them restores those bonds, but
+            # may cut a bond a still-moved module made with them, hence the loop (it ends: at
+            # worst every mover is back and the old, connected graph returns).
+            lost = (old_adjacency & ~adjacency).any(axis=1)
+            culprits = np.zeros(self.num_modules, dtype=bool)
+            culprits[movers] = lost[movers] & ~undone[movers]
+            if first_round:
+                breaks[culprits] += 1
+                first_round = False
+            undone |= culprits
+            self.positions[culprits] = start_positions[culprits]
+            adjacency = bond_matrix(self.positions)
+        # A module put back may now overlap a mover that took its old place; put that one back.
+        while undone.any():
+            gaps = np.linalg.norm(self.positions[:, None] - self.positions[None, undone], axis=-1)
+            gaps[undone] = np.inf
+            clash = (gaps < CONTACT_DISTANCE - 2 * COLLISION_MARGIN).any(axis=1)
+            if not clash.any():
+                break
+            undone |= clash
+            self.positions[clash] = start_positions[clash]
+        for module in np.nonzero(undone)[0]:
+            self.bodies[module].position = tuple(self.positions[module])
+        return breaks
+
+    def _count_loops(self, old_adjacency: np.ndarray, moving: np.ndarray) -> np.ndarray:
+        """Count, per mover, the new non-target bonds it made that close a cycle."""
+        loops = np.zeros(self.num_modules, dtype=np.int64)
+        gained = np.triu(self.adjacency & ~old_adjacency & ~self.target_adjacency, k=1)
+        for u, v in zip(*np.nonzero(gained), strict=True):
+            without = self.adjacency.copy()
+            without[u, v] = without[v, u] = False
+            _, labels = connected_components(coo_matrix(without), directed=False)
+            if labels[u] == labels[v]:  # u and v were joined already: the bond closes a cycle
+                loops[u] += moving[u]
+                loops[v] += moving[v]
+        return loops
+
+    def sync_bodies(self) -> None:
+        for body, (x, y) in zip(self.bodies, self.positions, strict=True):
+            body.position = (float(x), float(y))
+            body.velocity = (0.0, 0.0)
