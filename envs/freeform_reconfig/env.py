@@ -18,9 +18,9 @@ All modules are identical, share a policy and see only their surroundings (a Dec
 Observations
     Local and fixed-size, see :mod:`freeform_reconfig.observations` for the table: the
     direction and squashed distance to the module's target slot; its bond count, done flag,
-    share of its target bonds that hold and whether it rolled last step; and the ``max_neighbours`` nearest modules within
-    ``sensing_radius`` (relative position, bonded?, moved last step?, done?, present), nearest
-    first, zero-padded.
+    share of its target bonds that hold and whether it rolled last step; and the
+    ``max_neighbours`` nearest modules within ``sensing_radius`` (relative position, bonded?,
+    moved last step?, done?, present), nearest first, zero-padded.
 
 Actions
     A desired velocity (x, y) in the world frame, in units of the largest step
