@@ -1,0 +1,254 @@
+"""AltruismPPO (the paper's "Altruism PPO"; never "APPO", which in RLlib is Asynchronous PPO).
+
+PPO with one policy shared by all robot modules whose surrogate uses the altruism advantage of
+eq. (3), ``A_AS = A_i + alpha_i * A_MF``: ``A_i`` is the GAE advantage of module i's own reward
+(eq. (1)), ``A_MF`` the GAE advantage of its mean-field reward (mean reward of its neighbours,
+from the env's infos) with its own value head, and ``alpha_i`` in (-1, 1) the module's
+personalised altruism factor. A third value head learns the global reward (eq. (4)); its
+advantage drives the optional first-order meta step on alpha after each PPO update.
+
+The pieces (see each module):
+
+* `rllib_altruism.connectors`: infos -> columns, then A_MF / A_G / mixed advantage after
+  RLlib's GAE piece;
+* `rllib_altruism.mixing`: the advantage mix, the only place where the algorithms differ;
+* `rllib_altruism.rl_module.AltruismTorchRLModule`: the extra heads and alpha in the state;
+* `rllib_altruism.learner` / `rllib_altruism.torch.learner`: pipeline wiring, extra value
+  losses, the meta step.
+
+IPPO, MFPPO and CoPO (`rllib_altruism.baselines`) are this config with another mix.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
+from ray.rllib.algorithms.ppo import PPO, PPOConfig
+from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+from ray.rllib.utils.annotations import override
+
+from rllib_altruism.connectors.altruism_advantages import SIGNAL_GLOBAL, SIGNAL_MEAN_FIELD
+from rllib_altruism.connectors.neighbour_signals import robot_module_index
+from rllib_altruism.mixing import MIX_ALTRUISM, MIXES
+from rllib_altruism.rl_module import (
+    DEFAULT_NUM_ROBOT_MODULES,
+    MODEL_CRITIC_SEES_NEIGHBOURS,
+    MODEL_INITIAL_ALPHA,
+    MODEL_INITIAL_LCF_MEAN,
+    MODEL_INITIAL_LCF_STD,
+    MODEL_NEIGHBOUR_VALUE_HEADS,
+    MODEL_NUM_ROBOT_MODULES,
+)
+
+# The one policy all robot modules share. Not RLlib's DEFAULT_POLICY_ID: with that single ID
+# RLlib treats the setup as single-agent and skips its multi-agent connector pieces.
+SHARED_POLICY_ID = "shared_policy"
+
+# R^MF: mean reward of the module's neighbours; or the mean reward of all modules.
+NEIGHBOUR_SIGNAL_MEAN_FIELD = SIGNAL_MEAN_FIELD
+NEIGHBOUR_SIGNAL_GLOBAL = SIGNAL_GLOBAL
+NEIGHBOUR_SIGNALS = (NEIGHBOUR_SIGNAL_MEAN_FIELD, NEIGHBOUR_SIGNAL_GLOBAL)
+
+# Half-way altruistic: each module weighs its neighbours' progress half as much as its own.
+DEFAULT_INITIAL_ALPHA = 0.5
+# Strictly inside (-1, 1) with a margin, so a meta step can never reach pure (anti-)altruism.
+DEFAULT_ALPHA_BOUNDS = (-0.95, 0.95)
+# One Adam step per training iteration; Adam makes the step ~lr whatever the gradient's scale.
+DEFAULT_META_LR = 0.01
+
+
+def map_to_shared_policy(agent_id: Any, episode: Any = None, **kwargs) -> str:
+    """Policy mapping: every robot module acts with the shared policy."""
+    return SHARED_POLICY_ID
+
+
+class AltruismPPOConfig(PPOConfig):
+    """Configuration of AltruismPPO; also the base of the IPPO, MFPPO and CoPO configs.
+
+    .. code-block:: python
+
+        import rllib_altruism
+        from rllib_altruism import AltruismPPOConfig
+
+        config = (
+            AltruismPPOConfig()
+            .environment("FreeformReconfig-v0", env_config={"num_modules": 12})
+            .training(initial_alpha={0: 0.0, 5: 0.8}, meta_step=True)
+        )
+        algo = config.build_algo()
+        algo.train()
+    """
+
+    def __init__(self, algo_class=None):
+        super().__init__(algo_class=algo_class or AltruismPPO)
+
+        # Which algorithm of the family this is; subclasses change these, users do not.
+        self.advantage_mix = MIX_ALTRUISM
+        self.neighbour_value_heads = True
+        self.critic_sees_neighbours = False
+
+        # AltruismPPO settings (documented in `training()`).
+        self.initial_alpha = DEFAULT_INITIAL_ALPHA
+        self.alpha_bounds = DEFAULT_ALPHA_BOUNDS
+        self.neighbour_signal = NEIGHBOUR_SIGNAL_MEAN_FIELD
+        self.mean_field_vf_loss_coeff = 1.0
+        self.global_vf_loss_coeff = 1.0
+        self.meta_step = False
+        self.meta_lr = DEFAULT_META_LR
+        # CoPO's LCF distribution; only CoPO's mix reads them, but they live in the same
+        # module state as alpha, so they are declared once here.
+        self.initial_lcf_mean = 0.0
+        self.initial_lcf_std = 0.1
+
+        self.multi_agent(policies={SHARED_POLICY_ID}, policy_mapping_fn=map_to_shared_policy)
+
+    @override(PPOConfig)
+    def training(
+        self,
+        *,
+        initial_alpha: float | Mapping[int | str, float] | None = NotProvided,
+        alpha_bounds: tuple[float, float] | None = NotProvided,
+        neighbour_signal: str | None = NotProvided,
+        mean_field_vf_loss_coeff: float | None = NotProvided,
+        global_vf_loss_coeff: float | None = NotProvided,
+        meta_step: bool | None = NotProvided,
+        meta_lr: float | None = NotProvided,
+        **kwargs,
+    ) -> AltruismPPOConfig:
+        """Sets the training settings; PPO's own arguments pass through unchanged.
+
+        Args:
+            initial_alpha: The altruism factor each robot module starts with: one number for
+                all, or a dict from module id (``7`` or ``"module_7"``) to alpha, the modules
+                left out taking `DEFAULT_INITIAL_ALPHA`. Each in `alpha_bounds`.
+            alpha_bounds: ``(low, high)`` with ``-1 < low <= high < 1``: the meta step keeps
+                every alpha inside.
+            neighbour_signal: The stream that alpha weighs: ``"mean_field"`` (eq. (2), the
+                mean reward of the module's neighbours) or ``"global"`` (the mean reward of all
+                modules).
+            mean_field_vf_loss_coeff: Weight (>= 0) of the mean-field value head's loss.
+            global_vf_loss_coeff: Weight (>= 0) of the global value head's loss.
+            meta_step: If True, after each PPO update one first-order meta-gradient step moves
+                alpha toward a higher global return (eq. (4)); if False alpha stays fixed
+                (the setting for Tune's population-based outer loop, which sets alpha
+                itself).
+            meta_lr: Learning rate (> 0) of the meta step's Adam optimiser.
+
+        Returns:
+            This config.
+        """
+        super().training(**kwargs)
+        if initial_alpha is not NotProvided:
+            self.initial_alpha = initial_alpha
+        if alpha_bounds is not NotProvided:
+            self.alpha_bounds = alpha_bounds
+        if neighbour_signal is not NotProvided:
+            self.neighbour_signal = neighbour_signal
+        if mean_field_vf_loss_coeff is not NotProvided:
+            self.mean_field_vf_loss_coeff = mean_field_vf_loss_coeff
+        if global_vf_loss_coeff is not NotProvided:
+            self.global_vf_loss_coeff = global_vf_loss_coeff
+        if meta_step is not NotProvided:
+            self.meta_step = meta_step
+        if meta_lr is not NotProvided:
+            self.meta_lr = meta_lr
+        return self
+
+    @property
+    def num_robot_modules(self) -> int:
+        """N: the size of the alpha vector, from ``env_config["num_modules"]``."""
+        return int((self.env_config or {}).get("num_modules", DEFAULT_NUM_ROBOT_MODULES))
+
+    def initial_alpha_vector(self) -> list[float]:
+        """`initial_alpha` as one value per robot module id 0..N-1 (validated)."""
+        count = self.num_robot_modules
+        if not isinstance(self.initial_alpha, Mapping):
+            return [float(self.initial_alpha)] * count
+        alpha = [DEFAULT_INITIAL_ALPHA] * count
+        for key, value in self.initial_alpha.items():
+            index = key if isinstance(key, int) else robot_module_index(key)
+            if not 0 <= index < count:
+                raise ValueError(
+                    f"initial_alpha names module id {key!r}, but the env has {count} modules "
+                    f"(ids 0..{count - 1})"
+                )
+            alpha[index] = float(value)
+        return alpha
+
+    @override(PPOConfig)
+    def validate(self) -> None:
+        super().validate()
+        if self.advantage_mix not in MIXES:
+            raise ValueError(f"advantage_mix {self.advantage_mix!r} is not one of {MIXES}")
+        low, high = self._validated_alpha_bounds()
+        for index, alpha in enumerate(self.initial_alpha_vector()):
+            if not -1.0 < alpha < 1.0:
+                raise ValueError(f"initial_alpha {alpha!r} of module {index} is outside (-1, 1)")
+            if not low <= alpha <= high:
+                raise ValueError(
+                    f"initial_alpha {alpha!r} of module {index} is outside alpha_bounds "
+                    f"{self.alpha_bounds!r}"
+                )
+        if self.neighbour_signal not in NEIGHBOUR_SIGNALS:
+            raise ValueError(
+                f"neighbour_signal {self.neighbour_signal!r} is not one of {NEIGHBOUR_SIGNALS}"
+            )
+        for name in ("mean_field_vf_loss_coeff", "global_vf_loss_coeff"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or value < 0:
+                raise ValueError(f"{name} must be a number >= 0, got {value!r}")
+        if not isinstance(self.meta_lr, (int, float)) or self.meta_lr <= 0:
+            raise ValueError(f"meta_lr must be a number > 0, got {self.meta_lr!r}")
+        if self.meta_step and not self.neighbour_value_heads:
+            raise ValueError(
+                f"meta_step=True needs the global value head, which {type(self).__name__} "
+                "does not build"
+            )
+        if self.critic_sees_neighbours and self.model_config.get("vf_share_layers"):
+            raise ValueError("a neighbour-aware critic needs vf_share_layers=False, got True")
+
+    def _validated_alpha_bounds(self) -> tuple[float, float]:
+        bounds = self.alpha_bounds
+        try:
+            low, high = (float(b) for b in bounds)
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"alpha_bounds must be (low, high), got {bounds!r}") from err
+        if not -1.0 < low <= high < 1.0:
+            raise ValueError(f"alpha_bounds {bounds!r} must satisfy -1 < low <= high < 1")
+        return low, high
+
+    @override(PPOConfig)
+    def get_default_rl_module_spec(self) -> RLModuleSpec:
+        from rllib_altruism.rl_module import AltruismTorchRLModule
+
+        return RLModuleSpec(module_class=AltruismTorchRLModule)
+
+    @override(PPOConfig)
+    def get_default_learner_class(self):
+        from rllib_altruism.torch.learner import AltruismTorchLearner
+
+        return AltruismTorchLearner
+
+    @property
+    @override(PPOConfig)
+    def _model_config_auto_includes(self) -> dict[str, Any]:
+        # The module's share of the config: alpha's size and start, which heads to build.
+        return super()._model_config_auto_includes | {
+            MODEL_NUM_ROBOT_MODULES: self.num_robot_modules,
+            MODEL_INITIAL_ALPHA: self.initial_alpha_vector(),
+            MODEL_NEIGHBOUR_VALUE_HEADS: self.neighbour_value_heads,
+            MODEL_CRITIC_SEES_NEIGHBOURS: self.critic_sees_neighbours,
+            MODEL_INITIAL_LCF_MEAN: self.initial_lcf_mean,
+            MODEL_INITIAL_LCF_STD: self.initial_lcf_std,
+        }
+
+
+class AltruismPPO(PPO):
+    """PPO's training step; the differences live in the learner, connectors and module."""
+
+    @classmethod
+    @override(PPO)
+    def get_default_config(cls) -> AlgorithmConfig:
+        return AltruismPPOConfig()

@@ -1,0 +1,32 @@
+"""Batch columns and env info keys that the altruism learner pipeline reads and writes.
+
+Info keys are the ones `freeform_reconfig` writes into every step's ``infos[agent]``.
+Column names are the extra train-batch columns (beside RLlib's `Columns` and
+`Postprocessing`), one row per (agent, timestep) like every other column.
+"""
+
+# ---- env info keys (freeform_reconfig's step contract) ----
+INFO_MEAN_FIELD_REWARD = "mean_field_reward"
+INFO_GLOBAL_REWARD = "global_reward"
+INFO_NEIGHBOURS = "neighbours"
+
+# ---- columns added from the infos stream (AddNeighbourSignalsToBatch) ----
+# Mean reward of the row's neighbours at that step (R^MF of eq. (2)); 0 without neighbours.
+MEAN_FIELD_REWARDS = "mean_field_rewards"
+# Mean reward of all modules at that step (the summand of eq. (4)).
+GLOBAL_REWARDS = "global_rewards"
+# Integer id of the robot module the row belongs to ("module_7" -> 7); indexes alpha.
+ROBOT_MODULE_INDEX = "robot_module_index"
+# MFPPO only: [mean neighbour observation, mean neighbour action] at the row's timestep.
+NEIGHBOUR_MEAN_OBS_ACTIONS = "neighbour_mean_obs_actions"
+
+# ---- columns added by AltruismAdvantages (after RLlib's GAE piece) ----
+OWN_ADVANTAGES = "own_advantages"  # raw A_i (before mixing / standardising)
+MEAN_FIELD_ADVANTAGES = "mean_field_advantages"  # raw A_MF
+# raw advantage of the neighbour signal the mix weighs (A_MF, or raw A_G with signal "global")
+NEIGHBOUR_ADVANTAGES = "neighbour_advantages"
+MEAN_FIELD_VALUE_TARGETS = "mean_field_value_targets"
+GLOBAL_ADVANTAGES = "global_advantages"  # A_G, standardised (used by the meta steps only)
+GLOBAL_VALUE_TARGETS = "global_value_targets"
+# CoPO only: the LCF (radians) each row's advantage was mixed with.
+LCF_RADIANS = "lcf_radians"

@@ -1,0 +1,106 @@
+"""The framework-free part of the altruism learner: the connector wiring and the meta-step loop.
+
+`PPOLearner.build` prepends `AddOneTsToEpisodesAndTruncate` and appends RLlib's GAE piece.
+`AltruismLearner.build` then adds our two pieces around them:
+
+    AddOneTsToEpisodesAndTruncate, (user pieces), AddObservationsFromEpisodesToBatch,
+    **AddNeighbourSignalsToBatch**, AddColumnsFromEpisodesToTrainBatch, ..., NumpyToTensor,
+    GeneralAdvantageEstimation, **AltruismAdvantages**
+
+so the infos become columns while the batch is still per episode, and the mix sees RLlib's
+own value targets. With ``meta_step=True`` the learner keeps the parameters from before the
+PPO update and the whole train batch, and after the update runs one meta step per module
+(`_meta_step_for_module`, framework specific).
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import Any
+
+from ray.rllib.algorithms.ppo.ppo_learner import PPOLearner
+from ray.rllib.connectors.learner import AddColumnsFromEpisodesToTrainBatch
+from ray.rllib.utils.annotations import override
+
+from rllib_altruism.connectors import AddNeighbourSignalsToBatch, AltruismAdvantages
+from rllib_altruism.mixing import MIX_OWN
+
+# Learner metric keys (per RLlib module id).
+MEAN_FIELD_VF_LOSS_KEY = "mean_field_vf_loss"
+GLOBAL_VF_LOSS_KEY = "global_vf_loss"
+META_GRADIENT_NORM_KEY = "meta_gradient_norm"
+META_OBJECTIVE_KEY = "meta_global_surrogate"
+
+
+class AltruismLearner(PPOLearner):
+    """PPOLearner + the neighbour-signal and altruism-advantage pieces + the meta step."""
+
+    @override(PPOLearner)
+    def build(self) -> None:
+        super().build()
+        self._meta_batch = None
+        if (
+            self._learner_connector is None
+            or not self.config.add_default_connectors_to_learner_pipeline
+        ):
+            return
+        self._learner_connector.insert_before(
+            AddColumnsFromEpisodesToTrainBatch,
+            AddNeighbourSignalsToBatch(
+                add_neighbour_mean_obs_actions=self.config.critic_sees_neighbours
+            ),
+        )
+        self._learner_connector.append(
+            AltruismAdvantages(
+                gamma=self.config.gamma,
+                lambda_=self.config.lambda_,
+                mix=self.config.advantage_mix,
+                neighbour_signal=self.config.neighbour_signal,
+                seed=self.config.seed,
+            )
+        )
+
+    @property
+    def meta_step_enabled(self) -> bool:
+        """Whether a meta step follows each PPO update (never for the `own` mix)."""
+        return bool(self.config.meta_step) and self.config.advantage_mix != MIX_OWN
+
+    @override(PPOLearner)
+    def before_gradient_based_update(self, *, timesteps: dict[str, Any]) -> None:
+        super().before_gradient_based_update(timesteps=timesteps)
+        if self.meta_step_enabled:
+            self._remember_parameters_before_update()
+
+    @override(PPOLearner)
+    def _make_batch_if_necessary(self, training_data):
+        # The train batch (after the whole learner pipeline) is built inside `update()` and
+        # not handed to the hooks; keep a reference for the meta step. (Private hook of Ray
+        # 2.60's Learner, which this package pins.)
+        batch = super()._make_batch_if_necessary(training_data)
+        if self.meta_step_enabled:
+            self._meta_batch = batch
+        return batch
+
+    @override(PPOLearner)
+    def after_gradient_based_update(self, *, timesteps: dict[str, Any]) -> None:
+        super().after_gradient_based_update(timesteps=timesteps)
+        batch, self._meta_batch = self._meta_batch, None
+        if not self.meta_step_enabled or batch is None:
+            return
+        for module_id, module_batch in batch.policy_batches.items():
+            module = self.module[module_id].unwrapped()
+            if hasattr(module, "get_alpha"):
+                self._meta_step_for_module(module_id, module, module_batch)
+        self._forget_parameters_before_update()
+
+    @abc.abstractmethod
+    def _remember_parameters_before_update(self) -> None:
+        """Keeps a copy of each module's parameters before the PPO update."""
+
+    @abc.abstractmethod
+    def _forget_parameters_before_update(self) -> None:
+        """Drops the copy made by `_remember_parameters_before_update`."""
+
+    @abc.abstractmethod
+    def _meta_step_for_module(self, module_id: str, module: Any, batch: Any) -> None:
+        """One first-order meta-gradient step on the module's alpha (or LCF)."""

@@ -1,0 +1,1 @@
+"""Torch parts of the altruism learners (the loss and the meta-step maths)."""

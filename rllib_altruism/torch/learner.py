@@ -1,0 +1,251 @@
+"""The torch side of the altruism learner: the extra value losses and the meta-step maths.
+
+Loss. The PPO surrogate is RLlib's, unchanged: it reads ``Postprocessing.ADVANTAGES``, which
+`AltruismAdvantages` has already replaced by the mixed, standardised advantage. Added to it:
+``mean_field_vf_loss_coeff * L_MF + global_vf_loss_coeff * L_G``, each a squared error of its
+head clipped at ``vf_clip_param`` exactly like PPO's own value loss, masked the same way.
+
+Meta step (first order, as CoPO updates its LCF; Peng et al. 2021, decisionforce/CoPO). One PPO
+update moves the policy roughly as ``theta' = theta + eta * grad_theta E[log pi_theta * A(w)]``
+where ``w`` is alpha (or the LCF parameters) and ``A(w)`` the mixed advantage. The chain rule
+for the global objective ``J_G`` (eq. (4), estimated by the clipped surrogate on A_G) gives
+
+    dJ_G(theta')/dw  ~  eta * E_rows[ s_r * dA_r/dw ],
+    s_r = grad_theta J_G(theta') . grad_theta log pi_theta(a_r | s_r)     (theta = old params)
+
+``s_r`` is computed exactly for all rows with two backward passes (a double-backward through a
+dummy per-row weight), so the cost does not grow with the number of robot modules. Then the
+meta objective ``M(w) = mean_valid(s * A(w))`` is differentiated with respect to ``w`` by
+autograd through `mixing.mix_advantages` and Adam takes one ascent step; alpha is clamped into
+``alpha_bounds``. The scalar ``eta`` and the standardisation scale are positive constants that
+Adam's normalisation absorbs. Adam's moments live in the learner and are not checkpointed
+(alpha itself is, in the module state).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from ray.rllib.algorithms.ppo.torch.ppo_torch_learner import PPOTorchLearner
+from ray.rllib.core.columns import Columns
+from ray.rllib.evaluation.postprocessing import Postprocessing
+from ray.rllib.utils.annotations import override
+from ray.rllib.utils.framework import try_import_torch
+
+from rllib_altruism.connectors.columns import (
+    GLOBAL_ADVANTAGES,
+    GLOBAL_VALUE_TARGETS,
+    LCF_RADIANS,
+    MEAN_FIELD_VALUE_TARGETS,
+    NEIGHBOUR_ADVANTAGES,
+    OWN_ADVANTAGES,
+    ROBOT_MODULE_INDEX,
+)
+from rllib_altruism.learner import (
+    GLOBAL_VF_LOSS_KEY,
+    MEAN_FIELD_VF_LOSS_KEY,
+    META_GRADIENT_NORM_KEY,
+    META_OBJECTIVE_KEY,
+    AltruismLearner,
+)
+from rllib_altruism.mixing import MIX_ALTRUISM, MIX_COORDINATED, mix_advantages
+from rllib_altruism.rl_module import (
+    ALPHA_BUFFER,
+    LCF_BUFFER,
+    VALUE_GLOBAL,
+    VALUE_MEAN_FIELD,
+    lcf_mean_std_from_parameters,
+)
+
+torch, nn = try_import_torch()
+
+_HALF_PI = np.pi / 2
+
+
+class AltruismTorchLearner(AltruismLearner, PPOTorchLearner):
+    """PPOTorchLearner + mean-field/global value losses + the first-order meta step."""
+
+    @override(PPOTorchLearner)
+    def build(self) -> None:
+        super().build()
+        self._parameters_before_update: dict[str, list] = {}
+        self._meta_optimisers: dict[str, tuple[Any, Any]] = {}
+
+    # ---- loss ----
+    @override(PPOTorchLearner)
+    def compute_loss_for_module(self, *, module_id, config, batch, fwd_out):
+        total_loss = super().compute_loss_for_module(
+            module_id=module_id, config=config, batch=batch, fwd_out=fwd_out
+        )
+        module = self.module[module_id].unwrapped()
+        if not getattr(module, "has_neighbour_value_heads", False):
+            return total_loss
+        masked_mean = _masked_mean_fn(batch)
+        streams = module.compute_value_streams(batch, embeddings=fwd_out[Columns.EMBEDDINGS])
+
+        def clipped_squared_error(values, targets):
+            return torch.clamp(torch.pow(values - targets, 2.0), 0, config.vf_clip_param)
+
+        mean_field_loss = masked_mean(
+            clipped_squared_error(streams[VALUE_MEAN_FIELD], batch[MEAN_FIELD_VALUE_TARGETS])
+        )
+        global_loss = masked_mean(
+            clipped_squared_error(streams[VALUE_GLOBAL], batch[GLOBAL_VALUE_TARGETS])
+        )
+        self.metrics.log_dict(
+            {MEAN_FIELD_VF_LOSS_KEY: mean_field_loss, GLOBAL_VF_LOSS_KEY: global_loss},
+            key=module_id,
+            window=1,
+        )
+        return (
+            total_loss
+            + config.mean_field_vf_loss_coeff * mean_field_loss
+            + config.global_vf_loss_coeff * global_loss
+        )
+
+    # ---- meta step ----
+    @override(AltruismLearner)
+    def _remember_parameters_before_update(self) -> None:
+        self._parameters_before_update = {
+            module_id: [p.detach().clone() for p in module.parameters()]
+            for module_id, module in self.module._rl_modules.items()
+        }
+
+    @override(AltruismLearner)
+    def _forget_parameters_before_update(self) -> None:
+        self._parameters_before_update = {}
+
+    @override(AltruismLearner)
+    def _meta_step_for_module(self, module_id: str, module: Any, batch: Any) -> None:
+        config = self.config.get_config_for_module(module_id)
+        batch = {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
+        sensitivity = self.policy_sensitivity_to_global_objective(
+            module, batch, self._parameters_before_update[module_id], config.clip_param
+        )
+        valid = _valid_rows(batch)
+        mix = config.advantage_mix
+
+        parameter, optimiser = self._meta_optimiser(module_id, module, mix, config.meta_lr)
+        with torch.no_grad():  # the module state may have been set since the last step
+            parameter.copy_(self._current_meta_values(module, mix))
+        optimiser.zero_grad()
+        mixed = self._mixed_advantage(mix, parameter, batch)
+        objective = (sensitivity * mixed)[valid].mean()
+        objective.backward()
+        gradient_norm = parameter.grad.norm()
+        optimiser.step()
+        with torch.no_grad():
+            if mix == MIX_ALTRUISM:
+                parameter.clamp_(*config.alpha_bounds)
+                getattr(module, ALPHA_BUFFER).copy_(parameter)
+            else:
+                getattr(module, LCF_BUFFER).copy_(parameter)
+        self.metrics.log_dict(
+            {META_GRADIENT_NORM_KEY: gradient_norm.item(), META_OBJECTIVE_KEY: objective.item()},
+            key=module_id,
+            window=1,
+        )
+
+    @staticmethod
+    def policy_sensitivity_to_global_objective(
+        module: Any, batch: dict, parameters_before: list, clip_param: float
+    ) -> Any:
+        """``s_r = grad J_G(theta_new) . grad log pi_theta_old(a_r|s_r)`` for every row r.
+
+        Args:
+            module: The RLModule, holding the parameters after the PPO update.
+            batch: The train batch (tensors), with ``GLOBAL_ADVANTAGES``.
+            parameters_before: The module's parameters before the update, in
+                ``module.parameters()`` order.
+            clip_param: PPO's clip parameter, also used in the global surrogate.
+
+        Returns:
+            A (B,) tensor, detached.
+        """
+        parameters = list(module.parameters())
+        valid = _valid_rows(batch)
+
+        # grad of the global surrogate at the new parameters (CoPO: the "new policy" loss).
+        ratio = torch.exp(module.action_log_probs(batch) - batch[Columns.ACTION_LOGP])
+        global_advantages = batch[GLOBAL_ADVANTAGES]
+        surrogate = torch.min(
+            ratio * global_advantages,
+            torch.clamp(ratio, 1 - clip_param, 1 + clip_param) * global_advantages,
+        )
+        new_gradient = _gradients(surrogate[valid].mean(), parameters)
+
+        # Directional derivative of each row's log-prob at the old parameters along it.
+        parameters_after = [p.detach().clone() for p in parameters]
+        _copy_into(parameters, parameters_before)
+        try:
+            row_weights = torch.ones_like(batch[Columns.ACTION_LOGP], requires_grad=True)
+            weighted_log_probs = (row_weights * module.action_log_probs(batch)).sum()
+            old_gradient = torch.autograd.grad(
+                weighted_log_probs, parameters, create_graph=True, allow_unused=True
+            )
+            projection = sum(
+                (g * v).sum()
+                for g, v in zip(old_gradient, new_gradient, strict=True)
+                if g is not None
+            )
+            (sensitivity,) = torch.autograd.grad(projection, row_weights)
+        finally:
+            _copy_into(parameters, parameters_after)
+        return sensitivity.detach()
+
+    def _meta_optimiser(self, module_id: str, module: Any, mix: str, lr: float):
+        if module_id not in self._meta_optimisers:
+            parameter = self._current_meta_values(module, mix).clone().requires_grad_(True)
+            optimiser = torch.optim.Adam([parameter], lr=lr, maximize=True)
+            self._meta_optimisers[module_id] = (parameter, optimiser)
+        return self._meta_optimisers[module_id]
+
+    @staticmethod
+    def _current_meta_values(module: Any, mix: str) -> Any:
+        if mix == MIX_ALTRUISM:
+            return getattr(module, ALPHA_BUFFER).detach()
+        if mix == MIX_COORDINATED:
+            return getattr(module, LCF_BUFFER).detach()
+        raise ValueError(f"no meta step for mix {mix!r}")
+
+    @staticmethod
+    def _mixed_advantage(mix: str, parameter: Any, batch: dict) -> Any:
+        own, neighbour = batch[OWN_ADVANTAGES], batch[NEIGHBOUR_ADVANTAGES]
+        if mix == MIX_ALTRUISM:
+            alpha = parameter[batch[ROBOT_MODULE_INDEX].long()]
+            return mix_advantages(mix, own, neighbour, alpha=alpha)
+        # CoPO: re-express each row's LCF draw as mean + std * noise (reparameterisation) so
+        # the gradient reaches the distribution's mean and std, as in CoPO's `rsample`.
+        mean, std = lcf_mean_std_from_parameters(parameter)
+        noise = (batch[LCF_RADIANS] / _HALF_PI - mean.detach()) / std.detach()
+        lcf_rad = (mean + std * noise) * _HALF_PI
+        return mix_advantages(mix, own, neighbour, lcf_rad=lcf_rad)
+
+
+def _valid_rows(batch: dict) -> Any:
+    if Columns.LOSS_MASK in batch:
+        return batch[Columns.LOSS_MASK].bool()
+    return torch.ones_like(batch[Postprocessing.ADVANTAGES], dtype=torch.bool)
+
+
+def _masked_mean_fn(batch: dict):
+    if Columns.LOSS_MASK not in batch:
+        return torch.mean
+    mask = batch[Columns.LOSS_MASK]
+    num_valid = torch.sum(mask)
+    return lambda values: torch.sum(values[mask]) / num_valid
+
+
+def _gradients(scalar: Any, parameters: list) -> list:
+    grads = torch.autograd.grad(scalar, parameters, allow_unused=True)
+    return [
+        torch.zeros_like(p) if g is None else g.detach()
+        for p, g in zip(parameters, grads, strict=True)
+    ]
+
+
+def _copy_into(parameters: list, values: list) -> None:
+    with torch.no_grad():
+        for parameter, value in zip(parameters, values, strict=True):
+            parameter.copy_(value)
