@@ -1,0 +1,310 @@
+"""The ``rllib-altruism`` command.
+
+``rllib-altruism train file EXPERIMENT.yaml`` restores RLlib's removed ``rllib train file``: it
+reads an experiment file (format and checks in :mod:`rllib_altruism.experiment`), runs each
+experiment in it, one after the other, through ``ray.tune.Tuner``, shows Tune's progress
+table, and prints at the end where the results and checkpoints are.
+
+Exit codes: 0 when every trial finished, 1 when a trial (or Tune) failed, 2 when the command
+line or the experiment file is at fault -- found before Ray starts, and reported as one line
+on stderr naming the file, the key path and the fault.
+
+Ray: without ``--address`` a new local Ray starts, reachable from this machine only and with
+the dashboard off (see :func:`start_local_ray`); it never attaches to a running cluster by
+itself (not through ``RAY_ADDRESS`` either). ``--address`` is the only way to reach one.
+When Ray already runs in this process (a notebook, a test session), that Ray is used.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Sequence
+from typing import Any
+
+import yaml
+
+from rllib_altruism.experiment import (
+    Experiment,
+    ExperimentFileError,
+    Overrides,
+    load_experiment_file,
+)
+
+PROG = "rllib-altruism"
+
+EXIT_OK = 0
+EXIT_RUN_FAILED = 1
+EXIT_USAGE = 2
+
+# Ray chooses a loopback node address, and so binds its servers to loopback only, when it
+# believes clusters are unsupported on this platform; this is the switch for that belief.
+_RAY_CLUSTER_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
+LOOPBACK_ADDRESSES = frozenset({"127.0.0.1", "::1", "localhost"})
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """An ArgumentParser whose usage errors are one line on stderr and exit code 2."""
+
+    def error(self, message: str):
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _OneLineParser(
+        prog=PROG,
+        description="Train and study freeform modular robots with Altruism PPO on Ray RLlib.",
+    )
+    commands = parser.add_subparsers(dest="command", required=True, parser_class=_OneLineParser)
+
+    train = commands.add_parser("train", help="train an algorithm")
+    train_sources = train.add_subparsers(dest="source", required=True, parser_class=_OneLineParser)
+    train_file = train_sources.add_parser(
+        "file",
+        help="run the experiments of an experiment file (the format of RLlib's `rllib train file`)",
+        description=(
+            "Run every experiment of EXPERIMENT_FILE through Ray Tune. The file maps experiment "
+            "names to {run, env, stop, config, checkpoint_config, num_samples, storage_path}."
+        ),
+        epilog=(
+            "example: rllib-altruism train file tuned_examples/altruism_ppo/altruism_ppo.yaml "
+            "--stop '{\"training_iteration\": 2}'"
+        ),
+    )
+    train_file.add_argument("experiment_file", metavar="EXPERIMENT_FILE", help="a YAML file")
+    train_file.add_argument(
+        "--stop",
+        type=_json_object("--stop"),
+        metavar="JSON",
+        help="stop criteria replacing the file's, e.g. '{\"training_iteration\": 5}'",
+    )
+    train_file.add_argument(
+        "--config",
+        type=_json_object("--config"),
+        metavar="JSON",
+        help="settings deep-merged into each experiment's config, e.g. '{\"lr\": 0.001}'",
+    )
+    train_file.add_argument(
+        "--num-samples", type=_positive_int, metavar="N", help="replaces num_samples"
+    )
+    train_file.add_argument(
+        "--storage-path",
+        metavar="DIR",
+        help="where results and checkpoints go (default: the file's storage_path, else Tune's)",
+    )
+    train_file.add_argument(
+        "--address",
+        metavar="ADDR",
+        help="an existing Ray cluster to run on ('auto', 'HOST:PORT' or 'ray://HOST:PORT'); "
+        "without it a private local Ray starts",
+    )
+    train_file.add_argument(
+        "--num-cpus", type=_positive_int, metavar="N", help="CPUs of the local Ray (default: all)"
+    )
+    train_file.add_argument(
+        "--dry-run",
+        action="store_true",
+        help="check the file and print the resolved experiments, without starting Ray",
+    )
+    train_file.set_defaults(handler=_train_file)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script; returns the exit code."""
+    args = build_parser().parse_args(argv)
+    return args.handler(args)
+
+
+# ---------------------------------------------------------------------------------------------
+# train file
+# ---------------------------------------------------------------------------------------------
+
+
+def _train_file(args: argparse.Namespace) -> int:
+    overrides = Overrides(
+        stop=args.stop,
+        config=args.config,
+        num_samples=args.num_samples,
+        storage_path=args.storage_path,
+    )
+    try:
+        experiments = load_experiment_file(args.experiment_file, overrides)
+    except ExperimentFileError as error:
+        _print_error(str(error))
+        return EXIT_USAGE
+
+    if args.dry_run:
+        resolved = {experiment.name: experiment.to_file_entry() for experiment in experiments}
+        print(yaml.safe_dump(resolved, sort_keys=False, default_flow_style=False), end="")
+        return EXIT_OK
+
+    import ray
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        try:
+            if args.address:
+                ray.init(address=args.address)
+            else:
+                start_local_ray(num_cpus=args.num_cpus)
+        except Exception as error:  # noqa: BLE001 -- report Ray's refusal in one line
+            where = f"the Ray cluster at {args.address!r}" if args.address else "a local Ray"
+            _print_error(f"could not start or reach {where}: {_first_line(error)}")
+            return EXIT_RUN_FAILED
+    try:
+        exit_code = EXIT_OK
+        for experiment in experiments:
+            exit_code = max(exit_code, _run_and_report(experiment))
+        return exit_code
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def run_experiment(experiment: Experiment):
+    """Runs one validated experiment through ``ray.tune.Tuner``; returns Tune's ResultGrid."""
+    from ray import tune
+
+    tuner = tune.Tuner(
+        experiment.run,
+        param_space=experiment.config,
+        tune_config=tune.TuneConfig(
+            num_samples=experiment.num_samples, time_budget_s=experiment.time_budget_s
+        ),
+        run_config=tune.RunConfig(
+            name=experiment.name,
+            storage_path=experiment.storage_path,
+            stop=experiment.stop or None,
+            checkpoint_config=tune.CheckpointConfig(**experiment.checkpoint_config),
+            failure_config=tune.FailureConfig(max_failures=experiment.max_failures),
+        ),
+    )
+    return tuner.fit()
+
+
+def _run_and_report(experiment: Experiment) -> int:
+    try:
+        results = run_experiment(experiment)
+    except Exception as error:  # noqa: BLE001 -- Tune's own failure, in one line
+        _print_error(
+            f"{experiment.source}: {experiment.name}: Tune failed: "
+            f"{type(error).__name__}: {_first_line(error)}"
+        )
+        return EXIT_RUN_FAILED
+    trials = list(results)
+    print(f"\n{experiment.name}: {len(trials)} trial(s), results in {results.experiment_path}")
+    exit_code = EXIT_OK
+    for result in trials:
+        trial = os.path.basename(result.path)
+        if result.error is not None:
+            exit_code = EXIT_RUN_FAILED
+            print(f"  {trial}: FAILED, see {os.path.join(result.path, 'error.txt')}")
+            _print_error(
+                f"{experiment.name}: trial {trial} failed: {type(result.error).__name__}: "
+                f"{_first_line(result.error)}"
+            )
+        else:
+            print(f"  {trial}: finished, results in {result.path}")
+        if result.checkpoint is not None:
+            print(f"    last checkpoint: {result.checkpoint.path}")
+    return exit_code
+
+
+# ---------------------------------------------------------------------------------------------
+# Ray
+# ---------------------------------------------------------------------------------------------
+
+
+def start_local_ray(num_cpus: int | None = None):
+    """Starts a new Ray on this machine, reachable from this machine only, dashboard off.
+
+    Ray 2.60 has no public switch for a loopback-only node: ``ray.init(_node_ip_address=
+    "127.0.0.1")`` is rewritten to the machine's routable address (``resolve_ip_for_localhost``),
+    and its servers then listen on every interface. Ray picks the loopback address, and binds
+    its servers to it, when it takes clusters to be unsupported on the platform
+    (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, read once into ``ray_constants.ENABLE_RAY_CLUSTER``).
+    So both are set for the start only, and the node's address is checked afterwards.
+    ``address="local"`` keeps Ray from attaching to a running cluster (or ``RAY_ADDRESS``).
+
+    Returns:
+        Ray's context of the started instance.
+    """
+    import ray
+    from ray._private import ray_constants
+
+    previous_switch = os.environ.get(_RAY_CLUSTER_SWITCH)
+    previous_flag = getattr(ray_constants, "ENABLE_RAY_CLUSTER", None)
+    os.environ[_RAY_CLUSTER_SWITCH] = "0"
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        context = ray.init(
+            address="local",
+            include_dashboard=False,
+            num_cpus=num_cpus,
+            _node_ip_address="127.0.0.1",
+        )
+    finally:
+        if previous_switch is None:
+            os.environ.pop(_RAY_CLUSTER_SWITCH, None)
+        else:
+            os.environ[_RAY_CLUSTER_SWITCH] = previous_switch
+        if previous_flag is not None:
+            ray_constants.ENABLE_RAY_CLUSTER = previous_flag
+    node_address = context.address_info.get("node_ip_address")
+    if node_address not in LOOPBACK_ADDRESSES:
+        _print_warning(
+            f"the local Ray node took address {node_address}, not loopback; "
+            "other machines on this network may reach it"
+        )
+    return context
+
+
+# ---------------------------------------------------------------------------------------------
+# Helpers
+# ---------------------------------------------------------------------------------------------
+
+
+def _json_object(option: str):
+    """An argparse type: a JSON object, refused with the option's name otherwise."""
+
+    def parse(text: str) -> dict[str, Any]:
+        try:
+            value = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise argparse.ArgumentTypeError(f"not valid JSON ({error.msg}): {text!r}") from None
+        if not isinstance(value, dict):
+            raise argparse.ArgumentTypeError(f"must be a JSON object {{...}}, got {text!r}")
+        return value
+
+    parse.__name__ = option  # argparse names the type in its message
+    return parse
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _print_error(message: str) -> None:
+    print(f"{PROG}: error: {message}", file=sys.stderr)
+
+
+def _print_warning(message: str) -> None:
+    print(f"{PROG}: warning: {message}", file=sys.stderr)
+
+
+def _first_line(error: BaseException) -> str:
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return lines[0] if lines else type(error).__name__
+
+
+if __name__ == "__main__":
+    sys.exit(main())
