@@ -1,0 +1,151 @@
+"""The simulator's invariants under long random rollouts, and hand-built conflict scenes."""
+
+import numpy as np
+import pytest
+from scipy.spatial.distance import pdist
+
+import freeform_reconfig
+from freeform_reconfig.configuration import MIN_CENTRE_DISTANCE, bond_matrix, is_connected
+from freeform_reconfig.policies import RandomPolicy, greedy_policy, scripted_policy
+from freeform_reconfig.world import MAX_STEP_DISTANCE, World
+
+
+ROLLOUTS = [
+    ({"pair": "zigzag_to_line"}, "random"),
+    ({"pair": "zigzag_to_line"}, "greedy"),
+    ({"pair": "blob_to_line"}, "random"),
+    ({"pair": "blob_to_line"}, "greedy"),
+    ({"pair": "line_to_ring"}, "scripted"),
+    ({"pair": "line_to_blob"}, "scripted"),
+    ({"pair": "line_to_U"}, "random"),
+    ({"num_modules": 6}, "random"),
+    ({"num_modules": 30, "max_steps": 100}, "random"),
+    ({"num_modules": 30, "max_steps": 100}, "greedy"),
+]
+
+
+@pytest.mark.parametrize(("kwargs", "policy_name"), ROLLOUTS)
+def test_invariants_hold_on_every_step(kwargs, policy_name):
+    policy = {"random": RandomPolicy(7), "greedy": greedy_policy, "scripted": scripted_policy}[
+        policy_name
+    ]
+    env = freeform_reconfig.parallel_env(**kwargs)
+    observations, _ = env.reset(seed=11)
+    moves = 0
+    while env.agents:
+        before, done_before = env.world.positions.copy(), env.done_mask.copy()
+        observations, _, _, _, infos = env.step(policy(observations))
+        positions = env.world.positions
+        where = f"{kwargs} {policy_name} step {env.steps}"
+        assert np.all(np.isfinite(positions)), where
+        assert pdist(positions).min() >= MIN_CENTRE_DISTANCE, f"overlap at {where}"
+        assert np.array_equal(env.world.adjacency, bond_matrix(positions)), f"stale bonds, {where}"
+        assert is_connected(env.world.adjacency), f"structure split at {where}"
+        travelled = np.linalg.norm(positions - before, axis=1)
+        assert travelled.max() <= MAX_STEP_DISTANCE + 1e-9, f"too fast at {where}"
+        moved = travelled > 0
+        assert np.array_equal(moved, env.last_moved), where
+        assert not (moved & done_before).any(), f"a done module moved at {where}"
+        assert np.all(env.done_mask >= done_before), f"a module stopped being done at {where}"
+        moves += int(moved.sum())
+        for agent, info in infos.items():
+            assert set(info["neighbours"]) >= set(np.flatnonzero(env.world.adjacency[int(agent[7:])]))
+    assert moves > 0, "nothing ever moved: the rollout tests nothing"
+
+
+def _world(positions, target_bonds=()):
+    positions = np.array(positions, dtype=float)
+    target = np.zeros((len(positions),) * 2, dtype=bool)
+    for i, j in target_bonds:
+        target[i, j] = target[j, i] = True
+    return World(positions, target)
+
+
+def _run(world, velocities, may_move, steps):
+    outcomes = [world.step(np.array(velocities, dtype=float), np.array(may_move)) for _ in range(steps)]
+    return outcomes
+
+
+def test_a_module_rolls_around_its_still_pivot_keeping_contact():
+    world = _world([[0, 0], [1, 0]])
+    outcome = world.step(np.array([[0.0, 0.0], [0.0, 1.0]]), np.array([True, True]))
+    assert outcome.moving.tolist() == [False, True] and outcome.pivots[1] == 0
+    assert np.linalg.norm(world.positions[1] - world.positions[0]) == pytest.approx(1.0)
+    # rolled counter-clockwise by one full step of arc
+    assert np.arctan2(*world.positions[1][::-1]) == pytest.approx(MAX_STEP_DISTANCE)
+
+
+def test_two_neighbours_that_both_want_to_move_have_no_pivot():
+    world = _world([[0, 0], [1, 0]])
+    outcome = world.step(np.array([[0.0, 1.0], [0.0, 1.0]]), np.array([True, True]))
+    assert not outcome.moving.any()
+    assert np.array_equal(world.positions, [[0, 0], [1, 0]])
+
+
+def test_collision_stops_the_mover_and_is_blamed_on_it():
+    # module 1 rolls counter-clockwise around 0 straight into module 2, which sits above 0
+    world = _world([[0, 0], [1, 0], [0, 1]])
+    outcomes = _run(world, [[0, 0], [0, 1], [0, 0]], [True, True, True], steps=10)
+    collisions = np.sum([o.collisions for o in outcomes], axis=0)
+    assert collisions[1] >= 1 and collisions[0] == collisions[2] == 0
+    assert pdist(world.positions).min() >= MIN_CENTRE_DISTANCE
+    assert np.array_equal(world.positions[[0, 2]], [[0, 0], [0, 1]]), "still modules moved"
+    first = next(k for k, o in enumerate(outcomes) if o.collisions[1])
+    # freeform: once it touches module 2 it is bonded to it and rolls on around it instead
+    assert any(o.pivots[1] == 2 for o in outcomes[first + 1 :]), [o.pivots[1] for o in outcomes]
+
+
+def test_no_collision_without_contact():
+    world = _world([[0, 0], [1, 0], [-1, 0]])
+    outcomes = _run(world, [[0, 0], [0, 1], [0, 0]], [True, True, True], steps=5)
+    assert sum(o.collisions.sum() for o in outcomes) == 0
+    assert sum(o.breaks.sum() + o.loops.sum() for o in outcomes) == 0
+
+
+def test_break_is_undone_and_blamed_on_the_mover():
+    # in the line 0-1-2, module 1 rolling around 0 would leave 2 behind
+    world = _world([[0, 0], [1, 0], [2, 0]])
+    outcomes = _run(world, [[0, 0], [0, 1.0], [0, 0]], [True, True, True], steps=4)
+    assert outcomes[0].moving.tolist() == [False, True, False], "a small roll keeps the bond"
+    breaks = np.sum([o.breaks for o in outcomes], axis=0)
+    assert breaks[0] == breaks[2] == 0 and breaks[1] >= 1
+    broken = next(o for o in outcomes if o.breaks[1])
+    assert not broken.moving.any(), "the splitting move must be undone"
+    assert world.adjacency[1, 2] and world.adjacency[0, 1]
+
+
+def test_leaf_leaving_is_no_break():
+    world = _world([[0, 0], [1, 0], [2, 0]])
+    outcome = world.step(np.array([[0, 0], [0, 0], [0, 1.0]]), np.array([True, True, True]))
+    assert outcome.breaks.sum() == 0 and outcome.moving.tolist() == [False, False, True]
+
+
+def _roll_mover_onto_module_2(target_bonds):
+    # module 1 rolls counter-clockwise around 0 until it touches 2, closing the cycle 0-1-2
+    world = _world([[0, 0], [1, 0], [-1, 0]], target_bonds)
+    return _run(world, [[0, 0], [-1, 1], [0, 0]], [True, True, True], steps=14), world
+
+
+def test_a_new_bond_closing_a_cycle_the_target_lacks_is_a_loop_conflict():
+    outcomes, world = _roll_mover_onto_module_2(target_bonds=[(0, 1), (0, 2)])
+    loops = np.sum([o.loops for o in outcomes], axis=0)
+    assert loops.tolist() == [0, 1, 0]
+    assert world.adjacency[1, 2]
+
+
+def test_a_loop_the_target_has_is_no_conflict():
+    outcomes, world = _roll_mover_onto_module_2(target_bonds=[(0, 1), (0, 2), (1, 2)])
+    assert world.adjacency[1, 2]
+    assert sum(o.loops.sum() for o in outcomes) == 0
+
+
+def test_modules_that_may_not_move_hold_still():
+    world = _world([[0, 0], [1, 0]])
+    outcome = world.step(np.array([[0, 0], [0, 1.0]]), np.array([True, False]))
+    assert not outcome.moving.any()
+
+
+def test_tiny_actions_mean_hold_still():
+    world = _world([[0, 0], [1, 0]])
+    outcome = world.step(np.array([[0, 0], [0, 0.05]]), np.array([True, True]))
+    assert not outcome.moving.any()
