@@ -1,0 +1,119 @@
+"""Episode and altruism metrics, logged through RLlib's MetricsLogger on the EnvRunners.
+
+Per episode (`on_episode_end`), the env's ``episode_metrics`` (written into every agent's last
+info) are logged as means over the iteration's episodes, under
+``result["env_runners"][<key>]`` with the keys below.
+
+Per sample call, i.e. per iteration (`on_sample_end`), the altruism factors the EnvRunner's
+module holds (AltruismPPO only): mean, std, min, max and one value per robot module, under
+``result["env_runners"][ALPHA_METRICS_KEY]``; for CoPO the LCF distribution's mean and std
+under ``result["env_runners"][LCF_METRICS_KEY]``. These are the alpha values the iteration's
+episodes were collected with (they reach the EnvRunners with the weights). Modules without
+alpha (not `AltruismTorchRLModule`) log nothing.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from ray.rllib.callbacks.callbacks import RLlibCallback
+from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
+from ray.rllib.utils.annotations import override
+
+from rllib_altruism.mixing import MIX_ALTRUISM, MIX_COORDINATED
+
+# ---- episode metric keys (the env's `episode_metrics` keys, logged as they are) ----
+CONGRUENCE = "congruence"
+TOPOLOGICAL_CONGRUENCE = "topological_congruence"
+CONFLICT_RATE = "conflict_rate"
+COLLISION_RATE = "collision_rate"
+LOOP_RATE = "loop_rate"
+BREAK_RATE = "break_rate"
+RECONFIGURATION_TIME = "reconfiguration_time"
+SUCCESS = "success"
+EPISODE_METRIC_KEYS = (
+    CONGRUENCE,
+    TOPOLOGICAL_CONGRUENCE,
+    CONFLICT_RATE,
+    COLLISION_RATE,
+    LOOP_RATE,
+    BREAK_RATE,
+    RECONFIGURATION_TIME,
+    SUCCESS,
+)
+INFO_EPISODE_METRICS = "episode_metrics"
+
+# ---- alpha metric keys ----
+ALPHA_METRICS_KEY = "altruism_alpha"
+ALPHA_MEAN = "mean"
+ALPHA_STD = "std"
+ALPHA_MIN = "min"
+ALPHA_MAX = "max"
+ALPHA_PER_MODULE_PREFIX = "module_"  # + robot module id: "module_7"
+
+# ---- CoPO's LCF distribution (units of pi/2) ----
+LCF_METRICS_KEY = "copo_lcf"
+LCF_MEAN = "mean"
+LCF_STD = "std"
+
+
+def alpha_statistics(alpha: np.ndarray) -> dict[str, float]:
+    """The logged summary of one alpha vector."""
+    stats = {
+        ALPHA_MEAN: float(np.mean(alpha)),
+        ALPHA_STD: float(np.std(alpha)),
+        ALPHA_MIN: float(np.min(alpha)),
+        ALPHA_MAX: float(np.max(alpha)),
+    }
+    stats.update({f"{ALPHA_PER_MODULE_PREFIX}{i}": float(a) for i, a in enumerate(alpha)})
+    return stats
+
+
+class AltruismMetricsCallback(RLlibCallback):
+    """Logs the env's episode metrics and the modules' altruism factors."""
+
+    @override(RLlibCallback)
+    def on_episode_end(self, *, episode, metrics_logger=None, **kwargs) -> None:
+        if metrics_logger is None:
+            return
+        metrics = _last_episode_metrics(episode)
+        if metrics is None:
+            return
+        for key in EPISODE_METRIC_KEYS:
+            if key in metrics:
+                metrics_logger.log_value(key, float(metrics[key]), reduce="mean")
+
+    @override(RLlibCallback)
+    def on_sample_end(self, *, env_runner=None, metrics_logger=None, **kwargs) -> None:
+        if metrics_logger is None or env_runner is None:
+            return
+        mix = getattr(env_runner.config, "advantage_mix", None)
+        module = env_runner.module
+        modules = module.values() if isinstance(module, MultiRLModule) else [module]
+        for sub_module in modules:
+            sub_module = sub_module.unwrapped()
+            if not hasattr(sub_module, "get_alpha"):
+                continue
+            # Only the mix that reads a parameter logs it: alpha means nothing to IPPO.
+            if mix == MIX_ALTRUISM:
+                for key, value in alpha_statistics(sub_module.get_alpha()).items():
+                    metrics_logger.log_value((ALPHA_METRICS_KEY, key), value, window=1)
+            elif mix == MIX_COORDINATED:
+                mean, std = (float(x) for x in sub_module.lcf_mean_std())
+                metrics_logger.log_value((LCF_METRICS_KEY, LCF_MEAN), mean, window=1)
+                metrics_logger.log_value((LCF_METRICS_KEY, LCF_STD), std, window=1)
+            return  # one shared policy: its parameters are the population's
+
+
+def _last_episode_metrics(episode: Any) -> dict | None:
+    """The env's episode_metrics from any agent's last info (all agents carry the same)."""
+    agent_episodes = getattr(episode, "agent_episodes", None)
+    if agent_episodes is None:
+        infos = [episode.get_infos(-1)]
+    else:
+        infos = [sa.get_infos(-1) for sa in agent_episodes.values()]
+    for info in infos:
+        if isinstance(info, dict) and INFO_EPISODE_METRICS in info:
+            return info[INFO_EPISODE_METRICS]
+    return None
