@@ -58,10 +58,10 @@ Conflicts (attributed to the module that caused them, see :mod:`freeform_reconfi
 
 Starting state
     The start configuration of the pair, as given. Target slots are fixed in the world at
-    reset: the target is translated so that one of its slots lies on module 0's start
-    position, choosing the slot that makes the optimal module-to-slot assignment
-    (``scipy.optimize.linear_sum_assignment`` on centre distances) cheapest. That assignment
-    is the first; with ``reassign_slots`` (default) the modules that are not done re-share
+    reset: the target is translated so that one module sits exactly on one slot, choosing the
+    translation that leaves the most modules on a slot already (ties: the cheapest optimal
+    module-to-slot assignment, ``scipy.optimize.linear_sum_assignment`` on centre distances).
+    That assignment is the first; with ``reassign_slots`` (default) the modules that are not done re-share
     the free slots optimally after every step, so whichever module reaches a free slot takes
     it (rewards of a step use the assignment the step started with). The target is not
     rotated: its orientation is part of the task.
@@ -109,6 +109,10 @@ from .rewards import RewardCoefficients, mean_field_rewards, module_rewards, tar
 from .world import World
 
 CONFLICT_KINDS = ("collision", "loop", "break")
+# Target placement tries every module-on-slot translation up to this many modules (cost N^4).
+MAX_PLACEMENT_ANCHORS = 24
+# Translations that tie on modules-in-place are compared by a full assignment; at most these.
+MAX_PLACEMENT_FINALISTS = 16
 TERMINATIONS = ("distributed", "congruence")
 
 
@@ -434,11 +438,27 @@ class FreeformReconfigEnv(ParallelEnv):
 
 
 def _place_target(start: Configuration, target: Configuration):
-    """Target slots placed in the world, and the optimal module -> slot assignment."""
+    """Target slots placed in the world, and the optimal module -> slot assignment.
+
+    The target is translated so that one module sits exactly on one slot, choosing the
+    translation that leaves the most modules already on a slot (ties: the cheapest optimal
+    assignment). Moving few modules far is what reconfiguration is about; a least-distance
+    placement would instead ask every module to shuffle along by one.
+    """
+    points, slots = start.positions, target.positions
+    # Every module-on-slot translation for small N; for large N module 0's alone (the count
+    # below costs N^2 per candidate).
+    anchors = points if len(points) <= MAX_PLACEMENT_ANCHORS else points[:1]
+    candidates = (anchors[:, None, :] - slots[None, :, :]).reshape(-1, 2)
+    offsets = points[:, None, :] - slots[None, :, :]  # (module, slot) offsets
+    near = np.linalg.norm(offsets[None] - candidates[:, None, None, :], axis=-1)
+    on_slot = (near <= CONGRUENCE_TOLERANCE).any(axis=2).sum(axis=1)
+    best_count = on_slot.max()
+    finalists = np.flatnonzero(on_slot == best_count)[:MAX_PLACEMENT_FINALISTS]
     best = None
-    for slot in range(target.num_modules):
-        placed = target.positions - target.positions[slot] + start.positions[0]
-        costs = cdist(start.positions, placed)
+    for shift in candidates[finalists]:
+        placed = slots + shift
+        costs = cdist(points, placed)
         rows, columns = linear_sum_assignment(costs)
         total = costs[rows, columns].sum()
         if best is None or total < best[0] - 1e-9:

@@ -1,14 +1,12 @@
 """The simulator's invariants under long random rollouts, and hand-built conflict scenes."""
 
+import freeform_reconfig
 import numpy as np
 import pytest
-from scipy.spatial.distance import pdist
-
-import freeform_reconfig
 from freeform_reconfig.configuration import MIN_CENTRE_DISTANCE, bond_matrix, is_connected
 from freeform_reconfig.policies import RandomPolicy, greedy_policy, scripted_policy
 from freeform_reconfig.world import MAX_STEP_DISTANCE, World
-
+from scipy.spatial.distance import pdist
 
 ROLLOUTS = [
     ({"pair": "zigzag_to_line"}, "random"),
@@ -49,7 +47,9 @@ def test_invariants_hold_on_every_step(kwargs, policy_name):
         assert np.all(env.done_mask >= done_before), f"a module stopped being done at {where}"
         moves += int(moved.sum())
         for agent, info in infos.items():
-            assert set(info["neighbours"]) >= set(np.flatnonzero(env.world.adjacency[int(agent[7:])]))
+            assert set(info["neighbours"]) >= set(
+                np.flatnonzero(env.world.adjacency[int(agent[7:])])
+            )
     assert moves > 0, "nothing ever moved: the rollout tests nothing"
 
 
@@ -62,7 +62,9 @@ def _world(positions, target_bonds=()):
 
 
 def _run(world, velocities, may_move, steps):
-    outcomes = [world.step(np.array(velocities, dtype=float), np.array(may_move)) for _ in range(steps)]
+    outcomes = [
+        world.step(np.array(velocities, dtype=float), np.array(may_move)) for _ in range(steps)
+    ]
     return outcomes
 
 
