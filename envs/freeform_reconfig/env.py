@@ -61,10 +61,10 @@ Starting state
     reset: the target is translated so that one module sits exactly on one slot, choosing the
     translation that leaves the most modules on a slot already (ties: the cheapest optimal
     module-to-slot assignment, ``scipy.optimize.linear_sum_assignment`` on centre distances).
-    That assignment is the first; with ``reassign_slots`` (default) the modules that are not done re-share
-    the free slots optimally after every step, so whichever module reaches a free slot takes
-    it (rewards of a step use the assignment the step started with). The target is not
-    rotated: its orientation is part of the task.
+    That assignment is the first; with ``reassign_slots`` (default) the modules that are not
+    done re-share the free slots optimally after every step, so whichever module reaches a
+    free slot takes it (rewards of a step use the assignment the step started with). The
+    target is not rotated: its orientation is part of the task.
 
 Termination
     ``termination="distributed"`` (default): each module decides from local information that
