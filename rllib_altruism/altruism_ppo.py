@@ -29,6 +29,7 @@ from ray.rllib.algorithms.ppo import PPO, PPOConfig
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.utils.annotations import override
 
+from rllib_altruism.callbacks import AltruismMetricsCallback
 from rllib_altruism.connectors.altruism_advantages import SIGNAL_GLOBAL, SIGNAL_MEAN_FIELD
 from rllib_altruism.connectors.neighbour_signals import robot_module_index
 from rllib_altruism.mixing import MIX_ALTRUISM, MIXES
@@ -103,6 +104,9 @@ class AltruismPPOConfig(PPOConfig):
         self.initial_lcf_std = 0.1
 
         self.multi_agent(policies={SHARED_POLICY_ID}, policy_mapping_fn=map_to_shared_policy)
+        # The env's episode metrics and alpha in every result (replace to log other things;
+        # chain `AltruismMetricsCallback` in a list to keep them).
+        self.callbacks(AltruismMetricsCallback)
 
     @override(PPOConfig)
     def training(

@@ -126,7 +126,10 @@ class AltruismTorchRLModule(DefaultPPOTorchRLModule):
             return super()._forward_train(batch, **kwargs)
         # MFPPO: actor on obs only, critic embedding from the neighbour-aware encoder (the
         # catalog's obs-only critic encoder is not run).
-        actor_embeddings = self.encoder.actor_encoder(batch)[ENCODER_OUT]
+        if hasattr(self.encoder, "actor_encoder"):
+            actor_embeddings = self.encoder.actor_encoder(batch)[ENCODER_OUT]
+        else:  # shared trunk (vf_share_layers=True): only the actor output is used
+            actor_embeddings = self.encoder(batch)[ENCODER_OUT][ACTOR]
         return {
             Columns.ACTION_DIST_INPUTS: self.pi(actor_embeddings),
             Columns.EMBEDDINGS: self._neighbour_aware_embeddings(batch),
