@@ -5,10 +5,30 @@ Importing the package registers the simulator with Ray Tune's registry as
 "FreeformReconfig-v0", env_config={...})`` works in any project after ``import rllib_altruism``.
 """
 
-from ray.tune.registry import register_env
+from ray.tune.registry import register_env, register_trainable
 
+from .altruism_ppo import AltruismPPO, AltruismPPOConfig
+from .baselines import IPPO, MFPPO, CoPO, CoPOConfig, IPPOConfig, MFPPOConfig
 from .env import ENV_NAME, FreeformReconfigMultiAgentEnv, make_env
 
 register_env(ENV_NAME, make_env)
 
-__all__ = ["ENV_NAME", "FreeformReconfigMultiAgentEnv", "make_env"]
+# The algorithms by name for Tune (and for `rllib-altruism train`'s `run:` key).
+ALGORITHMS = {"AltruismPPO": AltruismPPO, "IPPO": IPPO, "MFPPO": MFPPO, "CoPO": CoPO}
+for _name, _algorithm in ALGORITHMS.items():
+    register_trainable(_name, _algorithm)
+
+__all__ = [
+    "ALGORITHMS",
+    "ENV_NAME",
+    "AltruismPPO",
+    "AltruismPPOConfig",
+    "CoPO",
+    "CoPOConfig",
+    "FreeformReconfigMultiAgentEnv",
+    "IPPO",
+    "IPPOConfig",
+    "MFPPO",
+    "MFPPOConfig",
+    "make_env",
+]
