@@ -47,10 +47,19 @@ def bonds_of(adjacency: np.ndarray) -> frozenset[tuple[int, int]]:
 
 
 def is_connected(adjacency: np.ndarray) -> bool:
-    if len(adjacency) <= 1:
-        return True
-    count, _ = connected_components(coo_matrix(adjacency), directed=False)
-    return count == 1
+    """Whether the bond graph is connected.
+
+    By repeated squaring of the reachability matrix (log2 N small matrix products): on the
+    env's hot path this is several times faster than building a sparse graph for scipy.
+    """
+    n = len(adjacency)
+    reach = adjacency.astype(np.float32)
+    np.fill_diagonal(reach, 1.0)
+    for _ in range(max(1, int(np.ceil(np.log2(max(n, 2)))))):
+        reach = np.minimum(reach @ reach, 1.0)
+        if reach[0].all():
+            return True
+    return bool(reach[0].all())
 
 
 @dataclass(frozen=True)

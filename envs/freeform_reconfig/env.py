@@ -292,14 +292,21 @@ class FreeformReconfigEnv(ParallelEnv):
 
         agents = self.agents
         observations = self._observations()
+        rows, columns = np.nonzero(neighbours)
+        neighbour_ids = np.split(columns, np.cumsum(np.bincount(rows, minlength=len(agents)))[:-1])
+        mean_field, conflict_rows, done = (
+            mean_field.tolist(),
+            conflicts.tolist(),
+            self._done.tolist(),
+        )
         infos = {}
         for i, agent in enumerate(agents):
             infos[agent] = {
-                "mean_field_reward": float(mean_field[i]),
+                "mean_field_reward": mean_field[i],
                 "global_reward": global_reward,
-                "neighbours": tuple(np.flatnonzero(neighbours[i]).tolist()),
-                "conflicts": dict(zip(CONFLICT_KINDS, conflicts[i].tolist(), strict=True)),
-                "done": bool(self._done[i]),
+                "neighbours": tuple(neighbour_ids[i].tolist()),
+                "conflicts": dict(zip(CONFLICT_KINDS, conflict_rows[i], strict=True)),
+                "done": done[i],
             }
         if finished or truncated:
             metrics = self.episode_metrics()
@@ -319,34 +326,32 @@ class FreeformReconfigEnv(ParallelEnv):
                 f"actions must be a dict agent -> action, got {type(actions).__name__}"
             )
         velocities = np.zeros((self.num_modules, 2))
-        for agent, action in actions.items():
-            index = self._index.get(agent)
-            if index is None:
-                raise ValueError(f"action for unknown agent {agent!r}")
-            try:
-                value = np.asarray(action, dtype=np.float64)
-            except (TypeError, ValueError):
-                raise ValueError(f"action of {agent!r} is not numeric: {action!r}") from None
-            if value.shape != (2,):
-                raise ValueError(
-                    f"action of {agent!r} must have shape (2,), got shape {value.shape}: {action!r}"
-                )
-            if not np.all(np.isfinite(value)):
-                raise ValueError(f"action of {agent!r} is not finite: {value.tolist()}")
-            velocities[index] = value
+        try:
+            indices = [self._index[agent] for agent in actions]
+            values = np.array(list(actions.values()), dtype=np.float64)
+            well_formed = values.shape == (len(indices), 2) and np.isfinite(values).all()
+        except (KeyError, TypeError, ValueError):
+            well_formed = False
+        if well_formed:  # the hot path: one array, one check
+            velocities[indices] = values
+        else:  # find the culprit for a message that names it
+            for agent, action in actions.items():
+                velocities[self._checked_index(agent)] = _checked_action(agent, action)
         np.clip(velocities, -1.0, 1.0, out=velocities)
         # The box is clipped per axis; the norm is capped too so no direction moves faster.
         norms = np.linalg.norm(velocities, axis=1, keepdims=True)
         np.divide(velocities, np.maximum(norms, 1.0), out=velocities)
         return velocities
 
+    def _checked_index(self, agent) -> int:
+        if agent not in self._index:
+            raise ValueError(f"action for unknown agent {agent!r}")
+        return self._index[agent]
+
     # --- derived state ---------------------------------------------------------------------
 
     def _refresh_geometry(self) -> None:
         world = self.world
-        self._offsets = world.positions[None, :, :] - world.positions[:, None, :]  # j minus i
-        self._distances = np.linalg.norm(self._offsets, axis=-1)
-        np.fill_diagonal(self._distances, np.inf)
         self._slot_offsets = self._target_slots[self._assignment] - world.positions
         self._slot_distance = np.linalg.norm(self._slot_offsets, axis=1)
         self._bond_share = target_bond_share(world.adjacency, world.target_adjacency)
@@ -376,12 +381,12 @@ class FreeformReconfigEnv(ParallelEnv):
                 self._done |= self._slot_distance <= self.slot_tolerance
 
     def _neighbours(self) -> np.ndarray:
-        return self.world.adjacency | (self._distances <= self.neighbour_radius)
+        return self.world.adjacency | (self.world.distances <= self.neighbour_radius)
 
     def _observations(self) -> dict[str, np.ndarray]:
         obs = observe(
-            offsets=self._offsets,
-            distances=self._distances,
+            offsets=self.world.offsets,
+            distances=self.world.distances,
             adjacency=self.world.adjacency,
             slot_offsets=self._slot_offsets,
             done=self._done,
@@ -435,6 +440,20 @@ class FreeformReconfigEnv(ParallelEnv):
 
 
 # --- helpers --------------------------------------------------------------------------------
+
+
+def _checked_action(agent, action) -> np.ndarray:
+    try:
+        value = np.asarray(action, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"action of {agent!r} is not numeric: {action!r}") from None
+    if value.shape != (2,):
+        raise ValueError(
+            f"action of {agent!r} must have shape (2,), got shape {value.shape}: {action!r}"
+        )
+    if not np.all(np.isfinite(value)):
+        raise ValueError(f"action of {agent!r} is not finite: {value.tolist()}")
+    return value
 
 
 def _place_target(start: Configuration, target: Configuration):

@@ -23,10 +23,16 @@ from dataclasses import dataclass
 
 import numpy as np
 import pymunk
+import pymunk.batch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .configuration import CONTACT_DISTANCE, MODULE_RADIUS, bond_matrix, is_connected
+from .configuration import (
+    BOND_DISTANCE,
+    CONTACT_DISTANCE,
+    MODULE_RADIUS,
+    is_connected,
+)
 
 # Largest distance a module centre travels along its arc in one env step, in module diameters.
 # A fifth of a diameter: the farthest module of a 12-module line crosses the structure in
@@ -68,8 +74,19 @@ class World:
         self.positions = np.array(positions, dtype=np.float64)
         self.num_modules = len(self.positions)
         self.target_adjacency = target_adjacency
-        self.adjacency = bond_matrix(self.positions)
+        self._update_geometry()
         self._build_space()
+
+    def _update_geometry(self) -> None:
+        """Pairwise geometry of the current positions, shared with the env's observations.
+
+        ``offsets[i, j]`` = position of j minus position of i; ``distances`` its norm with an
+        infinite diagonal (no module is its own neighbour); ``adjacency`` the bond graph.
+        """
+        self.offsets = self.positions[None, :, :] - self.positions[:, None, :]
+        self.distances = np.sqrt(np.einsum("ijk,ijk->ij", self.offsets, self.offsets))
+        np.fill_diagonal(self.distances, np.inf)
+        self.adjacency = self.distances <= BOND_DISTANCE
 
     # --- scene -----------------------------------------------------------------------------
 
@@ -91,6 +108,7 @@ class World:
             self.bodies.append(body)
             self._module_of_shape[shape] = index
         self._contacts: list[tuple[int, int]] = []
+        self._velocity_buffer = pymunk.batch.Buffer()
         self.space.on_collision(
             MODULE_COLLISION_TYPE, MODULE_COLLISION_TYPE, pre_solve=self._on_contact
         )
@@ -110,11 +128,11 @@ class World:
         counter-clockwise direction of rolling around it) is best aligned with the desired
         velocity, so the mover goes where it was asked as directly as the structure allows.
         """
-        offsets = self.positions[:, None, :] - self.positions[None, :, :]  # i minus j
-        distances = np.linalg.norm(offsets, axis=-1)
-        np.fill_diagonal(distances, 1.0)
-        tangents = np.stack([-offsets[..., 1], offsets[..., 0]], axis=-1) / distances[..., None]
-        tangential = np.einsum("ijk,ik->ij", tangents, velocities)
+        # rolling counter-clockwise around j moves i along perp(p_i - p_j) = (dy, -dx) with
+        # (dx, dy) = p_j - p_i = offsets[i, j]
+        tangential = (
+            self.offsets[..., 1] * velocities[:, 0:1] - self.offsets[..., 0] * velocities[:, 1:2]
+        ) / self.distances
         usable = self.adjacency & wants_to_move[:, None] & ~wants_to_move[None, :]
         score = np.where(usable, np.abs(tangential), -1.0)
         pivots = np.argmax(score, axis=1)
@@ -133,9 +151,11 @@ class World:
         start_positions = self.positions.copy()
         if len(movers):
             self._roll(movers, pivots[movers], speeds[movers], collisions)
-        breaks = self._undo_breaks(movers, start_positions)
         old_adjacency = self.adjacency
-        self.adjacency = bond_matrix(self.positions)
+        breaks = np.zeros(n, dtype=np.int64)
+        if len(movers):
+            self._update_geometry()
+            self._undo_breaks(movers, start_positions, old_adjacency, breaks)
         moving = np.zeros(n, dtype=bool)
         moving[movers] = np.any(self.positions[movers] != start_positions[movers], axis=1)
         loops = self._count_loops(old_adjacency, moving)
@@ -154,29 +174,36 @@ class World:
     def _roll(self, movers, pivots, speeds, collisions) -> None:
         centres = self.positions[pivots]
         arms = self.positions[movers] - centres
-        radii = np.linalg.norm(arms, axis=1)
+        radii = np.hypot(arms[:, 0], arms[:, 1])
         angles = np.arctan2(arms[:, 1], arms[:, 0])
         # arc length = speed * MAX_STEP_DISTANCE, so the angle turned is that over the radius
         turn_per_substep = speeds * MAX_STEP_DISTANCE / radii / SUBSTEPS
+        thetas = angles + turn_per_substep * np.arange(1, SUBSTEPS + 1)[:, None]
+        goals = centres + radii[:, None] * np.stack([np.cos(thetas), np.sin(thetas)], axis=-1)
         rolling = np.ones(len(movers), dtype=bool)
         current = self.positions[movers].copy()
-        for substep in range(1, SUBSTEPS + 1):
-            theta = angles + turn_per_substep * substep
-            goal = centres + radii[:, None] * np.stack([np.cos(theta), np.sin(theta)], axis=1)
-            velocity = (goal - current) / SUBSTEP_SECONDS
-            for k in np.nonzero(rolling)[0]:
-                self.bodies[movers[k]].velocity = (velocity[k, 0], velocity[k, 1])
+        velocities = np.zeros((self.num_modules, 2))
+        for goal in goals:
+            velocities[movers] = (goal - current) * (rolling[:, None] / SUBSTEP_SECONDS)
+            self._set_velocities(velocities)
             self._contacts.clear()
             self.space.step(SUBSTEP_SECONDS)
-            for k in np.nonzero(rolling)[0]:
-                self.bodies[movers[k]].velocity = (0.0, 0.0)
             if self._contacts:
                 blocked = np.isin(movers, np.asarray(self._contacts).ravel()) & rolling
                 self._stop(movers, blocked, rolling, current, goal, collisions)
             current[rolling] = goal[rolling]
             if not rolling.any():
                 break
+        self._set_velocities(np.zeros_like(velocities))
         self.positions[movers] = current
+
+    def _set_velocities(self, velocities: np.ndarray) -> None:
+        # one batched call instead of a Python attribute write per body; pymunk applies the
+        # records in the order the bodies were added, which is module order
+        self._velocity_buffer.set_float_buf(velocities.tobytes())
+        pymunk.batch.set_space_bodies(
+            self.space, pymunk.batch.BodyFields.VELOCITY, self._velocity_buffer
+        )
 
     def _stop(self, movers, blocked, rolling, current, goal, collisions) -> None:
         """Put blocked movers back where this substep found them, and stop them.
@@ -197,20 +224,16 @@ class World:
             landed_on[rolling] = (gaps < CONTACT_DISTANCE - 2 * COLLISION_MARGIN).any(axis=1)
             blocked = landed_on
 
-    def _undo_breaks(self, movers: np.ndarray, start_positions: np.ndarray) -> np.ndarray:
+    def _undo_breaks(self, movers, start_positions, old_adjacency, breaks) -> None:
         """Put back movers until the structure is connected again; count the break on them."""
-        breaks = np.zeros(self.num_modules, dtype=np.int64)
-        if len(movers) == 0:
-            return breaks
-        old_adjacency = self.adjacency
-        adjacency = bond_matrix(self.positions)
         undone = np.zeros(self.num_modules, dtype=bool)
         first_round = True
-        while not is_connected(adjacency):
+        # A graph that lost no bond is as connected as before: skip the costly check.
+        while (old_adjacency & ~self.adjacency).any() and not is_connected(self.adjacency):
             # Movers that lost a bond caused the split; undoing them restores those bonds, but
             # may cut a bond a still-moved module made with them, hence the loop (it ends: at
             # worst every mover is back and the old, connected graph returns).
-            lost = (old_adjacency & ~adjacency).any(axis=1)
+            lost = (old_adjacency & ~self.adjacency).any(axis=1)
             culprits = np.zeros(self.num_modules, dtype=bool)
             culprits[movers] = lost[movers] & ~undone[movers]
             if first_round:
@@ -218,19 +241,18 @@ class World:
                 first_round = False
             undone |= culprits
             self.positions[culprits] = start_positions[culprits]
-            adjacency = bond_matrix(self.positions)
+            self._update_geometry()
         # A module put back may now overlap a mover that took its old place; put that one back.
         while undone.any():
-            gaps = np.linalg.norm(self.positions[:, None] - self.positions[None, undone], axis=-1)
-            gaps[undone] = np.inf
-            clash = (gaps < CONTACT_DISTANCE - 2 * COLLISION_MARGIN).any(axis=1)
+            clash = (self.distances[:, undone] < CONTACT_DISTANCE - 2 * COLLISION_MARGIN).any(1)
+            clash &= ~undone
             if not clash.any():
                 break
             undone |= clash
             self.positions[clash] = start_positions[clash]
+            self._update_geometry()
         for module in np.nonzero(undone)[0]:
             self.bodies[module].position = tuple(self.positions[module])
-        return breaks
 
     def _count_loops(self, old_adjacency: np.ndarray, moving: np.ndarray) -> np.ndarray:
         """Count, per mover, the new non-target bonds it made that close a cycle."""
@@ -244,8 +266,3 @@ class World:
                 loops[u] += moving[u]
                 loops[v] += moving[v]
         return loops
-
-    def sync_bodies(self) -> None:
-        for body, (x, y) in zip(self.bodies, self.positions, strict=True):
-            body.position = (float(x), float(y))
-            body.velocity = (0.0, 0.0)
