@@ -570,6 +570,8 @@ class _Checker:
             tags = expected.get(key)
             if tags is not None and not _value_tags(value) & tags:
                 raise self.fail(path, f"expected {_describe_tags(tags)}, got {_describe(value)}")
+            if key == "checkpoint_score_order" and value not in ("max", "min", None):
+                raise self.fail(path, f"must be 'max' or 'min', got {value!r}")
         resolved = {"checkpoint_at_end": True, **raw}
         try:
             CheckpointConfig(**resolved)

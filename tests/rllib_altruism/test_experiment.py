@@ -1,0 +1,522 @@
+"""The experiment file: every bad input fails before Ray starts, in one line that names the file,
+the key path and the fault; good files resolve to what Tune and RLlib expect."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import yaml
+
+from rllib_altruism.cli import EXIT_OK, EXIT_USAGE, main
+from rllib_altruism.experiment import (
+    ExperimentEntry,
+    ExperimentFileError,
+    Overrides,
+    deep_merge,
+    load_experiment_file,
+)
+
+TINY_PPO = """\
+tiny:
+  run: PPO
+  env: CartPole-v1
+  stop: {training_iteration: 1}
+  config:
+    train_batch_size_per_learner: 64
+    minibatch_size: 32
+    num_epochs: 1
+"""
+
+
+def write(tmp_path, text, name="exp.yaml"):
+    path = tmp_path / name
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def run_train_file(capsys, path, *options):
+    exit_code = main(["train", "file", str(path), *options])
+    captured = capsys.readouterr()
+    return exit_code, captured.out, captured.err
+
+
+def assert_one_line_fault(capsys, path, *expected, options=()):
+    """Runs `train file --dry-run` and checks: exit code 2, one stderr line holding each of
+    `expected`, nothing on stdout."""
+    exit_code, out, err = run_train_file(capsys, path, "--dry-run", *options)
+    assert exit_code == EXIT_USAGE, err
+    assert out == ""
+    assert err.endswith("\n") and err.count("\n") == 1, f"not one line: {err!r}"
+    assert err.startswith("rllib-altruism: error: ")
+    for part in expected:
+        assert part in err, f"{part!r} not in {err!r}"
+    return err
+
+
+# ---------------------------------------------------------------------------------------------
+# The document
+# ---------------------------------------------------------------------------------------------
+
+
+def test_missing_file(tmp_path, capsys):
+    missing = tmp_path / "nope.yaml"
+    assert_one_line_fault(capsys, missing, f"{missing}: no such file")
+
+
+def test_a_directory_is_not_a_file(tmp_path, capsys):
+    assert_one_line_fault(capsys, tmp_path, f"{tmp_path}: is a directory")
+
+
+def test_bad_yaml_names_line_and_column(tmp_path, capsys):
+    path = write(tmp_path, "tiny:\n  run: PPO\n  env: [CartPole-v1\n")
+    assert_one_line_fault(capsys, path, f"{path}:", "is not valid YAML", "column")
+
+
+def test_python_tags_are_refused_not_constructed(tmp_path, capsys):
+    # safe_load must refuse to build Python objects (here: a call to os.system).
+    marker = tmp_path / "ran"
+    path = write(tmp_path, f"tiny: !!python/object/apply:os.system ['touch {marker}']\n")
+    assert_one_line_fault(capsys, path, f"{path}:1:", "could not determine a constructor")
+    assert not marker.exists()
+
+
+def test_empty_file(tmp_path, capsys):
+    path = write(tmp_path, "")
+    assert_one_line_fault(capsys, path, f"{path}: holds no experiment")
+
+
+def test_top_level_must_be_a_mapping(tmp_path, capsys):
+    path = write(tmp_path, "- run: PPO\n")
+    assert_one_line_fault(capsys, path, f"{path}:1:", "mapping from experiment names")
+
+
+def test_duplicate_keys_are_refused(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "  env: Pendulum-v1\n")
+    assert_one_line_fault(
+        capsys, path, f"{path}:9:", "tiny.env", "duplicate key (first given on line 3)"
+    )
+
+
+def test_entry_must_be_a_mapping(tmp_path, capsys):
+    path = write(tmp_path, "tiny: PPO\n")
+    assert_one_line_fault(capsys, path, "tiny:", "must be a mapping with a 'run' key")
+
+
+def test_experiment_name_may_not_be_a_path(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO.replace("tiny:", "../elsewhere:"))
+    assert_one_line_fault(capsys, path, "../elsewhere", "no path separators")
+
+
+# ---------------------------------------------------------------------------------------------
+# The entry (typed twin)
+# ---------------------------------------------------------------------------------------------
+
+
+def test_typed_twin_fields_are_the_allowed_keys():
+    assert [f.name for f in dataclasses.fields(ExperimentEntry)] == [
+        "run", "env", "stop", "config", "checkpoint_config",
+        "num_samples", "storage_path", "max_failures", "time_budget_s",
+    ]  # fmt: skip
+
+
+def test_misspelt_entry_key_fails_loudly(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO.replace("stop:", "stpo:"))
+    assert_one_line_fault(
+        capsys, path, f"{path}:4:", "tiny.stpo", "unknown experiment key; did you mean 'stop'?"
+    )
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        ("checkpoint_freq: 5", "checkpoint_config.checkpoint_frequency"),
+        ("keep_checkpoints_num: 2", "checkpoint_config.num_to_keep"),
+        ("local_dir: /tmp/x", "storage_path"),
+    ],
+)
+def test_removed_entry_keys_name_their_replacement(tmp_path, capsys, old, new):
+    path = write(tmp_path, TINY_PPO + f"  {old}\n")
+    key = old.split(":")[0]
+    assert_one_line_fault(capsys, path, f"tiny.{key}", f"use {new}")
+
+
+def test_run_is_required(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO.replace("  run: PPO\n", ""))
+    assert_one_line_fault(capsys, path, "tiny: missing required key 'run'")
+
+
+def test_entry_value_of_the_wrong_type(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "  num_samples: many\n")
+    assert_one_line_fault(
+        capsys, path, "tiny.num_samples", "must be a whole number, got 'many' (a string)"
+    )
+
+
+def test_num_samples_must_be_positive(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "  num_samples: 0\n")
+    assert_one_line_fault(capsys, path, "tiny.num_samples", "must be at least 1, got 0")
+
+
+# ---------------------------------------------------------------------------------------------
+# Algorithm and env
+# ---------------------------------------------------------------------------------------------
+
+
+def test_unknown_algorithm(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO.replace("run: PPO", "run: PPOO"))
+    assert_one_line_fault(
+        capsys,
+        path,
+        f"{path}:2:",
+        "tiny.run",
+        "unknown algorithm 'PPOO': not in Ray Tune's registry; did you mean 'PPO'?",
+    )
+
+
+def test_unknown_env(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO.replace("CartPole-v1", "CartPoel-v1"))
+    assert_one_line_fault(
+        capsys, path, f"{path}:3:", "tiny.env", "unknown env 'CartPoel-v1'", "'CartPole-v1'?"
+    )
+
+
+def test_unknown_env_class_path(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO.replace("CartPole-v1", "no_such_package.MyEnv"))
+    assert_one_line_fault(capsys, path, "tiny.env", "no module 'no_such_package'")
+
+
+def test_env_missing(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO.replace("  env: CartPole-v1\n", ""))
+    assert_one_line_fault(capsys, path, "tiny: missing key 'env' (or 'config.env')")
+
+
+def test_env_and_config_env_must_agree(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "    env: Pendulum-v1\n")
+    assert_one_line_fault(capsys, path, "tiny.config.env", "contradicts the experiment's env")
+
+
+def test_env_may_be_given_in_config(tmp_path):
+    path = write(tmp_path, TINY_PPO.replace("  env: CartPole-v1\n", "") + "    env: CartPole-v1\n")
+    (experiment,) = load_experiment_file(path)
+    assert experiment.env == "CartPole-v1" == experiment.config["env"]
+
+
+def test_our_env_is_known_by_name(tmp_path):
+    path = write(tmp_path, TINY_PPO.replace("CartPole-v1", "FreeformReconfig-v0"))
+    (experiment,) = load_experiment_file(path)
+    assert experiment.config["env"] == "FreeformReconfig-v0"
+
+
+def test_env_config_key_of_our_env_is_checked(tmp_path, capsys):
+    text = TINY_PPO.replace("CartPole-v1", "FreeformReconfig-v0") + (
+        "    env_config: {num_module: 12}\n"
+    )
+    path = write(tmp_path, text)
+    assert_one_line_fault(
+        capsys,
+        path,
+        f"{path}:9:",
+        "tiny.config.env_config.num_module",
+        "unknown argument of FreeformReconfig-v0; did you mean 'num_modules'?",
+    )
+
+
+def test_env_config_value_of_our_env_is_type_checked(tmp_path, capsys):
+    text = TINY_PPO.replace("CartPole-v1", "FreeformReconfig-v0") + (
+        "    env_config:\n      num_modules: twelve\n"
+    )
+    path = write(tmp_path, text)
+    assert_one_line_fault(
+        capsys, path, "tiny.config.env_config.num_modules", "expected a number, got 'twelve'"
+    )
+
+
+def test_env_config_of_other_envs_passes_through(tmp_path):
+    path = write(tmp_path, TINY_PPO + "    env_config: {anything: [1, 2]}\n")
+    (experiment,) = load_experiment_file(path)
+    assert experiment.config["env_config"] == {"anything": [1, 2]}
+
+
+# ---------------------------------------------------------------------------------------------
+# config
+# ---------------------------------------------------------------------------------------------
+
+
+def test_unknown_config_key(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "    lrr: 0.001\n")
+    assert_one_line_fault(
+        capsys,
+        path,
+        f"{path}:9:",
+        "tiny.config.lrr",
+        "unknown setting of PPOConfig; did you mean 'lr'?",
+    )
+
+
+@pytest.mark.parametrize(
+    "setting, expected",
+    [
+        ("lr: fast", "expected a number or a list, got 'fast' (a string)"),
+        ("vf_clip_param: ten", "expected a number, got 'ten' (a string)"),
+        ("explore: 'yes'", "expected true or false, got 'yes' (a string)"),
+        ("gamma: [0.9]", "expected a number, got [0.9] (a list)"),
+        ("env_config: [1]", "expected a mapping, got [1] (a list)"),
+        ("policy_mapping_fn: my_fn", "takes a Python object"),
+    ],
+)
+def test_config_value_of_the_wrong_type(tmp_path, capsys, setting, expected):
+    path = write(tmp_path, TINY_PPO + f"    {setting}\n")
+    key = setting.split(":")[0]
+    assert_one_line_fault(capsys, path, f"{path}:9:", f"tiny.config.{key}", expected)
+
+
+def test_grid_search_candidates_are_checked_one_by_one(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "    lr:\n      grid_search: [0.001, fast]\n")
+    assert_one_line_fault(capsys, path, "tiny.config.lr.grid_search[1]", "got 'fast' (a string)")
+
+
+def test_eval_search_spaces_are_refused(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "    lr: {eval: '__import__(\"os\").getcwd()'}\n")
+    assert_one_line_fault(capsys, path, "tiny.config.lr", "no string from an experiment file")
+
+
+def test_deprecated_config_key(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "    sgd_minibatch_size: 16\n")
+    assert_one_line_fault(capsys, path, "tiny.config.sgd_minibatch_size", "deprecated")
+
+
+def test_removed_config_key_rllib_refuses(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "    timesteps_per_iteration: 16\n")
+    assert_one_line_fault(
+        capsys, path, "tiny.config.timesteps_per_iteration", "min_sample_timesteps_per_iteration"
+    )
+
+
+def test_evaluation_config_keys_are_checked_too(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "    evaluation_config: {explroe: false}\n")
+    assert_one_line_fault(
+        capsys, path, "tiny.config.evaluation_config.explroe", "did you mean 'explore'?"
+    )
+
+
+def test_rllib_validate_runs_before_ray(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO.replace("minibatch_size: 32", "minibatch_size: 128"))
+    assert_one_line_fault(
+        capsys,
+        path,
+        "tiny.config: RLlib refuses it:",
+        "`minibatch_size` (128) must be <= `train_batch_size_per_learner` (64)",
+    )
+
+
+def test_config_keys_rllib_translates_are_accepted(tmp_path):
+    text = TINY_PPO + (
+        "    lambda: 0.9\n"  # lambda_ in PPOConfig
+        "    num_workers: 0\n"  # num_env_runners
+        "    framework: torch\n"  # framework_str
+        "    lr: [[0, 0.001], [1000, 0.0001]]\n"  # a schedule
+        "    rollout_fragment_length: 32\n"  # a number where the default is "auto"
+        "    evaluation_duration: 3\n"
+        "    model_config: {fcnet_hiddens: [8]}\n"
+    )
+    (experiment,) = load_experiment_file(write(tmp_path, text))
+    config = experiment.config
+    assert config["lambda"] == 0.9 and config["num_workers"] == 0
+    # RLlib's update_from_dict cannot set the read-only model_config property:
+    assert "model_config" not in config
+    assert config["_model_config"] == {"fcnet_hiddens": [8]}
+
+
+def test_config_resolves_to_what_the_algorithm_builds(tmp_path):
+    """The resolved config, fed to PPO's own update_from_dict, gives the settings asked for."""
+    from ray.rllib.algorithms.ppo import PPOConfig
+
+    text = TINY_PPO + "    model_config: {fcnet_hiddens: [8]}\n    lambda: 0.9\n"
+    (experiment,) = load_experiment_file(write(tmp_path, text))
+    built = PPOConfig().update_from_dict(experiment.config)
+    assert built.model_config["fcnet_hiddens"] == [8]
+    assert built.lambda_ == 0.9
+    assert built.env == "CartPole-v1"
+    assert built.train_batch_size_per_learner == 64
+
+
+# ---------------------------------------------------------------------------------------------
+# stop and checkpoint_config
+# ---------------------------------------------------------------------------------------------
+
+
+def test_stop_threshold_must_be_a_number(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO.replace("{training_iteration: 1}", "{training_iteration: x}"))
+    assert_one_line_fault(
+        capsys, path, f"{path}:4:", "tiny.stop.training_iteration", "expected a number"
+    )
+
+
+def test_unknown_checkpoint_config_field(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "  checkpoint_config: {checkpoint_freq: 1}\n")
+    assert_one_line_fault(
+        capsys,
+        path,
+        "tiny.checkpoint_config.checkpoint_freq",
+        "unknown field of ray.tune.CheckpointConfig; did you mean 'checkpoint_frequency'?",
+    )
+
+
+def test_checkpoint_config_wrong_type(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "  checkpoint_config: {num_to_keep: two}\n")
+    assert_one_line_fault(
+        capsys, path, "tiny.checkpoint_config.num_to_keep", "expected a whole number"
+    )
+
+
+def test_checkpoint_config_value_tune_refuses(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "  checkpoint_config: {checkpoint_score_order: up}\n")
+    assert_one_line_fault(
+        capsys,
+        path,
+        "tiny.checkpoint_config.checkpoint_score_order",
+        "must be 'max' or 'min', got 'up'",
+    )
+
+
+def test_checkpoint_at_end_defaults_to_true_and_can_be_turned_off(tmp_path):
+    (default,) = load_experiment_file(write(tmp_path, TINY_PPO))
+    assert default.checkpoint_config == {"checkpoint_at_end": True}
+    text = TINY_PPO + "  checkpoint_config: {checkpoint_at_end: false, checkpoint_frequency: 2}\n"
+    (turned_off,) = load_experiment_file(write(tmp_path, text, "off.yaml"))
+    assert turned_off.checkpoint_config == {"checkpoint_at_end": False, "checkpoint_frequency": 2}
+
+
+# ---------------------------------------------------------------------------------------------
+# Command-line overrides
+# ---------------------------------------------------------------------------------------------
+
+
+def test_config_override_is_deep_merged(tmp_path):
+    text = TINY_PPO + "    env_config: {a: 1, b: {c: 2}}\n"
+    overrides = Overrides(config={"num_epochs": 2, "env_config": {"b": {"d": 3}}})
+    (experiment,) = load_experiment_file(write(tmp_path, text), overrides)
+    assert experiment.config["num_epochs"] == 2
+    assert experiment.config["train_batch_size_per_learner"] == 64
+    assert experiment.config["env_config"] == {"a": 1, "b": {"c": 2, "d": 3}}
+
+
+def test_deep_merge_treats_a_grid_search_as_one_value():
+    base = {"lr": {"grid_search": [1, 2]}, "x": {"y": 1}}
+    assert deep_merge(base, {"lr": {"grid_search": [3]}}) == {
+        "lr": {"grid_search": [3]},
+        "x": {"y": 1},
+    }
+    assert base["lr"] == {"grid_search": [1, 2]}, "the base must not be modified"
+
+
+def test_stop_override_replaces_the_files_stop(tmp_path):
+    overrides = Overrides(stop={"num_env_steps_sampled_lifetime": 128})
+    (experiment,) = load_experiment_file(write(tmp_path, TINY_PPO), overrides)
+    assert experiment.stop == {"num_env_steps_sampled_lifetime": 128}
+
+
+def test_fault_in_config_override_is_attributed_to_the_option(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO)
+    err = assert_one_line_fault(
+        capsys,
+        path,
+        "--config: tiny.config.lrr",
+        "unknown setting",
+        options=["--config", '{"lrr": 1}'],
+    )
+    assert str(path) not in err
+
+
+def test_fault_in_stop_override_is_attributed_to_the_option(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO)
+    assert_one_line_fault(
+        capsys,
+        path,
+        "--stop: tiny.stop.training_iteration",
+        options=["--stop", '{"training_iteration": "soon"}'],
+    )
+
+
+@pytest.mark.parametrize(
+    "options, expected",
+    [
+        (["--config", "{lr: 1}"], "argument --config: not valid JSON"),
+        (["--stop", "[1]"], "argument --stop: must be a JSON object"),
+        (["--num-samples", "0"], "argument --num-samples: must be at least 1"),
+        (["--no-such-option"], "unrecognized arguments: --no-such-option"),
+    ],
+)
+def test_bad_command_line_is_one_line_and_exit_2(tmp_path, capsys, options, expected):
+    path = write(tmp_path, TINY_PPO)
+    with pytest.raises(SystemExit) as raised:
+        main(["train", "file", str(path), *options])
+    err = capsys.readouterr().err
+    assert raised.value.code == EXIT_USAGE
+    assert err.count("\n") == 1 and expected in err, err
+
+
+def test_storage_path_is_made_absolute(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    overrides = Overrides(storage_path="results")
+    (experiment,) = load_experiment_file(write(tmp_path, TINY_PPO), overrides)
+    assert experiment.storage_path == str(tmp_path / "results")
+
+
+# ---------------------------------------------------------------------------------------------
+# Good files
+# ---------------------------------------------------------------------------------------------
+
+
+def test_several_experiments_in_one_file(tmp_path):
+    text = TINY_PPO + TINY_PPO.replace("tiny:", "second:").replace("CartPole-v1", "Pendulum-v1")
+    experiments = load_experiment_file(write(tmp_path, text))
+    assert [(e.name, e.env) for e in experiments] == [
+        ("tiny", "CartPole-v1"),
+        ("second", "Pendulum-v1"),
+    ]
+
+
+def test_dry_run_prints_a_file_that_resolves_to_the_same_experiments(tmp_path, capsys):
+    text = TINY_PPO + "    lr: {grid_search: [0.001, 0.0003]}\n"
+    path = write(tmp_path, text)
+    exit_code, out, err = run_train_file(capsys, path, "--dry-run", "--num-samples", "2")
+    assert exit_code == EXIT_OK, err
+    printed = yaml.safe_load(out)
+    assert printed["tiny"]["config"]["lr"] == {"grid_search": [0.001, 0.0003]}
+    assert printed["tiny"]["num_samples"] == 2
+    again = load_experiment_file(write(tmp_path, out, "printed.yaml"))
+    first = load_experiment_file(path, Overrides(num_samples=2))
+    assert [dataclasses.replace(e, source="") for e in again] == [
+        dataclasses.replace(e, source="") for e in first
+    ]
+
+
+def test_dry_run_and_validation_start_no_ray(tmp_path):
+    """In a fresh interpreter: a dry run, and a failing validation, leave Ray unstarted."""
+    good = write(tmp_path, TINY_PPO)
+    bad = write(tmp_path, TINY_PPO + "    lrr: 1\n", "bad.yaml")
+    script = (
+        "import json, ray; from rllib_altruism.cli import main; "
+        f"codes = [main(['train', 'file', {str(good)!r}, '--dry-run']), "
+        f"main(['train', 'file', {str(bad)!r}])]; "
+        "print(json.dumps({'codes': codes, 'ray': ray.is_initialized()}))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    outcome = json.loads(done.stdout.strip().splitlines()[-1])
+    assert outcome == {"codes": [EXIT_OK, EXIT_USAGE], "ray": False}
+
+
+def test_error_object_carries_its_parts(tmp_path):
+    path = write(tmp_path, TINY_PPO + "    lrr: 1\n")
+    with pytest.raises(ExperimentFileError) as raised:
+        load_experiment_file(path)
+    error = raised.value
+    assert (error.source, error.key_path, error.line) == (str(path), "tiny.config.lrr", 9)
+    assert str(error).startswith(f"{path}:9: tiny.config.lrr: unknown setting")
