@@ -1,0 +1,41 @@
+"""Record one episode of a floor policy as a GIF: ``python -m freeform_reconfig --help``."""
+
+import argparse
+
+import freeform_reconfig
+from freeform_reconfig.policies import RandomPolicy, greedy_policy, scripted_policy
+from freeform_reconfig.render import record_episode
+
+POLICIES = {
+    "scripted": lambda seed: scripted_policy,
+    "greedy": lambda seed: greedy_policy,
+    "random": RandomPolicy,
+}
+
+
+def main(argv=None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m freeform_reconfig", description=__doc__)
+    parser.add_argument(
+        "--pair",
+        default=freeform_reconfig.DEFAULT_PAIR,
+        help=f"a library pair, one of {list(freeform_reconfig.PAIRS)}",
+    )
+    parser.add_argument("--policy", choices=sorted(POLICIES), default="scripted")
+    parser.add_argument("--max-steps", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", default="episode.gif", help="a .gif (or .mp4 with ffmpeg)")
+    args = parser.parse_args(argv)
+    try:
+        env = freeform_reconfig.parallel_env(
+            pair=args.pair, max_steps=args.max_steps, render_mode="rgb_array"
+        )
+    except ValueError as error:
+        parser.exit(2, f"error: {error}\n")
+    metrics = record_episode(env, args.out, policy=POLICIES[args.policy](args.seed), seed=args.seed)
+    print(f"wrote {args.out}")
+    for key, value in metrics.items():
+        print(f"  {key:24s} {value:g}")
+
+
+if __name__ == "__main__":
+    main()
