@@ -1,0 +1,217 @@
+"""The four algorithms on FreeformReconfig-v0: build, train, validate, checkpoint, sync alpha.
+
+One Ray session for the file (conftest's `ray_session`); every run is tiny (4 modules, 20-step
+episodes, 200 env steps per iteration, one epoch).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from ray.rllib.algorithms.algorithm import Algorithm
+from ray.tune.registry import get_trainable_cls
+
+import rllib_altruism  # noqa: F401  (registers the env and the algorithms)
+from rllib_altruism import (
+    IPPO,
+    MFPPO,
+    AltruismPPO,
+    AltruismPPOConfig,
+    CoPO,
+    CoPOConfig,
+    IPPOConfig,
+    MFPPOConfig,
+)
+from rllib_altruism.altruism_ppo import SHARED_POLICY_ID
+from rllib_altruism.callbacks import ALPHA_METRICS_KEY, CONFLICT_RATE, CONGRUENCE, LCF_METRICS_KEY
+from rllib_altruism.learner import (
+    GLOBAL_VF_LOSS_KEY,
+    MEAN_FIELD_VF_LOSS_KEY,
+    META_GRADIENT_NORM_KEY,
+)
+
+NUM_MODULES = 4
+ENV_CONFIG = {"num_modules": NUM_MODULES, "max_steps": 20}
+
+
+def tiny(config, num_env_runners=0, **training):
+    return (
+        config.environment("FreeformReconfig-v0", env_config=ENV_CONFIG)
+        .env_runners(num_env_runners=num_env_runners)
+        .training(train_batch_size=200, minibatch_size=100, num_epochs=1, **training)
+        .debugging(seed=0)
+    )
+
+
+def on_learners(algo, func) -> list:
+    """`func(learner)` on every Learner of the algorithm, the results as a list."""
+    return [result.get() for result in algo.learner_group.foreach_learner(func)]
+
+
+def learner_alpha(algo) -> np.ndarray:
+    return on_learners(
+        algo, lambda learner: learner.module[SHARED_POLICY_ID].unwrapped().get_alpha()
+    )[0]
+
+
+def train(algo, iterations=2):
+    result = None
+    for _ in range(iterations):
+        result = algo.train()
+    return result
+
+
+@pytest.mark.parametrize(
+    "config_class, has_neighbour_heads",
+    [(AltruismPPOConfig, True), (IPPOConfig, False), (MFPPOConfig, False), (CoPOConfig, True)],
+)
+def test_each_algorithm_trains_two_iterations(ray_session, config_class, has_neighbour_heads):
+    algo = tiny(config_class()).build_algo()
+    try:
+        result = train(algo)
+        learner = result["learners"][SHARED_POLICY_ID]
+        assert np.isfinite(learner["total_loss"])
+        assert (MEAN_FIELD_VF_LOSS_KEY in learner) == has_neighbour_heads
+        assert (GLOBAL_VF_LOSS_KEY in learner) == has_neighbour_heads
+        env_runners = result["env_runners"]
+        assert 0.0 <= env_runners[CONGRUENCE] <= 1.0
+        assert 0.0 <= env_runners[CONFLICT_RATE] <= 1.0
+        assert (ALPHA_METRICS_KEY in env_runners) == (config_class is AltruismPPOConfig)
+        assert (LCF_METRICS_KEY in env_runners) == (config_class is CoPOConfig)
+    finally:
+        algo.stop()
+
+
+def test_alpha_fixed_stays_put_and_meta_step_moves_it_within_bounds(ray_session):
+    fixed = tiny(AltruismPPOConfig(), initial_alpha={1: 0.2}, meta_step=False).build_algo()
+    try:
+        train(fixed)
+        np.testing.assert_allclose(learner_alpha(fixed), [0.5, 0.2, 0.5, 0.5])
+    finally:
+        fixed.stop()
+
+    bounds = (-0.5, 0.51)
+    learning = tiny(
+        AltruismPPOConfig(), meta_step=True, meta_lr=0.05, alpha_bounds=bounds
+    ).build_algo()
+    try:
+        result = train(learning)
+        alpha = learner_alpha(learning)
+        assert not np.allclose(alpha, 0.5)
+        assert np.all((alpha >= bounds[0] - 1e-6) & (alpha <= bounds[1] + 1e-6))
+        assert np.isfinite(result["learners"][SHARED_POLICY_ID][META_GRADIENT_NORM_KEY])
+        # What the EnvRunner holds is what the learner learned (synced with the weights).
+        env_runner_alpha = learning.env_runner.module[SHARED_POLICY_ID].get_alpha()
+        np.testing.assert_allclose(env_runner_alpha, alpha)
+    finally:
+        learning.stop()
+
+
+def test_copo_meta_step_moves_the_lcf(ray_session):
+    algo = tiny(CoPOConfig(), initial_lcf_mean=0.2, meta_lr=0.05).build_algo()
+    try:
+        train(algo)
+        mean, std = (float(x) for x in algo.env_runner.module[SHARED_POLICY_ID].lcf_mean_std())
+        assert mean != pytest.approx(0.2, abs=1e-4)
+        assert std > 0
+    finally:
+        algo.stop()
+
+
+def test_alpha_reaches_remote_env_runners_and_survives_a_checkpoint(ray_session, tmp_path):
+    algo = tiny(AltruismPPOConfig(), num_env_runners=1).build_algo()
+    restored = None
+    try:
+        chosen = np.array([0.9, -0.9, 0.0, 0.3], dtype=np.float32)
+        on_learners(
+            algo, lambda learner: learner.module[SHARED_POLICY_ID].unwrapped().set_alpha(chosen)
+        )
+        algo.train()  # ends with PPO's weight sync to the EnvRunners
+        remote_alpha = algo.env_runner_group.foreach_env_runner(
+            lambda runner: runner.module[SHARED_POLICY_ID].get_alpha(), local_env_runner=False
+        )
+        assert len(remote_alpha) == 1
+        np.testing.assert_allclose(remote_alpha[0], chosen)
+
+        algo.save_to_path(tmp_path / "checkpoint")
+        algo.stop()
+        restored = Algorithm.from_checkpoint(tmp_path / "checkpoint")
+        assert isinstance(restored, AltruismPPO)
+        np.testing.assert_allclose(learner_alpha(restored), chosen)
+    finally:
+        algo.stop()
+        if restored is not None:
+            restored.stop()
+
+
+@pytest.mark.parametrize(
+    "name, algorithm",
+    [("AltruismPPO", AltruismPPO), ("IPPO", IPPO), ("MFPPO", MFPPO), ("CoPO", CoPO)],
+)
+def test_algorithms_are_in_tunes_registry(name, algorithm):
+    assert get_trainable_cls(name) is algorithm
+    assert type(algorithm.get_default_config()).__name__ == f"{name}Config"
+
+
+def validated(config):
+    config.environment("FreeformReconfig-v0", env_config=ENV_CONFIG).validate()
+
+
+@pytest.mark.parametrize("bad_alpha", [1.0, -1.5, 1.2])
+def test_alpha_outside_the_open_interval_is_refused(bad_alpha):
+    with pytest.raises(ValueError, match=f"initial_alpha {bad_alpha!r}"):
+        validated(AltruismPPOConfig().training(initial_alpha=bad_alpha))
+
+
+def test_per_module_alpha_outside_the_interval_names_the_module():
+    with pytest.raises(ValueError, match="initial_alpha -1.0 of module 2"):
+        validated(AltruismPPOConfig().training(initial_alpha={"module_2": -1.0}))
+
+
+@pytest.mark.parametrize("unknown", [NUM_MODULES, "module_9", -1])
+def test_alpha_for_an_unknown_module_id_is_refused(unknown):
+    with pytest.raises(ValueError, match=f"module id {unknown!r}"):
+        validated(AltruismPPOConfig().training(initial_alpha={unknown: 0.1}))
+
+
+@pytest.mark.parametrize("name", ["mean_field_vf_loss_coeff", "global_vf_loss_coeff"])
+def test_negative_value_loss_weight_is_refused(name):
+    with pytest.raises(ValueError, match=f"{name} must be a number >= 0, got -0.5"):
+        validated(AltruismPPOConfig().training(**{name: -0.5}))
+
+
+@pytest.mark.parametrize("bounds", [(-1.0, 0.5), (0.6, 0.4), (0.0, 1.0)])
+def test_alpha_bounds_must_lie_inside_the_open_interval(bounds):
+    with pytest.raises(ValueError, match=rf"alpha_bounds \{bounds!r}".replace(")", r"\)")):
+        validated(AltruismPPOConfig().training(alpha_bounds=bounds, initial_alpha=0.5))
+
+
+def test_initial_alpha_outside_the_bounds_is_refused():
+    with pytest.raises(ValueError, match="outside alpha_bounds"):
+        validated(AltruismPPOConfig().training(alpha_bounds=(-0.2, 0.2), initial_alpha=0.5))
+
+
+def test_unknown_neighbour_signal_and_bad_meta_lr_are_refused():
+    with pytest.raises(ValueError, match="'neighbors'"):
+        validated(AltruismPPOConfig().training(neighbour_signal="neighbors"))
+    with pytest.raises(ValueError, match="meta_lr must be a number > 0, got 0"):
+        validated(AltruismPPOConfig().training(meta_lr=0))
+
+
+def test_meta_step_without_a_global_head_is_refused():
+    with pytest.raises(ValueError, match="IPPOConfig"):
+        validated(IPPOConfig().training(meta_step=True))
+
+
+def test_copo_lcf_settings_are_validated():
+    with pytest.raises(ValueError, match="initial_lcf_mean 1.5"):
+        validated(CoPOConfig().training(initial_lcf_mean=1.5))
+    with pytest.raises(ValueError, match="initial_lcf_std must be > 0, got 0.0"):
+        validated(CoPOConfig().training(initial_lcf_std=0.0))
+
+
+def test_valid_per_module_alpha_reaches_the_model_config():
+    config = AltruismPPOConfig().environment(env_config=ENV_CONFIG)
+    config.training(initial_alpha={0: -0.25, "module_3": 0.75})
+    config.validate()
+    assert config.initial_alpha_vector() == [-0.25, 0.5, 0.5, 0.75]
