@@ -46,8 +46,8 @@ def bonds_of(adjacency: np.ndarray) -> frozenset[tuple[int, int]]:
     return frozenset(zip(rows.tolist(), cols.tolist(), strict=True))
 
 
-def is_connected(adjacency: np.ndarray) -> bool:
-    """Whether the bond graph is connected.
+def reachable(adjacency: np.ndarray, source: int) -> np.ndarray:
+    """Boolean mask of the modules connected to ``source`` through bonds.
 
     By repeated squaring of the reachability matrix (log2 N small matrix products): on the
     env's hot path this is several times faster than building a sparse graph for scipy.
@@ -57,9 +57,13 @@ def is_connected(adjacency: np.ndarray) -> bool:
     np.fill_diagonal(reach, 1.0)
     for _ in range(max(1, int(np.ceil(np.log2(max(n, 2)))))):
         reach = np.minimum(reach @ reach, 1.0)
-        if reach[0].all():
-            return True
-    return bool(reach[0].all())
+        if reach[source].all():
+            break
+    return reach[source] > 0
+
+
+def is_connected(adjacency: np.ndarray) -> bool:
+    return bool(reachable(adjacency, 0).all())
 
 
 @dataclass(frozen=True)

@@ -282,7 +282,8 @@ class FreeformReconfigEnv(ParallelEnv):
         mean_field = mean_field_rewards(rewards, neighbours)
         global_reward = float(rewards.mean())
 
-        self._update_assignment()
+        if outcome.moving.any():  # nothing moved: slots, distances and done flags stand
+            self._update_assignment()
         if self.termination == "distributed":
             finished = bool(self._done.all())
         else:

@@ -67,10 +67,9 @@ def observe(
     k = min(max_neighbours, n - 1)
     if k <= 0:
         return obs
-    nearest = np.argpartition(distances, k - 1, axis=1)[:, :k]
+    # a full sort of each row is cheaper than partition-then-sort at these sizes
+    nearest = np.argsort(distances, axis=1)[:, :k]
     rows = np.arange(n)[:, None]
-    order = np.argsort(distances[rows, nearest], axis=1)
-    nearest = nearest[rows, order]
     seen = distances[rows, nearest] <= sensing_radius
     features = np.zeros((n, k, NEIGHBOUR_FEATURES), dtype=np.float32)
     features[..., 0:2] = offsets[rows, nearest] / sensing_radius

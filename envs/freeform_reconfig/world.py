@@ -24,14 +24,13 @@ from dataclasses import dataclass
 import numpy as np
 import pymunk
 import pymunk.batch
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from .configuration import (
     BOND_DISTANCE,
     CONTACT_DISTANCE,
     MODULE_RADIUS,
     is_connected,
+    reachable,
 )
 
 # Largest distance a module centre travels along its arc in one env step, in module diameters.
@@ -189,7 +188,9 @@ class World:
             self._contacts.clear()
             self.space.step(SUBSTEP_SECONDS)
             if self._contacts:
-                blocked = np.isin(movers, np.asarray(self._contacts).ravel()) & rolling
+                in_contact = np.zeros(self.num_modules, dtype=bool)
+                in_contact[np.asarray(self._contacts).ravel()] = True
+                blocked = in_contact[movers] & rolling
                 self._stop(movers, blocked, rolling, current, goal, collisions)
             current[rolling] = goal[rolling]
             if not rolling.any():
@@ -257,12 +258,13 @@ class World:
     def _count_loops(self, old_adjacency: np.ndarray, moving: np.ndarray) -> np.ndarray:
         """Count, per mover, the new non-target bonds it made that close a cycle."""
         loops = np.zeros(self.num_modules, dtype=np.int64)
-        gained = np.triu(self.adjacency & ~old_adjacency & ~self.target_adjacency, k=1)
-        for u, v in zip(*np.nonzero(gained), strict=True):
+        gained = self.adjacency & ~old_adjacency & ~self.target_adjacency
+        if not gained.any():
+            return loops
+        for u, v in zip(*np.nonzero(np.triu(gained, k=1)), strict=True):
             without = self.adjacency.copy()
             without[u, v] = without[v, u] = False
-            _, labels = connected_components(coo_matrix(without), directed=False)
-            if labels[u] == labels[v]:  # u and v were joined already: the bond closes a cycle
+            if reachable(without, u)[v]:  # u and v were joined already: the bond closes a cycle
                 loops[u] += moving[u]
                 loops[v] += moving[v]
         return loops
