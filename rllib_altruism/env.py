@@ -47,10 +47,6 @@ class FreeformReconfigMultiAgentEnv(MultiAgentEnv):
     def close(self):
         self.par_env.close()
 
-    @property
-    def unwrapped(self):
-        return self.par_env
-
 
 def make_env(config) -> FreeformReconfigMultiAgentEnv:
     return FreeformReconfigMultiAgentEnv(dict(config or {}))
