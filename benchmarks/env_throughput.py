@@ -17,7 +17,6 @@ import time
 from pathlib import Path
 
 import freeform_reconfig
-import numpy as np
 from freeform_reconfig.world import SUBSTEP_SECONDS, SUBSTEPS
 
 ACTION_BANK = 256  # pre-drawn random action dicts, cycled, so sampling is not timed
@@ -26,9 +25,9 @@ ACTION_BANK = 256  # pre-drawn random action dicts, cycled, so sampling is not t
 def measure_env(num_modules: int, seconds: float, seed: int = 0) -> dict:
     env = freeform_reconfig.parallel_env(num_modules=num_modules, pair="random")
     env.reset(seed=seed)
-    rng = np.random.default_rng(seed)
+    env.action_space("module_0").seed(seed)
     actions = [
-        {agent: rng.uniform(-1, 1, 2).astype(np.float32) for agent in env.possible_agents}
+        {agent: env.action_space(agent).sample() for agent in env.possible_agents}
         for _ in range(ACTION_BANK)
     ]
     steps = resets = 0

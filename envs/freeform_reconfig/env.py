@@ -6,7 +6,7 @@ Versioned name         ``freeform_reconfig_v0`` (PettingZoo registry: ``Freeform
 Actions                continuous
 Parallel API           yes
 Agents                 ``["module_0", ..., "module_{N-1}"]`` (N = ``num_modules``, default 12)
-Action space           ``Box(-1, 1, (2,), float32)``
+Action space           ``Box(-1, 1, (3,), float32)``
 Observation space      ``Box(-1, 1, (7 + 6 * max_neighbours,), float32)`` (43 by default)
 Spaces depend on N     no: a policy trained with 12 modules runs with 24
 =====================  ======================================================================
@@ -23,16 +23,18 @@ Observations
     moved last step?, done?, present), nearest first, zero-padded.
 
 Actions
-    A desired velocity (x, y) in the world frame, in units of the largest step
-    (``MAX_STEP_DISTANCE`` = 0.2 module diameters per step). Values outside [-1, 1] are
-    clipped, as Box users expect; NaN, inf or a wrong shape raise a ``ValueError`` naming the
-    agent, and the world is left unchanged. A norm below ``MOVE_DEADBAND`` (0.1) means "hold
-    still". Otherwise the module rolls around a *pivot*: the bonded neighbour that holds still
-    this step whose tangent is best aligned with the desired velocity; the velocity's
+    ``(vx, vy, go)``. ``go <= 0``: hold still this step (and so be available as a pivot for
+    neighbours). ``go > 0``: roll with the desired velocity ``(vx, vy)`` in the world frame, in
+    units of the largest step (``MAX_STEP_DISTANCE`` = 0.2 module diameters per step; the
+    norm is capped at 1). The module rolls around a *pivot*: the bonded neighbour that holds
+    still this step whose tangent is best aligned with the desired velocity; the velocity's
     projection on that tangent sets the rolling speed and direction. A module with no still
-    bonded neighbour cannot move this step (so neighbours must take turns: who holds still
-    lets others move). Done modules hold still whatever their action. An agent missing from
-    the action dict holds still.
+    bonded neighbour cannot move this step, so neighbours must take turns: who holds still
+    lets others move. The separate ``go`` gate makes holding still as easy to choose (and to
+    explore) as moving. Done modules hold still whatever their action; an agent missing from
+    the action dict holds still. Values outside [-1, 1] are clipped, as Box users expect;
+    NaN, inf or a wrong shape raise a ``ValueError`` naming the agent, and the world is left
+    unchanged.
 
 Rewards
     Eq. (1): ``R_i = c_p R_top + c_q R_geo - c_t`` (``topology_coef``, ``geometry_coef``,
@@ -114,6 +116,7 @@ MAX_PLACEMENT_ANCHORS = 24
 # Translations that tie on modules-in-place are compared by a full assignment; at most these.
 MAX_PLACEMENT_FINALISTS = 16
 TERMINATIONS = ("distributed", "congruence")
+ACTION_SIZE = 3  # (vx, vy, go)
 
 
 class FreeformReconfigEnv(ParallelEnv):
@@ -177,7 +180,7 @@ class FreeformReconfigEnv(ParallelEnv):
         self._observation_space = spaces.Box(
             -1.0, 1.0, (observation_size(max_neighbours),), dtype=np.float32
         )
-        self._action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
+        self._action_space = spaces.Box(-1.0, 1.0, (ACTION_SIZE,), dtype=np.float32)
         self.np_random = np.random.default_rng()
         self.world: World | None = None
         self._renderer = None
@@ -259,10 +262,11 @@ class FreeformReconfigEnv(ParallelEnv):
         self._require_reset()
         if not self.agents:
             raise RuntimeError("step() called after the episode ended; call reset() first")
-        velocities = self._validated_velocities(actions)
+        commands = self._validated_actions(actions)
+        wants_to_move = (commands[:, 2] > 0) & ~self._done
 
         before_distance, before_share = self._slot_distance, self._bond_share
-        outcome = self.world.step(velocities, may_move=~self._done)
+        outcome = self.world.step(commands[:, :2], wants_to_move)
         self.steps += 1
         self._moved = outcome.moving
         self._refresh_geometry()
@@ -321,28 +325,31 @@ class FreeformReconfigEnv(ParallelEnv):
             self.render()
         return observations, reward_dict, terminations, truncations, infos
 
-    def _validated_velocities(self, actions) -> np.ndarray:
+    def _validated_actions(self, actions) -> np.ndarray:
+        """(N, 3) array of clipped actions; zeros (hold still) for agents without one."""
         if not isinstance(actions, dict):
             raise ValueError(
                 f"actions must be a dict agent -> action, got {type(actions).__name__}"
             )
-        velocities = np.zeros((self.num_modules, 2))
+        commands = np.zeros((self.num_modules, ACTION_SIZE))
         try:
             indices = [self._index[agent] for agent in actions]
             values = np.array(list(actions.values()), dtype=np.float64)
-            well_formed = values.shape == (len(indices), 2) and np.isfinite(values).all()
+            well_formed = values.shape == (len(indices), ACTION_SIZE) and np.isfinite(values).all()
         except (KeyError, TypeError, ValueError):
             well_formed = False
         if well_formed:  # the hot path: one array, one check
-            velocities[indices] = values
+            commands[indices] = values
         else:  # find the culprit for a message that names it
             for agent, action in actions.items():
-                velocities[self._checked_index(agent)] = _checked_action(agent, action)
-        np.clip(velocities, -1.0, 1.0, out=velocities)
-        # The box is clipped per axis; the norm is capped too so no direction moves faster.
+                commands[self._checked_index(agent)] = _checked_action(agent, action)
+        np.clip(commands, -1.0, 1.0, out=commands)
+        # The box is clipped per axis; the velocity's norm is capped too so no direction moves
+        # faster than another.
+        velocities = commands[:, :2]
         norms = np.linalg.norm(velocities, axis=1, keepdims=True)
         np.divide(velocities, np.maximum(norms, 1.0), out=velocities)
-        return velocities
+        return commands
 
     def _checked_index(self, agent) -> int:
         if agent not in self._index:
@@ -448,9 +455,10 @@ def _checked_action(agent, action) -> np.ndarray:
         value = np.asarray(action, dtype=np.float64)
     except (TypeError, ValueError):
         raise ValueError(f"action of {agent!r} is not numeric: {action!r}") from None
-    if value.shape != (2,):
+    if value.shape != (ACTION_SIZE,):
         raise ValueError(
-            f"action of {agent!r} must have shape (2,), got shape {value.shape}: {action!r}"
+            f"action of {agent!r} must have shape ({ACTION_SIZE},), got shape {value.shape}: "
+            f"{action!r}"
         )
     if not np.all(np.isfinite(value)):
         raise ValueError(f"action of {agent!r} is not finite: {value.tolist()}")

@@ -14,14 +14,21 @@ from .observations import MAX_BONDS
 SLOT_DIRECTION, SLOT_DISTANCE, BOND_COUNT, MOVED = slice(0, 2), 2, 3, 6
 
 
+GO, HOLD = 1.0, -1.0  # the action's third entry: roll, or hold still
+
+
+def _toward_slot(obs: np.ndarray, go: float) -> np.ndarray:
+    return np.array([*obs[SLOT_DIRECTION], go], dtype=np.float32)
+
+
 def greedy_policy(observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Every module asks to roll straight toward its slot; the env picks the pivot.
+    """Every module off its slot asks to roll straight toward it; the env picks the pivot.
 
     Naive: neighbours that all want to move leave each other no pivot, and interior modules
     that leave split the structure, so this floor stalls on most pairs.
     """
     return {
-        agent: (obs[SLOT_DIRECTION] * np.sign(obs[SLOT_DISTANCE])).astype(np.float32)
+        agent: _toward_slot(obs, GO if obs[SLOT_DISTANCE] > 0 else HOLD)
         for agent, obs in observations.items()
     }
 
@@ -35,11 +42,11 @@ def scripted_policy(observations: dict[str, np.ndarray]) -> dict[str, np.ndarray
     it stalls on shapes without any (rings, blobs). The scripted floor a learned policy must
     beat.
     """
-    actions = greedy_policy(observations)
+    actions = {}
     for agent, obs in observations.items():
         is_leaf = round(float(obs[BOND_COUNT]) * MAX_BONDS) == 1
-        if not (is_leaf or obs[MOVED]):
-            actions[agent] = np.zeros(2, dtype=np.float32)
+        rolls = (is_leaf or obs[MOVED]) and obs[SLOT_DISTANCE] > 0
+        actions[agent] = _toward_slot(obs, GO if rolls else HOLD)
     return actions
 
 
@@ -50,4 +57,4 @@ class RandomPolicy:
         self.rng = np.random.default_rng(seed)
 
     def __call__(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        return {agent: self.rng.uniform(-1, 1, size=2).astype(np.float32) for agent in observations}
+        return {agent: self.rng.uniform(-1, 1, size=3).astype(np.float32) for agent in observations}

@@ -37,8 +37,6 @@ from .configuration import (
 # A fifth of a diameter: the farthest module of a 12-module line crosses the structure in
 # about 100 steps, while one step is small enough that a blocked move loses little.
 MAX_STEP_DISTANCE = 0.2
-# Actions with a smaller norm mean "hold still" (and make the module available as a pivot).
-MOVE_DEADBAND = 0.1
 # pymunk steps per env step; each moves a mover at most MAX_STEP_DISTANCE / SUBSTEPS, far below
 # the collision shapes' size, so contacts are never tunnelled through.
 SUBSTEPS = 4
@@ -140,10 +138,9 @@ class World:
         speeds = np.where(has_pivot, tangential[np.arange(self.num_modules), pivots], 0.0)
         return pivots, speeds
 
-    def step(self, velocities: np.ndarray, may_move: np.ndarray) -> StepOutcome:
-        """Roll every module that asks to (``|velocity| > MOVE_DEADBAND``) and may move."""
+    def step(self, velocities: np.ndarray, wants_to_move: np.ndarray) -> StepOutcome:
+        """Roll every module that wants to move and has a pivot; the others hold still."""
         n = self.num_modules
-        wants_to_move = may_move & (np.linalg.norm(velocities, axis=1) > MOVE_DEADBAND)
         pivots, speeds = self.choose_pivots(velocities, wants_to_move)
         movers = np.nonzero(pivots >= 0)[0]
         collisions = np.zeros(n, dtype=np.int64)

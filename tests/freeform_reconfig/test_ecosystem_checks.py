@@ -71,7 +71,7 @@ def _rollout(seed: int, steps: int, **kwargs):
     for _ in range(steps):
         if not env.agents:
             observations, _ = env.reset()
-        actions = {agent: rng.uniform(-1, 1, 2) for agent in env.agents}
+        actions = {agent: rng.uniform(-1, 1, 3) for agent in env.agents}
         observations, rewards, *_ = env.step(actions)
         trace.append((env.world.positions.copy(), np.array(list(rewards.values()))))
     return trace

@@ -23,22 +23,22 @@ def _write(tmp_path, data, name="pairs.json"):
 def env_with_actions():
     env = freeform_reconfig.parallel_env(pair="line_to_L")
     env.reset(seed=0)
-    actions = {agent: np.zeros(2, dtype=np.float32) for agent in env.agents}
+    actions = {agent: np.zeros(3, dtype=np.float32) for agent in env.agents}
     return env, actions
 
 
 @pytest.mark.parametrize(
     ("bad", "message"),
     [
-        (np.array([np.nan, 0.0]), r"action of 'module_3' is not finite: \[nan, 0.0\]"),
-        (np.array([np.inf, 0.0]), r"action of 'module_3' is not finite"),
-        (np.zeros(3), r"action of 'module_3' must have shape \(2,\), got shape \(3,\)"),
+        (np.array([np.nan, 0.0, 1.0]), r"action of 'module_3' is not finite: \[nan, 0.0, 1.0\]"),
+        (np.array([np.inf, 0.0, 1.0]), r"action of 'module_3' is not finite"),
+        (np.zeros(2), r"action of 'module_3' must have shape \(3,\), got shape \(2,\)"),
         ("left", r"action of 'module_3' is not numeric: 'left'"),
     ],
 )
 def test_bad_actions_name_the_agent_and_leave_the_world_unchanged(env_with_actions, bad, message):
     env, actions = env_with_actions
-    actions["module_11"] = np.array([0.0, 1.0])  # a valid move that must not happen
+    actions["module_11"] = np.array([0.0, 1.0, 1.0])  # a valid move that must not happen
     actions["module_3"] = bad
     before, steps = env.world.positions.copy(), env.steps
     with pytest.raises(ValueError, match=message):
@@ -48,7 +48,7 @@ def test_bad_actions_name_the_agent_and_leave_the_world_unchanged(env_with_actio
 
 def test_unknown_agent_is_named(env_with_actions):
     env, actions = env_with_actions
-    actions["module_99"] = np.zeros(2)
+    actions["module_99"] = np.zeros(3)
     with pytest.raises(ValueError, match="unknown agent 'module_99'"):
         env.step(actions)
 
@@ -57,9 +57,10 @@ def test_out_of_range_actions_are_clipped_like_a_box(env_with_actions):
     env, actions = env_with_actions
     clipped = freeform_reconfig.parallel_env(pair="line_to_L")
     clipped.reset(seed=0)
-    actions["module_11"] = np.array([-50.0, 80.0])
+    actions["module_11"] = np.array([-50.0, 80.0, 3.0])
     env.step(actions)
-    clipped.step({**actions, "module_11": np.array([-1.0, 1.0])})
+    clipped.step({**actions, "module_11": np.array([-1.0, 1.0, 1.0])})
+    assert env.last_moved[11]
     assert np.array_equal(env.world.positions, clipped.world.positions)
 
 

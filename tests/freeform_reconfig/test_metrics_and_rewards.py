@@ -103,8 +103,8 @@ def test_env_infos_carry_the_learning_signals():
     env = freeform_reconfig.parallel_env(pair="line_to_hook", neighbour_radius=1.5)
     env.reset(seed=0)
     # the leaf rolls up toward its slot; everyone else holds still
-    actions = {agent: np.zeros(2) for agent in env.agents}
-    actions["module_11"] = np.array([-1.0, 1.0])
+    actions = {agent: np.zeros(3) for agent in env.agents}
+    actions["module_11"] = np.array([-1.0, 1.0, 1.0])
     _, rewards, _, _, infos = env.step(actions)
     values = np.array([rewards[a] for a in env.possible_agents])
     assert infos["module_0"]["global_reward"] == pytest.approx(values.mean())
@@ -137,8 +137,8 @@ def test_congruence_termination_stops_at_the_threshold():
         pair="line_to_arch", termination="congruence", congruence_threshold=11 / 12
     )
     observations, _ = env.reset(seed=0)
-    actions = {agent: np.zeros(2) for agent in env.agents}
-    actions["module_11"] = np.array([-1.0, 1.0])
+    actions = {agent: np.zeros(3) for agent in env.agents}
+    actions["module_11"] = np.array([-1.0, 1.0, 1.0])
     while env.agents:
         _, _, terminations, truncations, infos = env.step(actions)
     assert all(terminations.values()) and not any(truncations.values())

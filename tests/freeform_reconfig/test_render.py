@@ -22,7 +22,7 @@ def test_rgb_array_frame_colours_modules_by_state():
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
     assert _has_colour(frame, COLOURS["done"]) and _has_colour(frame, COLOURS["idle"])
     assert not _has_colour(frame, COLOURS["moving"])
-    env.step({"module_11": np.array([-1.0, 1.0])})
+    env.step({"module_11": np.array([-1.0, 1.0, 1.0])})
     assert _has_colour(env.render(), COLOURS["moving"])
 
 

@@ -70,7 +70,7 @@ def _run(world, velocities, may_move, steps):
 
 def test_a_module_rolls_around_its_still_pivot_keeping_contact():
     world = _world([[0, 0], [1, 0]])
-    outcome = world.step(np.array([[0.0, 0.0], [0.0, 1.0]]), np.array([True, True]))
+    outcome = world.step(np.array([[0.0, 0.0], [0.0, 1.0]]), np.array([False, True]))
     assert outcome.moving.tolist() == [False, True] and outcome.pivots[1] == 0
     assert np.linalg.norm(world.positions[1] - world.positions[0]) == pytest.approx(1.0)
     # rolled counter-clockwise by one full step of arc
@@ -87,7 +87,7 @@ def test_two_neighbours_that_both_want_to_move_have_no_pivot():
 def test_collision_stops_the_mover_and_is_blamed_on_it():
     # module 1 rolls counter-clockwise around 0 straight into module 2, which sits above 0
     world = _world([[0, 0], [1, 0], [0, 1]])
-    outcomes = _run(world, [[0, 0], [0, 1], [0, 0]], [True, True, True], steps=10)
+    outcomes = _run(world, [[0, 0], [0, 1], [0, 0]], [False, True, False], steps=10)
     collisions = np.sum([o.collisions for o in outcomes], axis=0)
     assert collisions[1] >= 1 and collisions[0] == collisions[2] == 0
     assert pdist(world.positions).min() >= MIN_CENTRE_DISTANCE
@@ -99,7 +99,7 @@ def test_collision_stops_the_mover_and_is_blamed_on_it():
 
 def test_no_collision_without_contact():
     world = _world([[0, 0], [1, 0], [-1, 0]])
-    outcomes = _run(world, [[0, 0], [0, 1], [0, 0]], [True, True, True], steps=5)
+    outcomes = _run(world, [[0, 0], [0, 1], [0, 0]], [False, True, False], steps=5)
     assert sum(o.collisions.sum() for o in outcomes) == 0
     assert sum(o.breaks.sum() + o.loops.sum() for o in outcomes) == 0
 
@@ -107,7 +107,7 @@ def test_no_collision_without_contact():
 def test_break_is_undone_and_blamed_on_the_mover():
     # in the line 0-1-2, module 1 rolling around 0 would leave 2 behind
     world = _world([[0, 0], [1, 0], [2, 0]])
-    outcomes = _run(world, [[0, 0], [0, 1.0], [0, 0]], [True, True, True], steps=4)
+    outcomes = _run(world, [[0, 0], [0, 1.0], [0, 0]], [False, True, False], steps=4)
     assert outcomes[0].moving.tolist() == [False, True, False], "a small roll keeps the bond"
     breaks = np.sum([o.breaks for o in outcomes], axis=0)
     assert breaks[0] == breaks[2] == 0 and breaks[1] >= 1
@@ -118,14 +118,14 @@ def test_break_is_undone_and_blamed_on_the_mover():
 
 def test_leaf_leaving_is_no_break():
     world = _world([[0, 0], [1, 0], [2, 0]])
-    outcome = world.step(np.array([[0, 0], [0, 0], [0, 1.0]]), np.array([True, True, True]))
+    outcome = world.step(np.array([[0, 0], [0, 0], [0, 1.0]]), np.array([False, False, True]))
     assert outcome.breaks.sum() == 0 and outcome.moving.tolist() == [False, False, True]
 
 
 def _roll_mover_onto_module_2(target_bonds):
     # module 1 rolls counter-clockwise around 0 until it touches 2, closing the cycle 0-1-2
     world = _world([[0, 0], [1, 0], [-1, 0]], target_bonds)
-    return _run(world, [[0, 0], [-1, 1], [0, 0]], [True, True, True], steps=14), world
+    return _run(world, [[0, 0], [-1, 1], [0, 0]], [False, True, False], steps=14), world
 
 
 def test_a_new_bond_closing_a_cycle_the_target_lacks_is_a_loop_conflict():
@@ -141,13 +141,16 @@ def test_a_loop_the_target_has_is_no_conflict():
     assert sum(o.loops.sum() for o in outcomes) == 0
 
 
-def test_modules_that_may_not_move_hold_still():
+def test_modules_that_do_not_ask_to_move_hold_still_whatever_their_velocity():
     world = _world([[0, 0], [1, 0]])
-    outcome = world.step(np.array([[0, 0], [0, 1.0]]), np.array([True, False]))
+    outcome = world.step(np.array([[0, 1.0], [0, 1.0]]), np.array([False, False]))
     assert not outcome.moving.any()
 
 
-def test_tiny_actions_mean_hold_still():
-    world = _world([[0, 0], [1, 0]])
-    outcome = world.step(np.array([[0, 0], [0, 0.05]]), np.array([True, True]))
-    assert not outcome.moving.any()
+def test_the_go_gate_decides_who_moves():
+    env = freeform_reconfig.parallel_env(pair="line_to_hook")
+    env.reset(seed=0)
+    env.step({"module_11": np.array([-1.0, 1.0, -0.5])})  # a velocity, but go <= 0: hold
+    assert not env.last_moved.any()
+    env.step({"module_11": np.array([-1.0, 1.0, 0.01])})
+    assert env.last_moved.tolist() == [False] * 11 + [True]
