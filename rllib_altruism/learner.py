@@ -44,12 +44,14 @@ class AltruismLearner(PPOLearner):
             or not self.config.add_default_connectors_to_learner_pipeline
         ):
             return
-        self._learner_connector.insert_before(
-            AddColumnsFromEpisodesToTrainBatch,
-            AddNeighbourSignalsToBatch(
-                add_neighbour_mean_obs_actions=self.config.critic_sees_neighbours
-            ),
-        )
+        # IPPO reads nothing from the infos: it skips the piece (and its cost).
+        if self.config.neighbour_value_heads or self.config.critic_sees_neighbours:
+            self._learner_connector.insert_before(
+                AddColumnsFromEpisodesToTrainBatch,
+                AddNeighbourSignalsToBatch(
+                    add_neighbour_mean_obs_actions=self.config.critic_sees_neighbours
+                ),
+            )
         self._learner_connector.append(
             AltruismAdvantages(
                 gamma=self.config.gamma,
