@@ -8,8 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from ray.rllib.algorithms.algorithm import Algorithm
+from ray.rllib.core.columns import Columns
 from ray.tune.registry import get_trainable_cls
+from test_rl_module import module_spec, random_batch
 
 import rllib_altruism  # noqa: F401  (registers the env and the algorithms)
 from rllib_altruism import (
@@ -24,11 +27,19 @@ from rllib_altruism import (
 )
 from rllib_altruism.altruism_ppo import SHARED_POLICY_ID
 from rllib_altruism.callbacks import ALPHA_METRICS_KEY, CONFLICT_RATE, CONGRUENCE, LCF_METRICS_KEY
+from rllib_altruism.connectors.columns import (
+    GLOBAL_ADVANTAGES,
+    NEIGHBOUR_ADVANTAGES,
+    OWN_ADVANTAGES,
+    ROBOT_MODULE_INDEX,
+)
 from rllib_altruism.learner import (
     GLOBAL_VF_LOSS_KEY,
     MEAN_FIELD_VF_LOSS_KEY,
     META_GRADIENT_NORM_KEY,
 )
+from rllib_altruism.mixing import MIX_ALTRUISM
+from rllib_altruism.torch.learner import AltruismTorchLearner
 
 NUM_MODULES = 4
 ENV_CONFIG = {"num_modules": NUM_MODULES, "max_steps": 20}
@@ -215,3 +226,88 @@ def test_valid_per_module_alpha_reaches_the_model_config():
     config.training(initial_alpha={0: -0.25, "module_3": 0.75})
     config.validate()
     assert config.initial_alpha_vector() == [-0.25, 0.5, 0.5, 0.75]
+
+
+# ---- the meta step's maths, against plain per-row loops (no Ray) ----
+
+
+def small_module():
+    return module_spec().build()
+
+
+def meta_batch(module, rows=6, seed=1):
+    generator = torch.Generator().manual_seed(seed)
+    batch = random_batch(rows, seed)
+    with torch.no_grad():  # a behaviour policy a little off the current one
+        behaviour_logp = module.action_log_probs(batch) + 0.1 * torch.randn(
+            rows, generator=generator
+        )
+    batch.update(
+        {
+            Columns.ACTION_LOGP: behaviour_logp,
+            GLOBAL_ADVANTAGES: torch.randn(rows, generator=generator),
+            OWN_ADVANTAGES: torch.randn(rows, generator=generator),
+            NEIGHBOUR_ADVANTAGES: torch.randn(rows, generator=generator),
+            ROBOT_MODULE_INDEX: torch.tensor([0, 1, 1, 2, 4, 4][:rows]),
+            Columns.LOSS_MASK: torch.tensor([True, True, True, True, True, False][:rows]),
+        }
+    )
+    return batch
+
+
+def test_policy_sensitivity_matches_a_per_row_gradient_loop():
+    module = small_module()
+    batch = meta_batch(module)
+    before = [p.detach().clone() for p in module.parameters()]
+    with torch.no_grad():  # "the PPO update": move every parameter a little
+        for parameter in module.parameters():
+            parameter.add_(0.05 * torch.randn_like(parameter))
+    clip = 0.2
+    sensitivity = AltruismTorchLearner.policy_sensitivity_to_global_objective(
+        module, batch, before, clip
+    )
+    # the module is left with its new parameters
+    assert not torch.allclose(next(module.parameters()), before[0])
+
+    # reference: gradient of the clipped global surrogate at the new parameters ...
+    params = list(module.parameters())
+    ratio = torch.exp(module.action_log_probs(batch) - batch[Columns.ACTION_LOGP])
+    adv = batch[GLOBAL_ADVANTAGES]
+    surrogate = torch.min(ratio * adv, torch.clamp(ratio, 1 - clip, 1 + clip) * adv)
+    valid = batch[Columns.LOSS_MASK]
+    new_grad = torch.autograd.grad(surrogate[valid].mean(), params, allow_unused=True)
+    # ... dotted, row by row, with the gradient of log pi at the old parameters.
+    old_module = small_module()
+    with torch.no_grad():
+        for parameter, value in zip(old_module.parameters(), before, strict=True):
+            parameter.copy_(value)
+    old_params = list(old_module.parameters())
+    for row in range(len(adv)):
+        row_batch = {k: v[row : row + 1] for k, v in batch.items()}
+        row_grad = torch.autograd.grad(
+            old_module.action_log_probs(row_batch).sum(), old_params, allow_unused=True
+        )
+        expected = sum(
+            (g * v).sum()
+            for g, v in zip(row_grad, new_grad, strict=True)
+            if g is not None and v is not None
+        )
+        torch.testing.assert_close(sensitivity[row], expected, atol=1e-5, rtol=1e-4)
+
+
+def test_alpha_meta_gradient_is_each_modules_share():
+    module = small_module()
+    batch = meta_batch(module)
+    sensitivity = torch.randn(6)
+    alpha = torch.tensor(module.get_alpha(), requires_grad=True)
+    mixed = AltruismTorchLearner._mixed_advantage(MIX_ALTRUISM, alpha, batch)
+    valid = batch[Columns.LOSS_MASK]
+    (sensitivity * mixed)[valid].mean().backward()
+    expected = torch.zeros(5)
+    for row in range(6):
+        if valid[row]:
+            index = int(batch[ROBOT_MODULE_INDEX][row])
+            share = sensitivity[row] * batch[NEIGHBOUR_ADVANTAGES][row]
+            expected[index] += share / int(valid.sum())
+    torch.testing.assert_close(alpha.grad, expected)
+    assert alpha.grad[3] == 0  # module 3 has no rows: its alpha gets no gradient
