@@ -210,6 +210,12 @@ class AltruismPPOConfig(PPOConfig):
                 f"meta_step=True needs the global value head, which {type(self).__name__} "
                 "does not build"
             )
+        if self.meta_step and self.num_learners > 1:
+            # Each Learner would step alpha on its own shard of the batch and the copies
+            # would drift apart: alpha is a buffer, not a gradient-synchronised parameter.
+            raise ValueError(
+                f"meta_step=True supports one Learner, got num_learners={self.num_learners}"
+            )
         if self.critic_sees_neighbours and self.model_config.get("vf_share_layers"):
             raise ValueError("a neighbour-aware critic needs vf_share_layers=False, got True")
 

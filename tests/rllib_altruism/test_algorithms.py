@@ -209,6 +209,11 @@ def test_unknown_neighbour_signal_and_bad_meta_lr_are_refused():
         validated(AltruismPPOConfig().training(meta_lr=0))
 
 
+def test_meta_step_with_several_learners_is_refused():
+    with pytest.raises(ValueError, match="num_learners=2"):
+        validated(AltruismPPOConfig().training(meta_step=True).learners(num_learners=2))
+
+
 def test_meta_step_without_a_global_head_is_refused():
     with pytest.raises(ValueError, match="IPPOConfig"):
         validated(IPPOConfig().training(meta_step=True))
