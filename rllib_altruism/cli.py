@@ -31,6 +31,7 @@ from rllib_altruism.experiment import (
     ExperimentFileError,
     Overrides,
     load_experiment_file,
+    trial_resources,
 )
 
 PROG = "rllib-altruism"
@@ -155,6 +156,12 @@ def _train_file(args: argparse.Namespace) -> int:
             _print_error(f"could not start or reach {where}: {_first_line(error)}")
             return EXIT_RUN_FAILED
     try:
+        # A trial asking for more than the cluster has would wait forever in PENDING.
+        for experiment in experiments:
+            fault = _unschedulable_fault(experiment, ray.cluster_resources())
+            if fault:
+                _print_error(fault)
+                return EXIT_USAGE
         exit_code = EXIT_OK
         for experiment in experiments:
             exit_code = max(exit_code, _run_and_report(experiment))
@@ -183,6 +190,20 @@ def run_experiment(experiment: Experiment):
         ),
     )
     return tuner.fit()
+
+
+def _unschedulable_fault(experiment: Experiment, cluster: dict[str, float]) -> str | None:
+    """Why no trial of ``experiment`` can ever start on ``cluster``, or None if one can."""
+    needed = trial_resources(experiment)
+    for resource, amount in sorted(needed.items()):
+        available = cluster.get(resource, 0.0)
+        if amount > available:
+            return (
+                f"{experiment.source}: {experiment.name}.config: a trial needs {amount:g} "
+                f"{resource} (the algorithm plus its env runners and learners), the Ray cluster "
+                f"has {available:g}; lower num_env_runners (or num_learners), or give Ray more"
+            )
+    return None
 
 
 def _run_and_report(experiment: Experiment) -> int:

@@ -596,6 +596,18 @@ class _Checker:
             raise self.fail((name, "config"), f"RLlib refuses it: {_first_line(error)}") from None
 
 
+def trial_resources(experiment: Experiment) -> dict[str, float]:
+    """What one trial of ``experiment`` asks Ray for (``{"CPU": 3.0}``...): the algorithm's own
+    ``default_resource_request`` of the first grid point."""
+    from ray.tune.registry import get_trainable_cls
+
+    with _quiet_rllib():
+        algorithm_class = get_trainable_cls(experiment.run)
+        request = algorithm_class.default_resource_request(_first_grid_point(experiment.config))
+    required = getattr(request, "required_resources", request)
+    return {name: float(amount) for name, amount in dict(required).items() if amount}
+
+
 # ---------------------------------------------------------------------------------------------
 # Environments
 # ---------------------------------------------------------------------------------------------
@@ -709,6 +721,8 @@ class _ValueSpec:
                 accepts.add("list")  # a schedule: [[timestep, value], ...]
             if re.search(r"\bstr\b", text):
                 accepts.add("str")  # e.g. evaluation_duration: "auto"
+            if re.search(r"\b(Dict|dict|Mapping)\b", text):
+                accepts.add("dict")  # e.g. initial_alpha: one number, or one per module id
         elif isinstance(default, str):
             accepts = {"str"}
             if default == "auto" or re.search(r"\b(int|float)\b", text):
@@ -829,8 +843,9 @@ def _known_algorithm_names() -> list[str]:
     from ray.rllib.algorithms.registry import ALGORITHMS
     from ray.tune.registry import TRAINABLE_CLASS, _global_registry
 
-    ours = ["AltruismPPO", "IPPO", "MFPPO", "CoPO"]
-    return list(ALGORITHMS) + [n for n in ours if _global_registry.contains(TRAINABLE_CLASS, n)]
+    from rllib_altruism import ALGORITHMS as OURS
+
+    return list(ALGORITHMS) + [n for n in OURS if _global_registry.contains(TRAINABLE_CLASS, n)]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ import textwrap
 
 import ray
 
-from rllib_altruism.cli import EXIT_OK, EXIT_RUN_FAILED, main
+from rllib_altruism.cli import EXIT_OK, EXIT_RUN_FAILED, EXIT_USAGE, main
 
 # Three iterations in the file: the --stop override must cut it to one.
 TINY_CARTPOLE = """\
@@ -128,3 +128,19 @@ def test_local_ray_listens_on_loopback_only():
     assert outcome["listening"], "found no listening socket of the Ray processes"
     loopback = {"127.0.0.1", "::1", "::ffff:127.0.0.1"}
     assert set(outcome["listening"]) <= loopback, outcome["listening"]
+
+
+def test_a_trial_the_cluster_cannot_hold_is_refused_instead_of_pending(
+    tmp_path, capsys, ray_session
+):
+    # PPO needs 1 CPU plus 1 per env runner: 3 on the session's 2-CPU Ray. Tune would keep
+    # such a trial PENDING forever.
+    text = TINY_CARTPOLE.replace("num_env_runners: 0", "num_env_runners: 2")
+    path = write(tmp_path, text)
+    exit_code = main(["train", "file", str(path), "--storage-path", str(tmp_path / "results")])
+    err = capsys.readouterr().err
+    assert exit_code == EXIT_USAGE
+    assert err.count("\n") == 1, err
+    assert f"{path}: tiny_cartpole.config: a trial needs 3 CPU" in err
+    assert "the Ray cluster has 2" in err
+    assert not (tmp_path / "results").exists(), "nothing may be written for a refused run"
