@@ -1,0 +1,213 @@
+"""Learning curves: congruence and conflict rate over env steps, beside the floors.
+
+    python benchmarks/learning_curve.py [--pairs line_to_arch line_to_L]
+        [--algorithms AltruismPPO IPPO] [--minutes 60] [--seed 0] [--out-dir DIR]
+
+For each pair, the random policy's and the scripted policy's levels are measured first (the
+floors); then each algorithm trains on that pair for ``--minutes`` of wall-clock time
+(AltruismPPO with alpha fixed), one run after another so they do not share the two cores.
+Every iteration's mean episode congruence and conflict rate (from the metrics callback) is
+recorded against the env steps sampled so far. Writes ``learning_curve.json`` (rewritten
+after every iteration, so an interrupted run keeps what it measured) and
+``learning_curve.png`` to ``--out-dir`` (default ``benchmarks/results``), and prints a table
+of the final levels.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import freeform_reconfig
+import numpy as np
+import ray
+import torch
+from freeform_reconfig.policies import RandomPolicy, scripted_policy
+
+import rllib_altruism
+from rllib_altruism import AltruismPPOConfig, CoPOConfig, IPPOConfig, MFPPOConfig
+from rllib_altruism.callbacks import CONFLICT_RATE, CONGRUENCE, SUCCESS
+
+ALGORITHMS = {
+    "AltruismPPO": AltruismPPOConfig,
+    "IPPO": IPPOConfig,
+    "MFPPO": MFPPOConfig,
+    "CoPO": CoPOConfig,
+}
+# Episodes long enough for the farthest module of the pair to arrive, and not much longer:
+# shorter episodes mean more of them per hour.
+MAX_STEPS = {"line_to_hook": 30, "line_to_arch": 40, "line_to_L": 120, "line_to_T": 120}
+DEFAULT_MAX_STEPS = 200
+FLOOR_EPISODES = 20
+# PPO settings for this task (documented in the README's benchmark section).
+TRAIN_BATCH = 4000  # env steps per iteration (x 12 modules = rows per update)
+MINIBATCH = 2000
+EPOCHS = 6
+LEARNING_RATE = 3e-4
+
+
+def floor_levels(pair: str, max_steps: int, seed: int) -> dict[str, dict[str, float]]:
+    levels = {}
+    for name, policy in (("random", RandomPolicy(seed)), ("scripted", scripted_policy)):
+        env = freeform_reconfig.parallel_env(pair=pair, max_steps=max_steps)
+        metrics = []
+        for episode in range(FLOOR_EPISODES):
+            observations, _ = env.reset(seed=seed + episode)
+            while env.agents:
+                observations, _, _, _, infos = env.step(policy(observations))
+            metrics.append(next(iter(infos.values()))["episode_metrics"])
+        levels[name] = {
+            key: float(np.mean([m[key] for m in metrics]))
+            for key in (CONGRUENCE, CONFLICT_RATE, SUCCESS)
+        }
+    return levels
+
+
+def train_curve(algorithm_name, pair, max_steps, minutes, seed, on_iteration) -> list[dict]:
+    config = (
+        ALGORITHMS[algorithm_name]()
+        .environment(rllib_altruism.ENV_NAME, env_config={"pair": pair, "max_steps": max_steps})
+        .env_runners(num_env_runners=1)
+        .training(
+            train_batch_size=TRAIN_BATCH,
+            minibatch_size=MINIBATCH,
+            num_epochs=EPOCHS,
+            lr=LEARNING_RATE,
+        )
+        .debugging(seed=seed)
+    )
+    algorithm = config.build_algo()
+    curve = []
+    start = time.perf_counter()
+    try:
+        while time.perf_counter() - start < minutes * 60:
+            runners = algorithm.train()["env_runners"]
+            curve.append(
+                {
+                    "seconds": time.perf_counter() - start,
+                    "env_steps": int(runners["num_env_steps_sampled_lifetime"]),
+                    "congruence": float(runners.get(CONGRUENCE, np.nan)),
+                    "conflict_rate": float(runners.get(CONFLICT_RATE, np.nan)),
+                    "success": float(runners.get(SUCCESS, np.nan)),
+                    "episode_return_mean": float(runners.get("episode_return_mean", np.nan)),
+                }
+            )
+            on_iteration(curve)
+    finally:
+        algorithm.stop()
+    return curve
+
+
+def plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pairs = list(result["pairs"])
+    figure, axes = plt.subplots(2, len(pairs), figsize=(5.5 * len(pairs), 7), squeeze=False)
+    for column, pair in enumerate(pairs):
+        entry = result["pairs"][pair]
+        for row, key in enumerate(("congruence", "conflict_rate")):
+            ax = axes[row, column]
+            for name, curve in entry["curves"].items():
+                if curve:
+                    ax.plot([p["env_steps"] for p in curve], [p[key] for p in curve], label=name)
+            for floor, style in (("random", ":"), ("scripted", "--")):
+                ax.axhline(
+                    entry["floors"][floor][key],
+                    color="0.4",
+                    linestyle=style,
+                    label=f"{floor} policy",
+                )
+            ax.set_title(f"{pair}: {key.replace('_', ' ')}")
+            ax.set_xlabel("env steps")
+            ax.set_ylim(-0.02, 1.02)
+            ax.legend(fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=100)
+    plt.close(figure)
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--pairs", nargs="+", default=["line_to_arch", "line_to_L"])
+    parser.add_argument(
+        "--algorithms", nargs="+", default=["AltruismPPO", "IPPO"], choices=sorted(ALGORITHMS)
+    )
+    parser.add_argument("--minutes", type=float, default=60.0, help="wall clock per run")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out-dir", type=Path, default=Path(__file__).parent / "results")
+    args = parser.parse_args(argv)
+    # Ray gives its workers OMP_NUM_THREADS=1, but this process (learner, local EnvRunner)
+    # would use every core for tiny matrices and spin against the other processes: one
+    # thread is many times faster here.
+    torch.set_num_threads(1)
+    args.out_dir.mkdir(parents=True, exist_ok=True)
+    json_path = args.out_dir / "learning_curve.json"
+
+    result = {
+        "benchmark": "learning_curve",
+        "python": platform.python_version(),
+        "settings": {
+            "minutes_per_run": args.minutes,
+            "seed": args.seed,
+            "train_batch_size": TRAIN_BATCH,
+            "minibatch_size": MINIBATCH,
+            "num_epochs": EPOCHS,
+            "lr": LEARNING_RATE,
+            "num_env_runners": 1,
+            "alpha": "fixed (AltruismPPO default initial alpha, no meta step)",
+        },
+        "pairs": {},
+    }
+
+    def save(*_):
+        json_path.write_text(json.dumps(result, indent=1))
+
+    ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1")
+    try:
+        for pair in args.pairs:
+            max_steps = MAX_STEPS.get(pair, DEFAULT_MAX_STEPS)
+            entry = {
+                "max_steps": max_steps,
+                "floors": floor_levels(pair, max_steps, args.seed),
+                "curves": {},
+            }
+            result["pairs"][pair] = entry
+            for name in args.algorithms:
+                entry["curves"][name] = []
+
+                def record(curve, entry=entry, name=name):
+                    entry["curves"][name] = curve
+                    save()
+
+                train_curve(name, pair, max_steps, args.minutes, args.seed, record)
+    finally:
+        ray.shutdown()
+        save()
+        plot(result, args.out_dir / "learning_curve.png")
+
+    print(f"{'pair':>14} {'policy':>12} {'env steps':>10} {'congruence':>11} {'conflicts':>10}")
+    for pair, entry in result["pairs"].items():
+        for floor, level in entry["floors"].items():
+            print(
+                f"{pair:>14} {floor:>12} {'-':>10} {level['congruence']:>11.3f} "
+                f"{level['conflict_rate']:>10.3f}"
+            )
+        for name, curve in entry["curves"].items():
+            if curve:
+                last = curve[-1]
+                print(
+                    f"{pair:>14} {name:>12} {last['env_steps']:>10} "
+                    f"{last['congruence']:>11.3f} {last['conflict_rate']:>10.3f}"
+                )
+    print(f"wrote {json_path} and {args.out_dir / 'learning_curve.png'}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
