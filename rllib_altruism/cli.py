@@ -30,6 +30,7 @@ from rllib_altruism.experiment import (
     Experiment,
     ExperimentFileError,
     Overrides,
+    experiment_from_config,
     load_experiment_file,
     trial_resources,
 )
@@ -70,47 +71,52 @@ def build_parser() -> argparse.ArgumentParser:
             "names to {run, env, stop, config, checkpoint_config, num_samples, storage_path}."
         ),
         epilog=(
-            "example: rllib-altruism train file tuned_examples/altruism_ppo/altruism_ppo.yaml "
+            "example: rllib-altruism train file tuned_examples/altruism_ppo/line_to_L.yaml "
             "--stop '{\"training_iteration\": 2}'"
         ),
     )
     train_file.add_argument("experiment_file", metavar="EXPERIMENT_FILE", help="a YAML file")
-    train_file.add_argument(
+    _add_run_options(train_file)
+    train_file.set_defaults(handler=_train_file)
+    return parser
+
+
+def _add_run_options(parser: argparse.ArgumentParser) -> None:
+    """The options shared by `train file` and the tuned-example scripts."""
+    parser.add_argument(
         "--stop",
         type=_json_object("--stop"),
         metavar="JSON",
         help="stop criteria replacing the file's, e.g. '{\"training_iteration\": 5}'",
     )
-    train_file.add_argument(
+    parser.add_argument(
         "--config",
         type=_json_object("--config"),
         metavar="JSON",
         help="settings deep-merged into each experiment's config, e.g. '{\"lr\": 0.001}'",
     )
-    train_file.add_argument(
+    parser.add_argument(
         "--num-samples", type=_positive_int, metavar="N", help="replaces num_samples"
     )
-    train_file.add_argument(
+    parser.add_argument(
         "--storage-path",
         metavar="DIR",
         help="where results and checkpoints go (default: the file's storage_path, else Tune's)",
     )
-    train_file.add_argument(
+    parser.add_argument(
         "--address",
         metavar="ADDR",
         help="an existing Ray cluster to run on ('auto', 'HOST:PORT' or 'ray://HOST:PORT'); "
         "without it a private local Ray starts",
     )
-    train_file.add_argument(
+    parser.add_argument(
         "--num-cpus", type=_positive_int, metavar="N", help="CPUs of the local Ray (default: all)"
     )
-    train_file.add_argument(
+    parser.add_argument(
         "--dry-run",
         action="store_true",
         help="check the file and print the resolved experiments, without starting Ray",
     )
-    train_file.set_defaults(handler=_train_file)
-    return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -142,17 +148,76 @@ def _train_file(args: argparse.Namespace) -> int:
         print(yaml.safe_dump(resolved, sort_keys=False, default_flow_style=False), end="")
         return EXIT_OK
 
+    return run_experiments(experiments, address=args.address, num_cpus=args.num_cpus)
+
+
+def run_script(
+    algorithm_config,
+    stop: dict[str, float],
+    *,
+    name: str,
+    checkpoint_config: dict[str, Any] | None = None,
+    argv: Sequence[str] | None = None,
+) -> int:
+    """The ``__main__`` of a tuned-example script: runs ``algorithm_config`` until ``stop``
+    through Tune, as ``train file`` runs a file entry, with the same options (``--stop``,
+    ``--config``, ``--num-samples``, ``--storage-path``, ``--address``, ``--num-cpus``).
+
+    Returns:
+        The exit code, as :func:`main` does.
+    """
+    script = os.path.relpath(sys.argv[0]) if argv is None and sys.argv[0] else name
+    parser = _OneLineParser(prog=os.path.basename(script), description=f"Train {name}.")
+    _add_run_options(parser)
+    args = parser.parse_args(argv)
+    overrides = Overrides(
+        stop=args.stop,
+        config=args.config,
+        num_samples=args.num_samples,
+        storage_path=args.storage_path,
+    )
+    try:
+        experiment = experiment_from_config(
+            algorithm_config,
+            stop,
+            name=name,
+            source=script,
+            checkpoint_config=checkpoint_config,
+            overrides=overrides,
+        )
+    except ExperimentFileError as error:
+        _print_error(str(error))
+        return EXIT_USAGE
+    if args.dry_run:
+        entry = experiment.to_file_entry()
+        settings = _settings_off_default(experiment.config, experiment.run)
+        entry["config"] = {key: value for key, value in settings.items() if key != "env"}
+        print(f"# {name}: settings that differ from {experiment.run}'s defaults")
+        print(yaml.safe_dump({name: entry}, sort_keys=False), end="")
+        return EXIT_OK
+    return run_experiments([experiment], address=args.address, num_cpus=args.num_cpus)
+
+
+def run_experiments(
+    experiments: Sequence[Experiment], *, address: str | None = None, num_cpus: int | None = None
+) -> int:
+    """Runs validated experiments one after the other on a Ray: the one already running in
+    this process, else the cluster at ``address``, else a new local one (stopped afterwards).
+
+    Returns:
+        The exit code: 0 if every trial finished, 1 if one failed, 2 if one cannot be scheduled.
+    """
     import ray
 
     started_here = not ray.is_initialized()
     if started_here:
         try:
-            if args.address:
-                ray.init(address=args.address)
+            if address:
+                ray.init(address=address)
             else:
-                start_local_ray(num_cpus=args.num_cpus)
+                start_local_ray(num_cpus=num_cpus)
         except Exception as error:  # noqa: BLE001 -- report Ray's refusal in one line
-            where = f"the Ray cluster at {args.address!r}" if args.address else "a local Ray"
+            where = f"the Ray cluster at {address!r}" if address else "a local Ray"
             _print_error(f"could not start or reach {where}: {_first_line(error)}")
             return EXIT_RUN_FAILED
     try:
@@ -286,6 +351,24 @@ def start_local_ray(num_cpus: int | None = None):
 # ---------------------------------------------------------------------------------------------
 # Helpers
 # ---------------------------------------------------------------------------------------------
+
+
+def _settings_off_default(config: dict[str, Any], run: str) -> dict[str, Any]:
+    """The entries of an old-style config dict that differ from the algorithm's defaults, with
+    Python objects (classes, functions) shown by name."""
+    from ray.tune.registry import get_trainable_cls
+
+    defaults = get_trainable_cls(run).get_default_config().to_dict()
+    differing = {}
+    for key, value in config.items():
+        if key in defaults and defaults[key] == value:
+            continue
+        try:
+            yaml.safe_dump(value)
+        except yaml.YAMLError:
+            value = getattr(value, "__qualname__", repr(value))
+        differing[key] = value
+    return differing
 
 
 def _json_object(option: str):

@@ -596,6 +596,95 @@ class _Checker:
             raise self.fail((name, "config"), f"RLlib refuses it: {_first_line(error)}") from None
 
 
+def experiment_from_config(
+    algorithm_config,
+    stop: Mapping[str, float],
+    *,
+    name: str,
+    source: str,
+    checkpoint_config: Mapping[str, Any] | None = None,
+    overrides: Overrides | None = None,
+) -> Experiment:
+    """An :class:`Experiment` from a Python ``AlgorithmConfig`` (a tuned-example script), checked
+    like a file entry where the file format can say the same thing.
+
+    Args:
+        algorithm_config: The algorithm's config object; its ``algo_class`` must be registered
+            with Tune (every RLlib algorithm and, after ``import rllib_altruism``, ours).
+        stop: Tune stop criteria.
+        name: The experiment name (the results folder).
+        source: What to name in errors (the script's path).
+        checkpoint_config: Keyword arguments of ``ray.tune.CheckpointConfig``
+            (``checkpoint_at_end`` defaults to true, as in a file).
+        overrides: Command-line overrides; ``config`` is checked key by key as in a file.
+
+    Raises:
+        ExperimentFileError: On the first fault found.
+    """
+    overrides = overrides or Overrides()
+    checker = _Checker(source, {}, overrides)
+    run = _registered_name(algorithm_config.algo_class)
+    if run is None:
+        raise checker.fail(
+            (name,), f"{algorithm_config.algo_class.__name__} is not registered with Ray Tune"
+        )
+    default_config = algorithm_config.algo_class.get_default_config()
+    algorithm_config = algorithm_config.copy(copy_frozen=False)
+    if overrides.config:
+        override = copy.deepcopy(overrides.config)
+        checker.config_keys((name, "config"), override, default_config)
+        current = algorithm_config.to_dict()
+        merged = {
+            key: deep_merge(current[key], value)
+            if isinstance(current.get(key), dict) and isinstance(value, dict)
+            else value
+            for key, value in override.items()
+        }
+        with _quiet_rllib():
+            algorithm_config.update_from_dict(merged)
+    env = algorithm_config.env
+    if not isinstance(env, str):
+        raise checker.fail((name, "config", "env"), f"must be an env name, got {_describe(env)}")
+    fault = unknown_env_fault(env)
+    if fault:
+        raise checker.fail((name, "config", "env"), fault)
+    checker.env_config(name, env, algorithm_config.env_config)
+    stop = dict(overrides.stop if overrides.stop is not None else stop)
+    checker.stop_criteria(name, stop)
+    try:
+        with _quiet_rllib():
+            algorithm_config.validate()
+    except Exception as error:  # noqa: BLE001 -- any refusal by RLlib is a config fault
+        raise checker.fail((name, "config"), f"RLlib refuses it: {_first_line(error)}") from None
+    return Experiment(
+        name=name,
+        source=source,
+        run=run,
+        env=env,
+        stop=stop,
+        # What Tuner(param_space=algorithm_config) would pass on: the full old-style dict.
+        config=algorithm_config.to_dict(),
+        checkpoint_config=checker.checkpoint_config(name, dict(checkpoint_config or {})),
+        num_samples=overrides.num_samples or 1,
+        storage_path=_absolute_storage_path(overrides.storage_path),
+    )
+
+
+def _registered_name(algorithm_class: type) -> str | None:
+    """The name Tune's registry knows ``algorithm_class`` by, or None."""
+    from ray.tune.error import TuneError
+    from ray.tune.registry import get_trainable_cls
+
+    for name in [algorithm_class.__name__, *_known_algorithm_names()]:
+        try:
+            with _quiet_rllib():
+                if get_trainable_cls(name) is algorithm_class:
+                    return name
+        except TuneError:
+            continue
+    return None
+
+
 def trial_resources(experiment: Experiment) -> dict[str, float]:
     """What one trial of ``experiment`` asks Ray for (``{"CPU": 3.0}``...): the algorithm's own
     ``default_resource_request`` of the first grid point."""

@@ -1,0 +1,30 @@
+# MFPPO (mean-field PPO: each module's own advantage, its critic also sees the mean of its
+# neighbours' observations and actions) on the default task of FreeformReconfig-v0: 12 modules
+# reconfigure from a line into an L, with the PPO settings of the AltruismPPO example.
+# The Python twin is line_to_L.py; a test checks that both build the same config.
+#
+#   rllib-altruism train file tuned_examples/mfppo/line_to_L.yaml
+#
+# Stops at a mean episode congruence of 0.9 or after one hour of training (2-CPU machine).
+mfppo_line_to_L:
+  run: MFPPO
+  env: FreeformReconfig-v0
+  stop:
+    env_runners/congruence: 0.9
+    time_total_s: 3600
+  config:
+    env_config:
+      num_modules: 12
+      pair: line_to_L
+      max_steps: 120                  # the farthest module arrives well within 120 steps
+    num_env_runners: 1                # one CPU samples, the other learns
+    train_batch_size_per_learner: 4000  # env steps per iteration (x 12 modules = rows)
+    minibatch_size: 2000
+    num_epochs: 6
+    lr: 0.0003
+    gamma: 0.99
+    lambda: 0.95
+    model_config: {fcnet_hiddens: [128, 128]}
+  checkpoint_config:
+    checkpoint_frequency: 10
+    num_to_keep: 3
