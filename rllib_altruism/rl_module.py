@@ -149,8 +149,16 @@ class AltruismTorchRLModule(DefaultPPOTorchRLModule):
             return self.encoder.critic_encoder(batch)[ENCODER_OUT]
         return self.encoder(batch)[ENCODER_OUT][CRITIC]
 
-    def compute_value_streams(self, batch: dict[str, Any], embeddings: Any = None) -> dict:
+    def compute_value_streams(
+        self, batch: dict[str, Any], embeddings: Any = None, *, include_own: bool = True
+    ) -> dict:
         """Values of the own (and, with the extra heads, mean-field and global) streams.
+
+        Args:
+            batch: The batch (needs the critic's inputs).
+            embeddings: The critic embedding, if already computed (`forward_train`'s
+                ``Columns.EMBEDDINGS``); else computed from `batch`.
+            include_own: Also evaluate PPO's own value head (the loss has it already).
 
         Returns:
             ``{VALUE_OWN: (B,), VALUE_MEAN_FIELD: (B,), VALUE_GLOBAL: (B,)}``; the last two
@@ -158,7 +166,7 @@ class AltruismTorchRLModule(DefaultPPOTorchRLModule):
         """
         if embeddings is None:
             embeddings = self.compute_critic_embeddings(batch)
-        streams = {VALUE_OWN: self.vf(embeddings).squeeze(-1)}
+        streams = {VALUE_OWN: self.vf(embeddings).squeeze(-1)} if include_own else {}
         if self.has_neighbour_value_heads:
             streams[VALUE_MEAN_FIELD] = self.vf_mean_field(embeddings).squeeze(-1)
             streams[VALUE_GLOBAL] = self.vf_global(embeddings).squeeze(-1)

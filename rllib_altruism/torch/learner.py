@@ -82,7 +82,9 @@ class AltruismTorchLearner(AltruismLearner, PPOTorchLearner):
         if not getattr(module, "has_neighbour_value_heads", False):
             return total_loss
         masked_mean = _masked_mean_fn(batch)
-        streams = module.compute_value_streams(batch, embeddings=fwd_out[Columns.EMBEDDINGS])
+        streams = module.compute_value_streams(
+            batch, embeddings=fwd_out[Columns.EMBEDDINGS], include_own=False
+        )
 
         def clipped_squared_error(values, targets):
             return torch.clamp(torch.pow(values - targets, 2.0), 0, config.vf_clip_param)
