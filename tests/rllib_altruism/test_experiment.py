@@ -16,6 +16,7 @@ from rllib_altruism.experiment import (
     ExperimentFileError,
     Overrides,
     deep_merge,
+    experiment_from_config,
     load_experiment_file,
 )
 
@@ -520,3 +521,58 @@ def test_error_object_carries_its_parts(tmp_path):
     error = raised.value
     assert (error.source, error.key_path, error.line) == (str(path), "tiny.config.lrr", 9)
     assert str(error).startswith(f"{path}:9: tiny.config.lrr: unknown setting")
+
+
+# ---------------------------------------------------------------------------------------------
+# Python configs (the tuned-example scripts)
+# ---------------------------------------------------------------------------------------------
+
+
+def tiny_ppo_config():
+    from ray.rllib.algorithms.ppo import PPOConfig
+
+    return (
+        PPOConfig()
+        .environment("CartPole-v1", env_config={"a": {"b": 1}})
+        .training(train_batch_size_per_learner=64, minibatch_size=32, num_epochs=1)
+    )
+
+
+def test_python_config_becomes_the_experiment_tune_would_run():
+    config = tiny_ppo_config()
+    experiment = experiment_from_config(
+        config, {"training_iteration": 2}, name="script_exp", source="script.py"
+    )
+    assert (experiment.run, experiment.env) == ("PPO", "CartPole-v1")
+    # What the trial's algorithm builds from it, as Tune hands it over:
+    rebuilt = type(config)().update_from_dict(experiment.config)
+    assert rebuilt.train_batch_size_per_learner == 64
+    assert rebuilt.env_config == {"a": {"b": 1}}
+    assert experiment.checkpoint_config == {"checkpoint_at_end": True}
+    assert config.train_batch_size_per_learner == 64, "the caller's config must not change"
+
+
+def test_python_config_overrides_are_checked_and_deep_merged():
+    overrides = Overrides(
+        stop={"training_iteration": 1}, config={"num_epochs": 2, "env_config": {"a": {"c": 2}}}
+    )
+    experiment = experiment_from_config(
+        tiny_ppo_config(), {"x": 1}, name="s", source="script.py", overrides=overrides
+    )
+    assert experiment.stop == {"training_iteration": 1}
+    assert experiment.config["num_epochs"] == 2
+    assert experiment.config["env_config"] == {"a": {"b": 1, "c": 2}}
+
+    with pytest.raises(ExperimentFileError) as raised:
+        experiment_from_config(
+            tiny_ppo_config(), {}, name="s", source="script.py",
+            overrides=Overrides(config={"lrr": 1}),
+        )  # fmt: skip
+    assert str(raised.value).startswith("--config: s.config.lrr: unknown setting of PPOConfig")
+
+
+def test_python_config_rllib_refuses_names_the_script():
+    config = tiny_ppo_config().training(minibatch_size=128)
+    with pytest.raises(ExperimentFileError) as raised:
+        experiment_from_config(config, {}, name="s", source="script.py")
+    assert str(raised.value).startswith("script.py: s.config: RLlib refuses it: `minibatch_size`")
