@@ -160,7 +160,14 @@ class AltruismAdvantages(ConnectorV2):
 
         alpha = lcf = None
         if self.mix == MIX_ALTRUISM:
-            alpha = module.get_alpha()[column(ROBOT_MODULE_INDEX).astype(np.int64)]
+            all_alpha = module.get_alpha()
+            index = column(ROBOT_MODULE_INDEX).astype(np.int64)
+            if index.size and index.max() >= len(all_alpha):
+                raise ValueError(
+                    f"robot module id {index.max()} has no alpha: the module holds "
+                    f"{len(all_alpha)}; set env_config['num_modules'] to the env's size"
+                )
+            alpha = all_alpha[index]
         elif self.mix == MIX_COORDINATED:
             lcf = self.sample_lcf_radians(module, episode_lens, len(own))
             results[LCF_RADIANS] = lcf
