@@ -29,6 +29,10 @@ Choices (where the old command was silent or where Ray changed since):
   name of their replacement rather than silently mapped.
 * ``checkpoint_config.checkpoint_at_end`` defaults to true, so every run leaves a checkpoint for
   ``rllib-altruism evaluate``.
+* ``model_config`` (a read-only property of AlgorithmConfig, which RLlib's own
+  ``update_from_dict`` cannot set) is passed on as its backing attribute ``_model_config``.
+* A tuned-example script's ``AlgorithmConfig`` goes through :func:`experiment_from_config`:
+  the same checks where the file format could say the same thing.
 * The type a config key accepts comes from its default in the algorithm's default config,
   widened by the annotation of the config-builder argument of the same name (so ``lr`` takes a
   schedule list and ``evaluation_duration`` takes ``"auto"``). ``null`` is always accepted: RLlib
@@ -54,8 +58,6 @@ from typing import Any
 
 import yaml
 
-# The keys an entry of the file may hold, with what each must be. `run` is the only required
-# one; `env` may also be given as `config.env`.
 #: Old ``rllib train`` / Tune keys and the key that replaced each, for a helpful refusal.
 RENAMED_ENTRY_KEYS = {
     "checkpoint_freq": "checkpoint_config.checkpoint_frequency",
@@ -73,11 +75,8 @@ ENV_CONFIG_TARGETS = {"FreeformReconfig-v0": "freeform_reconfig:parallel_env"}
 # resolves from a "module.Class" string (see AlgorithmConfig.update_from_dict).
 _CLASS_PATH_CONFIG_KEYS = frozenset({"callbacks_class", "sample_collector"})
 
-# RLlib marks removed settings with this sentinel as their default.
-try:
-    from ray._common.deprecation import DEPRECATED_VALUE as _DEPRECATED_VALUE
-except ImportError:  # older layouts of Ray
-    from ray.rllib.utils.deprecation import DEPRECATED_VALUE as _DEPRECATED_VALUE
+# RLlib marks removed settings with this sentinel (the int -1) as their default.
+from ray._common.deprecation import DEPRECATED_VALUE as _DEPRECATED_VALUE  # noqa: E402
 
 _GRID_SEARCH = "grid_search"
 
@@ -107,6 +106,10 @@ class ExperimentFileError(ValueError):
         return f"{where}: {self.fault}"
 
 
+def _accepts(tags: set[str], words: str) -> dict[str, Any]:
+    return {"accepts": frozenset(tags), "words": words}
+
+
 @dataclass
 class ExperimentEntry:
     """Typed twin of one entry of an experiment file; its fields are exactly the keys allowed.
@@ -123,15 +126,29 @@ class ExperimentEntry:
         time_budget_s: Wall-clock budget of the whole experiment in seconds; None for no limit.
     """
 
-    run: str
-    env: str | None = None
-    stop: dict[str, float] = field(default_factory=dict)
-    config: dict[str, Any] = field(default_factory=dict)
-    checkpoint_config: dict[str, Any] = field(default_factory=dict)
-    num_samples: int = 1
-    storage_path: str | None = None
-    max_failures: int = 0
-    time_budget_s: float | None = None
+    # Each field's metadata says which YAML values it accepts (see `_value_tags`), in words
+    # for the error message: the file is checked against these before the dataclass is built.
+    run: str = field(metadata=_accepts({"str"}, "the algorithm's name"))
+    env: str | None = field(default=None, metadata=_accepts({"str", "none"}, "an env name"))
+    stop: dict[str, float] = field(
+        default_factory=dict,
+        metadata=_accepts({"dict"}, "a mapping from metric names to thresholds"),
+    )
+    config: dict[str, Any] = field(
+        default_factory=dict, metadata=_accepts({"dict", "none"}, "a mapping of settings")
+    )
+    checkpoint_config: dict[str, Any] = field(
+        default_factory=dict,
+        metadata=_accepts({"dict", "none"}, "a mapping of CheckpointConfig fields"),
+    )
+    num_samples: int = field(default=1, metadata=_accepts({"int"}, "a whole number"))
+    storage_path: str | None = field(
+        default=None, metadata=_accepts({"str", "none"}, "a folder path or URI")
+    )
+    max_failures: int = field(default=0, metadata=_accepts({"int"}, "a whole number"))
+    time_budget_s: float | None = field(
+        default=None, metadata=_accepts({"number", "none"}, "a number of seconds")
+    )
 
 
 @dataclass
@@ -376,21 +393,10 @@ class _Checker:
             raise self.fail((name, key), f"unknown experiment key{_did_you_mean(key, fields)}")
         if "run" not in raw_entry:
             raise self.fail((name,), "missing required key 'run' (the algorithm's name)")
-        expected = {
-            "run": ({"str"}, "the algorithm's name"),
-            "env": ({"str", "none"}, "an env name"),
-            "stop": ({"dict"}, "a mapping from metric names to thresholds"),
-            "config": ({"dict", "none"}, "a mapping of algorithm settings"),
-            "checkpoint_config": ({"dict", "none"}, "a mapping of CheckpointConfig fields"),
-            "num_samples": ({"int"}, "a whole number"),
-            "storage_path": ({"str", "none"}, "a folder path or URI"),
-            "max_failures": ({"int"}, "a whole number"),
-            "time_budget_s": ({"number", "none"}, "a number of seconds"),
-        }
         for key, value in raw_entry.items():
-            tags, words = expected[key]
-            if not _value_tags(value) & tags:
-                raise self.fail((name, key), f"must be {words}, got {_describe(value)}")
+            metadata = fields[key].metadata
+            if not _value_tags(value) & metadata["accepts"]:
+                raise self.fail((name, key), f"must be {metadata['words']}, got {_describe(value)}")
         values = dict(raw_entry)
         for key in ("config", "checkpoint_config"):
             if values.get(key) is None:
@@ -489,16 +495,16 @@ class _Checker:
     def config_value(self, path: tuple, attribute: str, value: Any, spec, default_config) -> None:
         if value is None:
             return
-        if spec.accepts is None:
-            pass  # default None and no usable annotation: anything goes, validate() decides
-        elif "object" in spec.accepts:
+        # No spec: default None and no usable annotation; anything goes, validate() decides.
+        fits = spec.accepts is None or bool(_value_tags(value) & spec.accepts)
+        if not fits and "object" in spec.accepts:
             if not (isinstance(value, str) and attribute in _CLASS_PATH_CONFIG_KEYS):
                 raise self.fail(
                     path,
                     f"takes a Python object ({spec.default_words}); an experiment file cannot "
                     f"hold one, set it from a Python script instead",
                 )
-        elif not _value_tags(value) & spec.accepts:
+        elif not fits:
             raise self.fail(
                 path, f"expected {_describe_tags(spec.accepts)}, got {_describe(value)}"
             )
@@ -822,11 +828,11 @@ class _ValueSpec:
             accepts = {"dict"}
         elif default is None or default is inspect.Parameter.empty:
             return cls(accepts=_tags_from_annotation(text), default_words="None")
+        elif dataclasses.is_dataclass(default) and not inspect.isclass(default):
+            accepts = {"dict", "object"}  # RLlib takes the dataclass or a dict of its fields
         elif inspect.isclass(default) or callable(default):
             accepts = {"object"}
             words = f"default {getattr(default, '__qualname__', words)}"
-        elif dataclasses.is_dataclass(default):
-            accepts = {"dict", "object"}
         else:
             return cls(accepts=None, default_words=words)
         return cls(accepts=frozenset(accepts), default_words=words)

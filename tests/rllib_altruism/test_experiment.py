@@ -576,3 +576,14 @@ def test_python_config_rllib_refuses_names_the_script():
     with pytest.raises(ExperimentFileError) as raised:
         experiment_from_config(config, {}, name="s", source="script.py")
     assert str(raised.value).startswith("script.py: s.config: RLlib refuses it: `minibatch_size`")
+
+
+def test_callbacks_may_be_a_class_path(tmp_path):
+    text = TINY_PPO + "    callbacks: ray.rllib.callbacks.callbacks.RLlibCallback\n"
+    (experiment,) = load_experiment_file(write(tmp_path, text))
+    assert experiment.config["callbacks"] == "ray.rllib.callbacks.callbacks.RLlibCallback"
+
+
+def test_callbacks_class_path_that_does_not_resolve(tmp_path, capsys):
+    path = write(tmp_path, TINY_PPO + "    callbacks: no_such_package.Callbacks\n")
+    assert_one_line_fault(capsys, path, "tiny.config: RLlib refuses it:", "no_such_package")
