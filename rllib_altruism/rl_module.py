@@ -179,9 +179,7 @@ class AltruismTorchRLModule(DefaultPPOTorchRLModule):
         return dist.logp(batch[Columns.ACTIONS])
 
     def _neighbour_aware_embeddings(self, batch: dict[str, Any]) -> Any:
-        critic_input = torch.cat(
-            [batch[Columns.OBS], batch[NEIGHBOUR_MEAN_OBS_ACTIONS]], dim=-1
-        )
+        critic_input = torch.cat([batch[Columns.OBS], batch[NEIGHBOUR_MEAN_OBS_ACTIONS]], dim=-1)
         return self.neighbour_aware_critic_encoder({Columns.OBS: critic_input})[ENCODER_OUT]
 
     @override(DefaultPPOTorchRLModule)

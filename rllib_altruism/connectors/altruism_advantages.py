@@ -107,9 +107,7 @@ class AltruismAdvantages(ConnectorV2):
             episode_lens = [len(e) for e in sa_episodes if e.module_id in (None, module_id)]
             results = self.compute_module_advantages(module, module_batch, episode_lens)
             device = module_batch[Columns.OBS].device
-            module_batch.update(
-                {k: torch.from_numpy(v).to(device) for k, v in results.items()}
-            )
+            module_batch.update({k: torch.from_numpy(v).to(device) for k, v in results.items()})
         return batch
 
     def compute_module_advantages(

@@ -115,8 +115,9 @@ def make_episode(rng, length: int, terminated: bool, own_scale=5.0, mf_scale=0.2
     observations = [
         {a: rng.normal(size=4).astype(np.float32) for a in AGENTS} for _ in range(length + 1)
     ]
-    actions = [{a: rng.uniform(-1, 1, size=2).astype(np.float32) for a in AGENTS}
-               for _ in range(length)]
+    actions = [
+        {a: rng.uniform(-1, 1, size=2).astype(np.float32) for a in AGENTS} for _ in range(length)
+    ]
     rewards, infos = [], [{a: {} for a in AGENTS}]
     for _ in range(length):
         step_rewards = {a: float(rng.normal() * own_scale) for a in AGENTS}
@@ -125,9 +126,7 @@ def make_episode(rng, length: int, terminated: bool, own_scale=5.0, mf_scale=0.2
         infos.append(
             {
                 a: {
-                    "mean_field_reward": (
-                        float(rng.normal() * mf_scale) if NEIGHBOURS[a] else 0.0
-                    ),
+                    "mean_field_reward": (float(rng.normal() * mf_scale) if NEIGHBOURS[a] else 0.0),
                     "global_reward": global_reward,
                     "neighbours": NEIGHBOURS[a],
                 }
