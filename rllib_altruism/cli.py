@@ -13,6 +13,9 @@ Ray: without ``--address`` a new local Ray starts, reachable from this machine o
 the dashboard off (see :func:`start_local_ray`); it never attaches to a running cluster by
 itself (not through ``RAY_ADDRESS`` either). ``--address`` is the only way to reach one.
 When Ray already runs in this process (a notebook, a test session), that Ray is used.
+
+The tuned-example scripts end in :func:`run_script`, which gives a Python ``AlgorithmConfig``
+the same checks, options and output as a file entry.
 """
 
 from __future__ import annotations
@@ -210,6 +213,8 @@ def run_experiments(
     import ray
 
     started_here = not ray.is_initialized()
+    if not started_here and address:
+        _print_warning(f"Ray already runs in this process; --address {address} is not used")
     if started_here:
         try:
             if address:
