@@ -30,6 +30,7 @@ from freeform_reconfig.policies import RandomPolicy, scripted_policy
 import rllib_altruism
 from rllib_altruism import AltruismPPOConfig, CoPOConfig, IPPOConfig, MFPPOConfig
 from rllib_altruism.callbacks import CONFLICT_RATE, CONGRUENCE, SUCCESS
+from rllib_altruism.cli import start_local_ray
 
 ALGORITHMS = {
     "AltruismPPO": AltruismPPOConfig,
@@ -168,7 +169,7 @@ def main(argv=None) -> dict:
     def save(*_):
         json_path.write_text(json.dumps(result, indent=1))
 
-    ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1")
+    start_local_ray(num_cpus=2)
     try:
         for pair in args.pairs:
             max_steps = MAX_STEPS.get(pair, DEFAULT_MAX_STEPS)

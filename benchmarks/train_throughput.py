@@ -23,6 +23,7 @@ import torch
 
 import rllib_altruism
 from rllib_altruism import AltruismPPOConfig, CoPOConfig, IPPOConfig, MFPPOConfig
+from rllib_altruism.cli import start_local_ray
 
 ALGORITHMS = {
     "IPPO": IPPOConfig,
@@ -63,7 +64,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)
     num_modules = 12
 
-    ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1")
+    start_local_ray(num_cpus=2)
     algorithms = {
         name: build(
             cls, batch=args.batch, num_modules=num_modules, max_steps=args.max_steps, seed=args.seed
