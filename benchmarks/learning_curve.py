@@ -48,6 +48,7 @@ TRAIN_BATCH = 4000  # env steps per iteration (x 12 modules = rows per update)
 MINIBATCH = 2000
 EPOCHS = 6
 LEARNING_RATE = 3e-4
+HIDDEN_LAYERS = [128, 128]
 
 
 def floor_levels(pair: str, max_steps: int, seed: int) -> dict[str, dict[str, float]]:
@@ -78,6 +79,7 @@ def train_curve(algorithm_name, pair, max_steps, minutes, seed, on_iteration) ->
             num_epochs=EPOCHS,
             lr=LEARNING_RATE,
         )
+        .rl_module(model_config={"fcnet_hiddens": HIDDEN_LAYERS})
         .debugging(seed=seed)
     )
     algorithm = config.build_algo()
@@ -160,6 +162,7 @@ def main(argv=None) -> dict:
             "minibatch_size": MINIBATCH,
             "num_epochs": EPOCHS,
             "lr": LEARNING_RATE,
+            "fcnet_hiddens": HIDDEN_LAYERS,
             "num_env_runners": 1,
             "alpha": "fixed (AltruismPPO default initial alpha, no meta step)",
         },
