@@ -24,6 +24,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+import numpy as np
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.algorithms.ppo import PPO, PPOConfig
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
@@ -256,9 +257,70 @@ class AltruismPPOConfig(PPOConfig):
 
 
 class AltruismPPO(PPO):
-    """PPO's training step; the differences live in the learner, connectors and module."""
+    """PPO's training step; the differences live in the learner, connectors and module.
+
+    `get_alpha` / `set_alpha` read and overwrite the altruism factors of a running algorithm
+    (for an outer loop such as Tune's population-based training, which must change alpha
+    after restoring a checkpoint: the restored module state would override `initial_alpha`).
+    """
 
     @classmethod
     @override(PPO)
     def get_default_config(cls) -> AlgorithmConfig:
         return AltruismPPOConfig()
+
+    @override(PPO)
+    def restore_from_path(self, path, *args, **kwargs) -> None:
+        super().restore_from_path(path, *args, **kwargs)
+        # RLlib's own post-restore weight sync to remote EnvRunners is fire-and-forget and
+        # can be dropped while an earlier sync is still in flight; push the restored alpha
+        # with a blocking call so the next episodes are sampled with it.
+        if self.learner_group is not None:
+            self._set_alpha_everywhere(self.get_alpha())
+
+    def get_alpha(self) -> np.ndarray:
+        """The shared policy's alpha vector (indexed by robot module id), from the Learner."""
+        results = self.learner_group.foreach_learner(
+            lambda learner: learner.module[SHARED_POLICY_ID].unwrapped().get_alpha()
+        )
+        return next(iter(results)).get()
+
+    def set_alpha(self, alpha: float | Mapping[int | str, float] | Any) -> None:
+        """Overwrites alpha on every Learner and every EnvRunner at once.
+
+        Args:
+            alpha: One number for all modules, a dict from module id to alpha (the others
+                keep theirs), or a sequence of N values. Each must lie in `alpha_bounds`.
+        """
+        current = self.get_alpha()
+        if isinstance(alpha, Mapping):
+            vector = current.copy()
+            for key, value in alpha.items():
+                index = key if isinstance(key, int) else robot_module_index(key)
+                if not 0 <= index < len(vector):
+                    raise ValueError(f"alpha names unknown module id {key!r}")
+                vector[index] = value
+        else:
+            vector = np.broadcast_to(np.asarray(alpha, dtype=np.float32), current.shape)
+        low, high = self.config.alpha_bounds
+        if np.any(vector < low) or np.any(vector > high):
+            raise ValueError(f"alpha {vector.tolist()!r} is outside alpha_bounds {(low, high)!r}")
+        self._set_alpha_everywhere(np.array(vector, dtype=np.float32))
+
+    def _set_alpha_everywhere(self, vector: np.ndarray) -> None:
+        self.learner_group.foreach_learner(
+            lambda learner: learner.module[SHARED_POLICY_ID].unwrapped().set_alpha(vector)
+        )
+        # Straight to the EnvRunners' modules: a weight sync would skip them, because they
+        # only accept weights newer (by update count) than the ones they hold.
+        for group in (self.env_runner_group, getattr(self, "eval_env_runner_group", None)):
+            if group is not None:
+                group.foreach_env_runner(
+                    lambda runner: _set_env_runner_alpha(runner, vector), local_env_runner=True
+                )
+
+
+def _set_env_runner_alpha(env_runner: Any, alpha: np.ndarray) -> None:
+    # A local EnvRunner beside remote ones may hold no module at all.
+    if getattr(env_runner, "module", None) is not None:
+        env_runner.module[SHARED_POLICY_ID].unwrapped().set_alpha(alpha)

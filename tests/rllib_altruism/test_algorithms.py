@@ -65,6 +65,14 @@ def learner_alpha(algo) -> np.ndarray:
     )[0]
 
 
+def remote_alpha_of(algo) -> np.ndarray:
+    """alpha as the (single) remote EnvRunner's module holds it."""
+    (alpha,) = algo.env_runner_group.foreach_env_runner(
+        lambda runner: runner.module[SHARED_POLICY_ID].get_alpha(), local_env_runner=False
+    )
+    return alpha
+
+
 def train(algo, iterations=2):
     result = None
     for _ in range(iterations):
@@ -138,17 +146,22 @@ def test_alpha_reaches_remote_env_runners_and_survives_a_checkpoint(ray_session,
             algo, lambda learner: learner.module[SHARED_POLICY_ID].unwrapped().set_alpha(chosen)
         )
         algo.train()  # ends with PPO's weight sync to the EnvRunners
-        remote_alpha = algo.env_runner_group.foreach_env_runner(
-            lambda runner: runner.module[SHARED_POLICY_ID].get_alpha(), local_env_runner=False
-        )
-        assert len(remote_alpha) == 1
-        np.testing.assert_allclose(remote_alpha[0], chosen)
+        np.testing.assert_allclose(remote_alpha_of(algo), chosen)
+
+        # The public setter: learners and remote EnvRunners at once, no training step.
+        algo.set_alpha({"module_2": -0.4})
+        chosen[2] = -0.4
+        np.testing.assert_allclose(algo.get_alpha(), chosen)
+        np.testing.assert_allclose(remote_alpha_of(algo), chosen)
+        with pytest.raises(ValueError, match="outside alpha_bounds"):
+            algo.set_alpha(0.99)
 
         algo.save_to_path(tmp_path / "checkpoint")
         algo.stop()
         restored = Algorithm.from_checkpoint(tmp_path / "checkpoint")
         assert isinstance(restored, AltruismPPO)
         np.testing.assert_allclose(learner_alpha(restored), chosen)
+        np.testing.assert_allclose(remote_alpha_of(restored), chosen)
     finally:
         algo.stop()
         if restored is not None:
