@@ -21,13 +21,13 @@ import platform
 import time
 from pathlib import Path
 
-import freeform_reconfig
 import numpy as np
 import ray
 import torch
-from freeform_reconfig.policies import RandomPolicy, scripted_policy
 
+import freeform_reconfig
 import rllib_altruism
+from freeform_reconfig.policies import RandomPolicy, scripted_policy
 from rllib_altruism import AltruismPPOConfig, CoPOConfig, IPPOConfig, MFPPOConfig
 from rllib_altruism.callbacks import CONFLICT_RATE, CONGRUENCE, SUCCESS
 from rllib_altruism.cli import start_local_ray

@@ -15,7 +15,10 @@ FRAME_EVERY = 3  # keep the GIF small: every third step
 HOLD_LAST = 10  # frames to linger on the final configuration
 
 
-def main(path=Path(__file__).with_name("reconfiguration.gif")):
+PICTURE = Path(__file__).with_name("reconfiguration.gif")
+
+
+def main(path=PICTURE):
     env = freeform_reconfig.parallel_env(pair="line_to_T", render_mode="rgb_array", max_steps=150)
     observations, _ = env.reset(seed=0)
     frames = [env.render()]

@@ -7,9 +7,10 @@ argument PettingZoo no longer takes, so this thin adapter forwards the parallel 
 
 from __future__ import annotations
 
-import freeform_reconfig
 import gymnasium as gym
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
+
+import freeform_reconfig
 
 ENV_NAME = freeform_reconfig.ENV_NAME
 

@@ -2,11 +2,12 @@
 
 import functools
 
-import freeform_reconfig
 import numpy as np
 import pettingzoo
 import pytest
 from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test, render_test
+
+import freeform_reconfig
 
 PAIRS_UNDER_TEST = ["line_to_hook", "line_to_L", "blob_to_line"]
 

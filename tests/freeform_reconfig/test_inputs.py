@@ -2,9 +2,10 @@
 
 import json
 
-import freeform_reconfig
 import numpy as np
 import pytest
+
+import freeform_reconfig
 from freeform_reconfig import Configuration, load_pairs_file, write_pairs_file
 from freeform_reconfig.configuration import bond_matrix, is_connected
 from freeform_reconfig.library import PAIRS, SHAPES, random_configuration, shape

@@ -1,8 +1,9 @@
 """Congruence, topological congruence and reward eq. (1) on hand-computed cases."""
 
-import freeform_reconfig
 import numpy as np
 import pytest
+
+import freeform_reconfig
 from freeform_reconfig.library import shape
 from freeform_reconfig.metrics import congruence, kabsch
 from freeform_reconfig.rewards import (

@@ -1,9 +1,10 @@
 """Frames show the state; episodes are written as GIFs."""
 
-import freeform_reconfig
 import imageio.v3 as iio
 import numpy as np
 import pytest
+
+import freeform_reconfig
 from freeform_reconfig.render import COLOURS, record_episode
 
 

@@ -1,12 +1,13 @@
 """The simulator's invariants under long random rollouts, and hand-built conflict scenes."""
 
-import freeform_reconfig
 import numpy as np
 import pytest
+from scipy.spatial.distance import pdist
+
+import freeform_reconfig
 from freeform_reconfig.configuration import MIN_CENTRE_DISTANCE, bond_matrix, is_connected
 from freeform_reconfig.policies import RandomPolicy, greedy_policy, scripted_policy
 from freeform_reconfig.world import MAX_STEP_DISTANCE, World
-from scipy.spatial.distance import pdist
 
 ROLLOUTS = [
     ({"pair": "zigzag_to_line"}, "random"),
