@@ -57,6 +57,7 @@ NEIGHBOUR_SIGNALS = (NEIGHBOUR_SIGNAL_MEAN_FIELD, NEIGHBOUR_SIGNAL_GLOBAL)
 DEFAULT_INITIAL_ALPHA = 0.5
 # Strictly inside (-1, 1) with a margin, so a meta step can never reach pure (anti-)altruism.
 DEFAULT_ALPHA_BOUNDS = (-0.95, 0.95)
+DEFAULT_ROLLOUT_FRAGMENT_LENGTH = 200
 # One Adam step per training iteration; Adam makes the step ~lr whatever the gradient's scale.
 DEFAULT_META_LR = 0.01
 
@@ -105,6 +106,12 @@ class AltruismPPOConfig(PPOConfig):
         self.initial_lcf_std = 0.1
 
         self.multi_agent(policies={SHARED_POLICY_ID}, policy_mapping_fn=map_to_shared_policy)
+        # Sample in short fragments. RLlib 2.60's MultiAgentEnvRunner numpy-izes every episode
+        # finished so far in a `sample()` call on every env step, so a call's cost grows with
+        # the square of its finished episodes: once a policy solves a pair in ~15 steps, one
+        # 4000-step call holds ~250 episodes and sampling slows to a crawl. 200-step fragments
+        # keep that term negligible; RLlib still gathers the full train batch.
+        self.rollout_fragment_length = DEFAULT_ROLLOUT_FRAGMENT_LENGTH
         # The env's episode metrics and alpha in every result (replace to log other things;
         # chain `AltruismMetricsCallback` in a list to keep them).
         self.callbacks(AltruismMetricsCallback)
