@@ -2,8 +2,10 @@
 
 import numpy as np
 import pytest
+from scipy.spatial.distance import pdist
 
 import freeform_reconfig
+from freeform_reconfig.configuration import MIN_CENTRE_DISTANCE
 from freeform_reconfig.library import shape
 from freeform_reconfig.metrics import congruence, kabsch
 from freeform_reconfig.rewards import (
@@ -144,3 +146,29 @@ def test_congruence_termination_stops_at_the_threshold():
         _, _, terminations, truncations, infos = env.step(actions)
     assert all(terminations.values()) and not any(truncations.values())
     assert np.mean(env.done_mask) == pytest.approx(11 / 12)
+
+
+@pytest.mark.parametrize("name", ["L", "T", "U", "ring", "blob", "zigzag", "stairs"])
+def test_any_single_misplaced_module_costs_exactly_one_twelfth(name):
+    target = shape(name)
+    rng = np.random.default_rng(7)
+    checked = 0
+    while checked < 12:
+        positions = target.positions.copy()
+        module = rng.integers(12)
+        positions[module] += rng.uniform(-5, 5, 2)
+        clear_of_slots = np.linalg.norm(target.positions - positions[module], axis=1).min() > 0.6
+        if not clear_of_slots or pdist(positions).min() < MIN_CENTRE_DISTANCE:
+            continue
+        moved = _rigid(positions, rng.uniform(0, 2 * np.pi), rng.uniform(-9, 9, 2))
+        assert congruence(moved, target).congruence == pytest.approx(11 / 12), (module, positions)
+        checked += 1
+
+
+def test_a_misplaced_module_beside_the_chain_does_not_shift_the_others():
+    # module 11 of the L rests at (7, 1), touching the base: a squared-distance assignment
+    # would rather slide the column's modules one slot along than leave slot (8, 3) empty
+    target = shape("L")
+    positions = target.positions.copy()
+    positions[11] = [7.0, 1.0]
+    assert congruence(positions, target).congruence == pytest.approx(11 / 12)
