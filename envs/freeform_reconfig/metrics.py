@@ -31,6 +31,8 @@ CONGRUENCE_TOLERANCE = 0.25
 # then almost surely among them.
 ANCHORS = 6
 PARTNERS = 3
+# Grid of start rotations always tried as well.
+FALLBACK_ROTATIONS = 12
 # At most this many hypotheses are scored (only large configurations have more).
 MAX_HYPOTHESES = 4096
 # Hypotheses refined by ICP, best-scored first.
@@ -95,6 +97,13 @@ def _hypotheses(points: np.ndarray, slots: np.ndarray, tolerance: float):
         rotation = np.stack([np.stack([c, -sn], -1), np.stack([sn, c], -1)], -2)  # (H, 2, 2)
         rotations.append(rotation)
         translations.append(points[a] - np.einsum("hij,hj->hi", rotation, slots[s]))
+    # Fallback starts for shapes too unlike for any pair to match (a stretched line against
+    # a blob): a grid of rotations, centred by medians (one far module barely moves them).
+    angles = 2 * np.pi * np.arange(FALLBACK_ROTATIONS) / FALLBACK_ROTATIONS
+    c, sn = np.cos(angles), np.sin(angles)
+    grid = np.stack([np.stack([c, -sn], -1), np.stack([sn, c], -1)], -2)
+    rotations.append(grid)
+    translations.append(np.median(points, axis=0) - np.median(slots @ grid.transpose(0, 2, 1), 1))
     return np.concatenate(rotations), np.concatenate(translations)
 
 

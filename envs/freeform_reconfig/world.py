@@ -24,10 +24,11 @@ from dataclasses import dataclass
 import numpy as np
 import pymunk
 import pymunk.batch
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .configuration import (
     BOND_DISTANCE,
-    CONTACT_DISTANCE,
     MODULE_RADIUS,
     is_connected,
     reachable,
@@ -48,6 +49,10 @@ SUBSTEP_SECONDS = STEP_SECONDS / SUBSTEPS
 # "collision" is; touching neighbours stay out of pymunk's contacts.
 COLLISION_MARGIN = 0.01
 MODULE_COLLISION_TYPE = 1
+# Distances that differ by less than this are equal (rolling keeps the pivot distance).
+ROUNDING_SLACK = 1e-9
+# Centre distance below which two disks' collision shapes overlap.
+PENETRATION_DISTANCE = 2 * (MODULE_RADIUS - COLLISION_MARGIN)
 
 
 @dataclass
@@ -185,15 +190,35 @@ class World:
             self._contacts.clear()
             self.space.step(SUBSTEP_SECONDS)
             if self._contacts:
-                in_contact = np.zeros(self.num_modules, dtype=bool)
-                in_contact[np.asarray(self._contacts).ravel()] = True
-                blocked = in_contact[movers] & rolling
+                blocked = self._closing_contacts(movers, rolling, current, goal)
                 self._stop(movers, blocked, rolling, current, goal, collisions)
             current[rolling] = goal[rolling]
             if not rolling.any():
                 break
         self._set_velocities(np.zeros_like(velocities))
         self.positions[movers] = current
+
+    def _closing_contacts(self, movers, rolling, current, goal) -> np.ndarray:
+        """Per mover: it is rolling and this substep took it deeper into a contact.
+
+        A pair may already sit a little inside the collision margin (valid configurations
+        allow overlap down to MIN_CENTRE_DISTANCE); rolling along or away from such a
+        neighbour is no collision, only approaching it is.
+        """
+        before = self.positions.copy()
+        before[movers] = current
+        after = before.copy()
+        after[movers[rolling]] = goal[rolling]
+        pairs = np.asarray(self._contacts)
+        first, second = pairs[:, 0], pairs[:, 1]
+        # (rolling around a pivot keeps the distance, up to rounding: hence the slack)
+        closing = (
+            np.linalg.norm(after[first] - after[second], axis=1)
+            < np.linalg.norm(before[first] - before[second], axis=1) - ROUNDING_SLACK
+        )
+        culprits = np.zeros(self.num_modules, dtype=bool)
+        culprits[first[closing]] = culprits[second[closing]] = True
+        return culprits[movers] & rolling
 
     def _set_velocities(self, velocities: np.ndarray) -> None:
         # one batched call instead of a Python attribute write per body; pymunk applies the
@@ -219,35 +244,38 @@ class World:
                 self.bodies[movers[k]].position = (current[k, 0], current[k, 1])
             gaps = np.linalg.norm(positions[rolling][:, None] - positions[~rolling][None], axis=-1)
             landed_on = np.zeros_like(blocked)
-            landed_on[rolling] = (gaps < CONTACT_DISTANCE - 2 * COLLISION_MARGIN).any(axis=1)
+            landed_on[rolling] = (gaps < PENETRATION_DISTANCE).any(axis=1)
             blocked = landed_on
 
     def _undo_breaks(self, movers, start_positions, old_adjacency, breaks) -> None:
-        """Put back movers until the structure is connected again; count the break on them."""
+        """Put back the movers that split the structure, until it is whole; blame them.
+
+        A mover split it when it lost a bond whose two ends now lie in different parts
+        (a mover that lost a bond but stays attached did nothing wrong and keeps its move).
+        Putting one back can cut a bond a still-moved module made with it, or land it on a
+        mover that took its old place (that one goes back too), so both checks repeat until
+        neither finds anything. It ends: at worst every mover is back where it started.
+        """
+        is_mover = np.zeros(self.num_modules, dtype=bool)
+        is_mover[movers] = True
         undone = np.zeros(self.num_modules, dtype=bool)
-        first_round = True
-        # A graph that lost no bond is as connected as before: skip the costly check.
-        while (old_adjacency & ~self.adjacency).any() and not is_connected(self.adjacency):
-            # Movers that lost a bond caused the split; undoing them restores those bonds, but
-            # may cut a bond a still-moved module made with them, hence the loop (it ends: at
-            # worst every mover is back and the old, connected graph returns).
-            lost = (old_adjacency & ~self.adjacency).any(axis=1)
-            culprits = np.zeros(self.num_modules, dtype=bool)
-            culprits[movers] = lost[movers] & ~undone[movers]
-            if first_round:
+        while True:
+            lost = old_adjacency & ~self.adjacency
+            # a graph that lost no bond is as connected as before: skip the costly check
+            if lost.any() and not is_connected(self.adjacency):
+                _, part = connected_components(coo_matrix(self.adjacency), directed=False)
+                split = lost & (part[:, None] != part[None, :])
+                culprits = split.any(axis=1) & is_mover & ~undone
+                if not culprits.any():  # cannot happen (see above); never loop forever
+                    culprits = is_mover & ~undone
                 breaks[culprits] += 1
-                first_round = False
+            else:
+                culprits = (self.distances[:, undone] < PENETRATION_DISTANCE).any(axis=1)
+                culprits &= is_mover & ~undone
+                if not culprits.any():
+                    break
             undone |= culprits
             self.positions[culprits] = start_positions[culprits]
-            self._update_geometry()
-        # A module put back may now overlap a mover that took its old place; put that one back.
-        while undone.any():
-            clash = (self.distances[:, undone] < CONTACT_DISTANCE - 2 * COLLISION_MARGIN).any(1)
-            clash &= ~undone
-            if not clash.any():
-                break
-            undone |= clash
-            self.positions[clash] = start_positions[clash]
             self._update_geometry()
         for module in np.nonzero(undone)[0]:
             self.bodies[module].position = tuple(self.positions[module])

@@ -155,3 +155,30 @@ def test_the_go_gate_decides_who_moves():
     assert not env.last_moved.any()
     env.step({"module_11": np.array([-1.0, 1.0, 0.01])})
     assert env.last_moved.tolist() == [False] * 11 + [True]
+
+
+def test_only_the_mover_that_splits_the_structure_is_blamed_and_undone():
+    # module 2 rolls off the chain 1-2-3-4 (splitting 3-4 away); at the same time module 5
+    # rolls around 0 away from 1, losing a bond but staying attached: its move stands
+    c, s = np.cos(0.2), np.sin(0.2)
+    world = _world(
+        [[0, 0], [1, 0], [1 + c, s], [1 + c + 1.04, s], [2 + c + 1.04, s], [0.5, np.sqrt(3) / 2]]
+    )
+    velocities = np.zeros((6, 2))
+    velocities[2] = [-s, c]
+    velocities[5] = [-np.sqrt(3) / 2, 0.5]
+    outcome = world.step(velocities, np.array([False, False, True, False, False, True]))
+    assert outcome.breaks.tolist() == [0, 0, 1, 0, 0, 0]
+    assert outcome.moving.tolist() == [False] * 5 + [True]
+    assert is_connected(world.adjacency)
+
+
+@pytest.mark.parametrize("gap", [0.96, 0.975, 0.979])
+def test_a_module_slightly_inside_the_margin_still_rolls_without_collisions(gap):
+    # valid configurations allow centres down to MIN_CENTRE_DISTANCE, inside the collision
+    # shapes' margin: rolling along such a pivot keeps the distance and is no collision
+    world = _world([[0, 0], [gap, 0]])
+    outcomes = _run(world, [[0, 0], [0, 1.0]], [False, True], steps=5)
+    assert all(o.moving[1] for o in outcomes)
+    assert sum(o.collisions.sum() for o in outcomes) == 0
+    assert np.linalg.norm(world.positions[1]) == pytest.approx(gap)
