@@ -15,10 +15,11 @@ for the global objective ``J_G`` (eq. (4), estimated by the clipped surrogate on
 
 ``s_r`` is computed exactly for all rows with two backward passes (a double-backward through a
 dummy per-row weight), so the cost does not grow with the number of robot modules. Then the
-meta objective ``M(w) = mean_valid(s * A(w))`` is differentiated with respect to ``w`` by
-autograd through `mixing.mix_advantages` and Adam takes one ascent step; alpha is clamped into
-``alpha_bounds``. The scalar ``eta`` and the standardisation scale are positive constants that
-Adam's normalisation absorbs. Adam's moments live in the learner and are not checkpointed
+meta objective ``M(w) = mean_valid(s * standardise(A(w)))`` is differentiated with respect to
+``w`` by autograd through `mixing.mix_advantages` and the standardisation (the update used
+the standardised mix, and its mean and std depend on ``w``), and Adam takes one ascent step;
+alpha is clamped into ``alpha_bounds``. The scalar ``eta`` is a positive constant that Adam's
+normalisation absorbs. Adam's moments live in the learner and are not checkpointed
 (alpha itself is, in the module state).
 """
 
@@ -49,7 +50,12 @@ from rllib_altruism.learner import (
     META_OBJECTIVE_KEY,
     AltruismLearner,
 )
-from rllib_altruism.mixing import MIX_ALTRUISM, MIX_COORDINATED, mix_advantages
+from rllib_altruism.mixing import (
+    MIN_ADVANTAGE_STD,
+    MIX_ALTRUISM,
+    MIX_COORDINATED,
+    mix_advantages,
+)
 from rllib_altruism.rl_module import (
     ALPHA_BUFFER,
     LCF_BUFFER,
@@ -132,7 +138,7 @@ class AltruismTorchLearner(AltruismLearner, PPOTorchLearner):
         with torch.no_grad():  # the module state may have been set since the last step
             parameter.copy_(self._current_meta_values(module, mix))
         optimiser.zero_grad()
-        mixed = self._mixed_advantage(mix, parameter, batch)
+        mixed = _standardised(self._mixed_advantage(mix, parameter, batch), valid)
         objective = (sensitivity * mixed)[valid].mean()
         objective.backward()
         gradient_norm = parameter.grad.norm()
@@ -223,6 +229,19 @@ class AltruismTorchLearner(AltruismLearner, PPOTorchLearner):
         noise = (batch[LCF_RADIANS] / _HALF_PI - mean.detach()) / std.detach()
         lcf_rad = (mean + std * noise) * _HALF_PI
         return mix_advantages(mix, own, neighbour, lcf_rad=lcf_rad)
+
+
+def _standardised(advantages: Any, valid: Any) -> Any:
+    """`mixing.standardise` in torch, so the meta gradient flows through its statistics.
+
+    The PPO update used the standardised mix, whose mean and std depend on alpha too: scaling
+    alpha's share up also scales the std up, which a gradient of the raw mix ignores (it
+    would push every alpha up whatever the task).
+    """
+    rows = advantages[valid]
+    if rows.numel() == 0:
+        return advantages
+    return (advantages - rows.mean()) / rows.std(correction=0).clamp(min=MIN_ADVANTAGE_STD)
 
 
 def _valid_rows(batch: dict) -> Any:

@@ -329,3 +329,28 @@ def test_alpha_meta_gradient_is_each_modules_share():
             expected[index] += share / int(valid.sum())
     torch.testing.assert_close(alpha.grad, expected)
     assert alpha.grad[3] == 0  # module 3 has no rows: its alpha gets no gradient
+
+
+def test_meta_objective_sees_through_the_standardisation():
+    # one robot module whose neighbour advantage is a rescaled copy of its own: any alpha
+    # gives the same standardised advantage, so the PPO update, and the meta gradient, must
+    # not depend on alpha; the raw mix would push alpha up whenever sensitivity ~ A
+    from rllib_altruism.torch.learner import _standardised
+
+    own = torch.randn(8, generator=torch.Generator().manual_seed(3))
+    batch = {
+        OWN_ADVANTAGES: own,
+        NEIGHBOUR_ADVANTAGES: 2.0 * own,
+        ROBOT_MODULE_INDEX: torch.zeros(8, dtype=torch.long),
+    }
+    valid = torch.ones(8, dtype=torch.bool)
+    sensitivity = own.clone()
+    alpha = torch.tensor([0.3], requires_grad=True)
+    mixed = AltruismTorchLearner._mixed_advantage(MIX_ALTRUISM, alpha, batch)
+    (sensitivity * _standardised(mixed, valid))[valid].mean().backward()
+    assert abs(float(alpha.grad[0])) < 1e-5
+    raw = torch.tensor([0.3], requires_grad=True)
+    (
+        sensitivity * AltruismTorchLearner._mixed_advantage(MIX_ALTRUISM, raw, batch)
+    ).mean().backward()
+    assert float(raw.grad[0]) > 0.1, "the raw mix would have moved alpha"
