@@ -81,7 +81,7 @@ def main(argv=None) -> dict:
                 start = time.perf_counter()
                 result = algorithm.train()
                 seconds[name] += time.perf_counter() - start
-                env_steps[name] += result["env_runners"]["num_env_steps_sampled"]
+                env_steps[name] += int(result["env_runners"]["num_env_steps_sampled"])
     finally:
         for algorithm in algorithms.values():
             algorithm.stop()
