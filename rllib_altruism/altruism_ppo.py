@@ -58,6 +58,8 @@ DEFAULT_INITIAL_ALPHA = 0.5
 # Strictly inside (-1, 1) with a margin, so a meta step can never reach pure (anti-)altruism.
 DEFAULT_ALPHA_BOUNDS = (-0.95, 0.95)
 DEFAULT_ROLLOUT_FRAGMENT_LENGTH = 200
+# model_config switches that make RLlib's default module stateful (recurrent).
+STATEFUL_MODEL_KEYS = ("use_lstm", "use_attention")
 # One Adam step per training iteration; Adam makes the step ~lr whatever the gradient's scale.
 DEFAULT_META_LR = 0.01
 
@@ -213,6 +215,12 @@ class AltruismPPOConfig(PPOConfig):
                 raise ValueError(f"{name} must be a number >= 0, got {value!r}")
         if not isinstance(self.meta_lr, (int, float)) or self.meta_lr <= 0:
             raise ValueError(f"meta_lr must be a number > 0, got {self.meta_lr!r}")
+        for key in STATEFUL_MODEL_KEYS:
+            if self.model_config.get(key):
+                raise ValueError(
+                    f"model_config {key}={self.model_config[key]!r}: the altruism advantage "
+                    "piece computes its value streams for stateless RLModules only"
+                )
         if self.meta_step and not self.neighbour_value_heads:
             raise ValueError(
                 f"meta_step=True needs the global value head, which {type(self).__name__} "

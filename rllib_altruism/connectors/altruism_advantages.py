@@ -103,7 +103,12 @@ class AltruismAdvantages(ConnectorV2):
             if not hasattr(module, "compute_value_streams"):
                 continue
             if module.is_stateful():
-                raise NotImplementedError("the altruism advantages assume a stateless module")
+                # AltruismPPOConfig.validate() refuses recurrent model configs; a custom
+                # stateful module gets here
+                raise ValueError(
+                    f"RLModule {module_id!r} is stateful; the altruism advantage piece "
+                    "supports stateless modules only"
+                )
             episode_lens = [len(e) for e in sa_episodes if e.module_id in (None, module_id)]
             results = self.compute_module_advantages(module, module_batch, episode_lens)
             device = module_batch[Columns.OBS].device

@@ -354,3 +354,9 @@ def test_meta_objective_sees_through_the_standardisation():
         sensitivity * AltruismTorchLearner._mixed_advantage(MIX_ALTRUISM, raw, batch)
     ).mean().backward()
     assert float(raw.grad[0]) > 0.1, "the raw mix would have moved alpha"
+
+
+def test_recurrent_models_are_refused_before_building():
+    config = AltruismPPOConfig().rl_module(model_config={"use_lstm": True})
+    with pytest.raises(ValueError, match="model_config use_lstm=True"):
+        validated(config)
