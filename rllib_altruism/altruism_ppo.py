@@ -57,7 +57,7 @@ NEIGHBOUR_SIGNALS = (NEIGHBOUR_SIGNAL_MEAN_FIELD, NEIGHBOUR_SIGNAL_GLOBAL)
 DEFAULT_INITIAL_ALPHA = 0.5
 # Strictly inside (-1, 1) with a margin, so a meta step can never reach pure (anti-)altruism.
 DEFAULT_ALPHA_BOUNDS = (-0.95, 0.95)
-DEFAULT_ROLLOUT_FRAGMENT_LENGTH = 200
+MAX_AUTO_ROLLOUT_FRAGMENT_LENGTH = 200
 # model_config switches that make RLlib's default module stateful (recurrent).
 STATEFUL_MODEL_KEYS = ("use_lstm", "use_attention")
 # One Adam step per training iteration; Adam makes the step ~lr whatever the gradient's scale.
@@ -108,15 +108,25 @@ class AltruismPPOConfig(PPOConfig):
         self.initial_lcf_std = 0.1
 
         self.multi_agent(policies={SHARED_POLICY_ID}, policy_mapping_fn=map_to_shared_policy)
-        # Sample in short fragments. RLlib 2.60's MultiAgentEnvRunner numpy-izes every episode
-        # finished so far in a `sample()` call on every env step, so a call's cost grows with
-        # the square of its finished episodes: once a policy solves a pair in ~15 steps, one
-        # 4000-step call holds ~250 episodes and sampling slows to a crawl. 200-step fragments
-        # keep that term negligible; RLlib still gathers the full train batch.
-        self.rollout_fragment_length = DEFAULT_ROLLOUT_FRAGMENT_LENGTH
         # The env's episode metrics and alpha in every result (replace to log other things;
         # chain `AltruismMetricsCallback` in a list to keep them).
         self.callbacks(AltruismMetricsCallback)
+
+    @override(PPOConfig)
+    def get_rollout_fragment_length(self, worker_index: int = 0) -> int:
+        """RLlib's "auto" fragment length, capped at `MAX_AUTO_ROLLOUT_FRAGMENT_LENGTH`.
+
+        RLlib 2.60's MultiAgentEnvRunner numpy-izes every episode finished so far in a
+        `sample()` call on every env step, so a call's cost grows with the square of its
+        finished episodes: once a policy solves a pair in ~15 steps, one 4000-step call holds
+        ~250 episodes and sampling slows to a crawl. Capped fragments keep that term
+        negligible; RLlib still samples until the train batch is full. An explicit
+        ``rollout_fragment_length`` is used as given.
+        """
+        length = super().get_rollout_fragment_length(worker_index)
+        if self.rollout_fragment_length == "auto":
+            return min(length, MAX_AUTO_ROLLOUT_FRAGMENT_LENGTH)
+        return length
 
     @override(PPOConfig)
     def training(
