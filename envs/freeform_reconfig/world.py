@@ -64,8 +64,6 @@ class StepOutcome:
     collisions: np.ndarray  # int: collisions caused this step
     loops: np.ndarray  # int: non-target loops closed this step
     breaks: np.ndarray  # int: moves undone because they would split the structure
-    bonds_lost: int
-    bonds_gained: int
 
 
 class World:
@@ -161,15 +159,12 @@ class World:
         moving[movers] = np.any(self.positions[movers] != start_positions[movers], axis=1)
         loops = self._count_loops(old_adjacency, moving)
         pivots[~moving] = -1
-        changed = self.adjacency != old_adjacency
         return StepOutcome(
             moving=moving,
             pivots=pivots,
             collisions=collisions,
             loops=loops,
             breaks=breaks,
-            bonds_lost=int(np.count_nonzero(changed & old_adjacency) // 2),
-            bonds_gained=int(np.count_nonzero(changed & self.adjacency) // 2),
         )
 
     def _roll(self, movers, pivots, speeds, collisions) -> None:
