@@ -61,18 +61,23 @@ Conflicts (attributed to the module that caused them, see :mod:`freeform_reconfi
 Starting state
     The start configuration of the pair, as given. Target slots are fixed in the world at
     reset: the target is translated so that one module sits exactly on one slot, choosing the
-    translation that leaves the most modules on a slot already (ties: the cheapest optimal
-    module-to-slot assignment, ``scipy.optimize.linear_sum_assignment`` on centre distances).
-    That assignment is the first; with ``reassign_slots`` (default) the modules that are not
-    done re-share the free slots optimally after every step, so whichever module reaches a
-    free slot takes it (rewards of a step use the assignment the step started with). The
-    target is not rotated: its orientation is part of the task.
+    translation and the one-to-one module-to-slot assignment that leave the most modules
+    within ``CONGRUENCE_TOLERANCE`` of their slot, and among those the least total distance
+    (``scipy.optimize.linear_sum_assignment`` on distances with a penalty per module off its
+    slot that outweighs any sum of distances). That assignment is the first; with
+    ``reassign_slots`` (default) the modules that are not done re-share the free slots
+    optimally after every step, so whichever module reaches a free slot takes it (rewards of a
+    step use the assignment the step started with). The target is not rotated: its
+    orientation is part of the task.
 
 Termination
     ``termination="distributed"`` (default): each module decides from local information that
-    it is done when it is within ``slot_tolerance`` of its slot; it then holds still (but stays
-    an agent: RLlib handles agents that leave mid-episode poorly). The episode terminates for
-    all when all are done. ``termination="congruence"``: it terminates when the share of
+    it is done when it is within ``slot_tolerance`` of its slot; it then completes its move
+    onto the slot (settles exactly on it, so the target bonds form) and holds still, but stays
+    an agent (RLlib handles agents that leave mid-episode poorly). If settling would overlap a
+    module or split the structure, it is not done yet. The episode terminates for all when
+    all are done. ``success`` means the target shape is formed, bonds included: congruence and
+    topological congruence both 1. ``termination="congruence"``: it terminates when the share of
     modules on their slots reaches ``congruence_threshold``. Truncation at ``max_steps``. The
     reconfiguration time is the number of steps the episode took. Congruence (reported at the
     end) is the rigid-motion invariant :func:`freeform_reconfig.congruence`.
@@ -95,12 +100,14 @@ Version history
 from __future__ import annotations
 
 import functools
+import itertools
 from collections.abc import Sequence
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from . import library
@@ -111,9 +118,10 @@ from .rewards import RewardCoefficients, mean_field_rewards, module_rewards, tar
 from .world import World
 
 CONFLICT_KINDS = ("collision", "loop", "break")
-# Target placement tries every module-on-slot translation up to this many modules (cost N^4).
+# Target placement tries the translations that put one of this many modules exactly on a slot
+# (all modules up to this size): anchors x N candidate translations.
 MAX_PLACEMENT_ANCHORS = 24
-# Translations that tie on modules-in-place are compared by a full assignment; at most these.
+# Translations that tie on modules-on-slots are compared by total distance; at most these.
 MAX_PLACEMENT_FINALISTS = 16
 TERMINATIONS = ("distributed", "congruence")
 ACTION_SIZE = 3  # (vx, vy, go)
@@ -247,7 +255,9 @@ class FreeformReconfigEnv(ParallelEnv):
         self._moved = np.zeros(self.num_modules, dtype=bool)
         self._refresh_geometry()
         self._done = np.zeros(self.num_modules, dtype=bool)
+        self._settle_arrivals()
         self._update_assignment()
+        self._settle_arrivals()
         self._conflict_counts = np.zeros((self.num_modules, len(CONFLICT_KINDS)), dtype=np.int64)
         self._step_conflicts = np.zeros_like(self._conflict_counts)
         observations = self._observations()
@@ -270,6 +280,7 @@ class FreeformReconfigEnv(ParallelEnv):
         self.steps += 1
         self._moved = outcome.moving
         self._refresh_geometry()
+        self._settle_arrivals()  # an arriving module completes its move onto its slot
 
         conflicts = np.stack([outcome.collisions, outcome.loops, outcome.breaks], axis=1)
         self._conflict_counts += conflicts
@@ -286,7 +297,7 @@ class FreeformReconfigEnv(ParallelEnv):
         mean_field = mean_field_rewards(rewards, neighbours)
         global_reward = float(rewards.mean())
 
-        if outcome.moving.any():  # nothing moved: slots, distances and done flags stand
+        if outcome.moving.any():  # nothing moved: the optimal sharing of slots stands
             self._update_assignment()
         if self.termination == "distributed":
             finished = bool(self._done.all())
@@ -368,15 +379,15 @@ class FreeformReconfigEnv(ParallelEnv):
         return self._target_slot_adjacency[np.ix_(self._assignment, self._assignment)]
 
     def _update_assignment(self) -> None:
-        """Mark modules on their slot done, then (optionally) re-assign the others' slots.
+        """(Optionally) re-share the free slots among the modules that are not done.
 
         Modules are identical, so which module fills which slot is ours to choose. With
         ``reassign_slots`` the modules that are not done share the free slots by an optimal
         assignment after every step: a module that reaches a free slot first takes it, which
         frees the order of arrival (a fixed assignment can ask the first arrival to fill the
-        top of a column that is not built yet).
+        top of a column that is not built yet). A module the new sharing puts within tolerance
+        of its slot settles with the next step's move (at reset: at once).
         """
-        self._done |= self._slot_distance <= self.slot_tolerance
         if self.reassign_slots and not self._done.all():
             free_modules = np.flatnonzero(~self._done)
             free_slots = self._assignment[free_modules]
@@ -386,7 +397,21 @@ class FreeformReconfigEnv(ParallelEnv):
                 self._assignment[free_modules] = free_slots[columns]
                 self.world.target_adjacency = self._module_target_adjacency()
                 self._refresh_geometry()
-                self._done |= self._slot_distance <= self.slot_tolerance
+
+    def _settle_arrivals(self) -> None:
+        """Modules within ``slot_tolerance`` of their slot complete the move onto it and are done.
+
+        Settling exactly on the slot is what makes a finished shape have its target bonds: a
+        module stopping 0.1 short is "on its slot" yet may never touch its target neighbour.
+        A module whose settling would overlap another or split the structure is not done yet.
+        """
+        arrived = np.flatnonzero(~self._done & (self._slot_distance <= self.slot_tolerance))
+        if not len(arrived):
+            return
+        slots = self._target_slots[self._assignment]
+        for module in arrived:
+            self._done[module] = self.world.settle(module, slots[module])
+        self._refresh_geometry()
 
     def _neighbours(self) -> np.ndarray:
         return self.world.adjacency | (self.world.distances <= self.neighbour_radius)
@@ -415,7 +440,8 @@ class FreeformReconfigEnv(ParallelEnv):
             "topological_congruence": result.topological_congruence,
             "conflict_rate": float(caused.any(axis=1).mean()),
             "reconfiguration_time": float(self.steps),
-            "success": float(result.congruence >= 1.0),
+            # the shape formed, bonds included
+            "success": float(result.congruence >= 1.0 and result.topological_congruence >= 1.0),
         }
         for k, kind in enumerate(CONFLICT_KINDS):
             metrics[f"{kind}_rate"] = float(caused[:, k].mean())
@@ -466,33 +492,52 @@ def _checked_action(agent, action) -> np.ndarray:
 
 
 def _place_target(start: Configuration, target: Configuration):
-    """Target slots placed in the world, and the optimal module -> slot assignment.
+    """Target slots placed in the world, and the first module -> slot assignment.
 
-    The target is translated so that one module sits exactly on one slot, choosing the
-    translation that leaves the most modules already on a slot (ties: the cheapest optimal
-    assignment). Moving few modules far is what reconfiguration is about; a least-distance
-    placement would instead ask every module to shuffle along by one.
+    Among the translations that put one module exactly on one slot, the one whose one-to-one
+    assignment leaves the most modules within ``CONGRUENCE_TOLERANCE`` of their slot, and among
+    those the least total distance. Moving few modules far is what reconfiguration is about; a
+    least-distance placement would instead ask every module to shuffle along by one.
+
+    Candidates are scored by an upper bound first (modules near *some* slot, one k-d tree
+    query) and assigned exactly in the bound's order, stopping once no bound can beat the best.
     """
     points, slots = start.positions, target.positions
-    # Every module-on-slot translation for small N; for large N module 0's alone (the count
-    # below costs N^2 per candidate).
-    anchors = points if len(points) <= MAX_PLACEMENT_ANCHORS else points[:1]
+    n = len(points)
+    anchors = points[: min(n, MAX_PLACEMENT_ANCHORS)]
     candidates = (anchors[:, None, :] - slots[None, :, :]).reshape(-1, 2)
-    offsets = points[:, None, :] - slots[None, :, :]  # (module, slot) offsets
-    near = np.linalg.norm(offsets[None] - candidates[:, None, None, :], axis=-1)
-    on_slot = (near <= CONGRUENCE_TOLERANCE).any(axis=2).sum(axis=1)
-    best_count = on_slot.max()
-    finalists = np.flatnonzero(on_slot == best_count)[:MAX_PLACEMENT_FINALISTS]
-    best = None
-    for shift in candidates[finalists]:
-        placed = slots + shift
-        costs = cdist(points, placed)
+    # one rounding of the same translation reached from different anchors
+    candidates = np.unique(candidates.round(9), axis=0)
+    offsets = (points[:, None, :] - slots[None, :, :]).reshape(-1, 2)  # row m * n + slot
+    hits = cKDTree(candidates).query_ball_point(offsets, CONGRUENCE_TOLERANCE)
+    lengths = np.fromiter(map(len, hits), dtype=np.int64, count=len(hits))
+    hit_candidates = np.fromiter(itertools.chain.from_iterable(hits), np.int64, lengths.sum())
+    hit_modules = np.repeat(np.arange(n * n) // n, lengths)
+    # distinct modules near some slot under each candidate: at least its one-to-one count
+    distinct = np.unique(hit_candidates * n + hit_modules) // n
+    bounds = np.bincount(distinct, minlength=len(candidates))
+
+    best = None  # (on-slot count, total distance, placed slots, assignment)
+    finalists = 0
+    for index in np.argsort(-bounds, kind="stable"):
+        if best is not None and (bounds[index] < best[0] or finalists >= MAX_PLACEMENT_FINALISTS):
+            break
+        placed = slots + candidates[index]
+        distances = cdist(points, placed)
+        on_slot = distances <= CONGRUENCE_TOLERANCE
+        # a module off its slot costs more than any difference of distance sums: the solver
+        # maximises the modules on slots first, then minimises the total distance
+        off_slot_penalty = n * distances.max() + 1.0
+        costs = distances + np.where(on_slot, 0.0, off_slot_penalty)
         rows, columns = linear_sum_assignment(costs)
-        total = costs[rows, columns].sum()
-        if best is None or total < best[0] - 1e-9:
-            best = (total, placed, columns)
-    _, placed, assignment = best
-    return placed, assignment
+        count = int(on_slot[rows, columns].sum())
+        total = float(distances[rows, columns].sum())
+        if best is None or count > best[0] or (count == best[0] and total < best[1] - 1e-9):
+            best = (count, total, placed, columns)
+            finalists = 0
+        if count == best[0]:
+            finalists += 1
+    return best[2], best[3]
 
 
 def _resolve_pairs(num_modules, pair, pairs_file):

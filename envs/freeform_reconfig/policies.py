@@ -1,6 +1,9 @@
 """Reference policies: the floors a learned policy must beat.
 
-Both take the observation dict of a parallel env and return an action dict.
+Each takes the observation dict of a parallel env and returns an action dict. Report a
+learned policy beside all of them: ``hold_still_policy`` shows how much of a pair is done
+before anyone moves (9 of 12 modules of ``line_to_L`` start on their slots), the random
+policy what blind motion does, and the scripted one what a simple local rule reaches.
 """
 
 from __future__ import annotations
@@ -21,6 +24,11 @@ def _toward_slot(obs: np.ndarray, go: float) -> np.ndarray:
     return np.array([*obs[SLOT_DIRECTION], go], dtype=np.float32)
 
 
+def hold_still_policy(observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Nobody moves: the episode ends as it started (the congruence of the start itself)."""
+    return {agent: np.array([0.0, 0.0, HOLD], dtype=np.float32) for agent in observations}
+
+
 def greedy_policy(observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Every module off its slot asks to roll straight toward it; the env picks the pivot.
 
@@ -38,9 +46,12 @@ def scripted_policy(observations: dict[str, np.ndarray]) -> dict[str, np.ndarray
     while it moves; all others hold still.
 
     A leaf can leave without splitting the structure and its neighbour holds still as its
-    pivot, so this local rule makes steady progress on shapes with leaves (lines, L, T, ...);
-    it stalls on shapes without any (rings, blobs). The scripted floor a learned policy must
-    beat.
+    pivot. It completes pairs whose leaves roll straight round to their slots
+    (``line_to_hook``, ``line_to_arch``), and stalls early elsewhere: on ``line_to_L`` the
+    rolling end of the line sinks into the dip beside its neighbour, which is then a leaf
+    too, the two wedge and stop, and by step ~30 nothing moves (congruence 0.75, where it
+    started); on shapes without leaves (rings, blobs) nobody ever starts. The scripted floor
+    a learned policy must beat.
     """
     actions = {}
     for agent, obs in observations.items():

@@ -3,7 +3,9 @@
 ``R_i = c_p * R_top + c_q * R_geo - c_t``
 
 * ``R_geo``: distance module i moved toward its slot this step, over the largest distance a
-  module can move in one step, so it lies in [-1, 1].
+  module can roll in one step, so it lies in [-1, 1], except on the step a module arrives:
+  it then also settles onto its slot (at most ``slot_tolerance`` further), which is progress
+  toward the slot too.
 * ``R_top``: change this step of the share of i's target bonds that hold (its local topology's
   progress toward the target), in [-1, 1].
 * ``c_t``: a constant time cost per step.

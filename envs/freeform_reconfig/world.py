@@ -9,9 +9,15 @@ integrates the movers and detects contacts between the disks' collision shapes, 
 ``COLLISION_MARGIN`` smaller than the modules so that touching (bonded) modules are not in
 contact and any reported contact is a real penetration.
 
-Conflicts, attributed to the moving module(s) that caused them:
+A module that asks to move but whose request projects onto every usable pivot's tangent at
+less than ``MIN_ROLLING_SPEED`` makes no move: it holds still, is not counted as moved, and
+serves as a pivot for its neighbours like any other module that holds still.
 
-* collision: a mover penetrates another module; it stops where it was before that substep.
+Conflicts, attributed to the moving module(s) whose own motion caused them:
+
+* collision: a mover's own motion this substep takes it deeper into another module (a module
+  standing, or rolling along or away, is not to blame); the culprit stops where it was before
+  that substep, the other module goes on.
 * break: the moves of this step would split the bond graph; the movers that lost a bond are
   put back where they started the step (a real structure would fall apart), and counted.
 * loop: a new bond that the target lacks closes a cycle in the bond graph.
@@ -29,6 +35,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .configuration import (
     BOND_DISTANCE,
+    MIN_CENTRE_DISTANCE,
     MODULE_RADIUS,
     is_connected,
     reachable,
@@ -51,6 +58,11 @@ COLLISION_MARGIN = 0.01
 MODULE_COLLISION_TYPE = 1
 # Distances that differ by less than this are equal (rolling keeps the pivot distance).
 ROUNDING_SLACK = 1e-9
+# Slowest roll, as a share of the full speed (so 0.01 diameters per step): a request that
+# projects onto the pivot's tangent below this is no move. Without a floor, a request nearly
+# orthogonal to the tangent moved a module by ~1e-9 diameters, which flagged it as moving,
+# made it a suspect in collisions and kept it from serving as its neighbours' pivot.
+MIN_ROLLING_SPEED = 0.05
 # Centre distance below which two disks' collision shapes overlap.
 PENETRATION_DISTANCE = 2 * (MODULE_RADIUS - COLLISION_MARGIN)
 
@@ -122,23 +134,29 @@ class World:
     # --- motion ----------------------------------------------------------------------------
 
     def choose_pivots(self, velocities: np.ndarray, wants_to_move: np.ndarray):
-        """Pivot and signed tangential speed (in [-1, 1]) for every module that wants to move.
+        """Pivot (-1: none) and signed tangential speed in [-1, 1] of every module that rolls.
 
         Among the bonded neighbours that hold still, the pivot is the one whose tangent (the
         counter-clockwise direction of rolling around it) is best aligned with the desired
         velocity, so the mover goes where it was asked as directly as the structure allows.
+        A request that projects onto every bonded neighbour's tangent below
+        ``MIN_ROLLING_SPEED`` is no move: that module holds still and so may serve as a pivot.
+        A mover whose best *still* pivot gives less than the minimum holds still as well.
         """
         # rolling counter-clockwise around j moves i along perp(p_i - p_j) = (dy, -dx) with
         # (dx, dy) = p_j - p_i = offsets[i, j]
         tangential = (
             self.offsets[..., 1] * velocities[:, 0:1] - self.offsets[..., 0] * velocities[:, 1:2]
         ) / self.distances
-        usable = self.adjacency & wants_to_move[:, None] & ~wants_to_move[None, :]
+        reachable_speed = np.where(self.adjacency, np.abs(tangential), 0.0).max(axis=1)
+        movers = wants_to_move & (reachable_speed >= MIN_ROLLING_SPEED)
+        usable = self.adjacency & movers[:, None] & ~movers[None, :]
         score = np.where(usable, np.abs(tangential), -1.0)
         pivots = np.argmax(score, axis=1)
-        has_pivot = score[np.arange(self.num_modules), pivots] >= 0
-        pivots = np.where(has_pivot, pivots, -1)
-        speeds = np.where(has_pivot, tangential[np.arange(self.num_modules), pivots], 0.0)
+        rows = np.arange(self.num_modules)
+        rolls = score[rows, pivots] >= MIN_ROLLING_SPEED
+        pivots = np.where(rolls, pivots, -1)
+        speeds = np.where(rolls, tangential[rows, pivots], 0.0)
         return pivots, speeds
 
     def step(self, velocities: np.ndarray, wants_to_move: np.ndarray) -> StepOutcome:
@@ -194,11 +212,15 @@ class World:
         self.positions[movers] = current
 
     def _closing_contacts(self, movers, rolling, current, goal) -> np.ndarray:
-        """Per mover: it is rolling and this substep took it deeper into a contact.
+        """Per mover: it is rolling and its own motion this substep took it into a contact.
 
-        A pair may already sit a little inside the collision margin (valid configurations
-        allow overlap down to MIN_CENTRE_DISTANCE); rolling along or away from such a
-        neighbour is no collision, only approaching it is.
+        Each end of a contact is judged against the other end where that one was before the
+        substep: a module that only stood, or rolled along or away, while the other closed in
+        is not to blame (and goes on). A pair may already sit a little inside the collision
+        margin (valid configurations allow overlap down to MIN_CENTRE_DISTANCE); rolling along
+        or away from such a neighbour is no collision, only approaching it is. If a pair
+        closes in while neither end's own motion does (two movers sliding past each other at
+        an angle), both rolling ends are to blame, so no penetration is ever left standing.
         """
         before = self.positions.copy()
         before[movers] = current
@@ -206,13 +228,19 @@ class World:
         after[movers[rolling]] = goal[rolling]
         pairs = np.asarray(self._contacts)
         first, second = pairs[:, 0], pairs[:, 1]
+
+        def gap(a, b):
+            return np.linalg.norm(a - b, axis=1)
+
         # (rolling around a pivot keeps the distance, up to rounding: hence the slack)
-        closing = (
-            np.linalg.norm(after[first] - after[second], axis=1)
-            < np.linalg.norm(before[first] - before[second], axis=1) - ROUNDING_SLACK
-        )
+        gap_before = gap(before[first], before[second]) - ROUNDING_SLACK
+        first_closes = gap(after[first], before[second]) < gap_before
+        second_closes = gap(before[first], after[second]) < gap_before
+        pair_closes = gap(after[first], after[second]) < gap_before
+        neither = pair_closes & ~first_closes & ~second_closes
         culprits = np.zeros(self.num_modules, dtype=bool)
-        culprits[first[closing]] = culprits[second[closing]] = True
+        culprits[first[first_closes | neither]] = True
+        culprits[second[second_closes | neither]] = True
         return culprits[movers] & rolling
 
     def _set_velocities(self, velocities: np.ndarray) -> None:
@@ -274,6 +302,26 @@ class World:
             self._update_geometry()
         for module in np.nonzero(undone)[0]:
             self.bodies[module].position = tuple(self.positions[module])
+
+    def settle(self, module: int, position: np.ndarray) -> bool:
+        """Put ``module`` at ``position`` if the configuration stays valid; say whether it did.
+
+        The env settles a module that arrived within tolerance of its slot exactly onto it, so
+        that a finished shape has its bonds too. Valid: no overlap beyond tolerance and the
+        bond graph connected; otherwise nothing changes.
+        """
+        start = self.positions[module].copy()
+        self.positions[module] = position
+        gaps = np.linalg.norm(self.positions - self.positions[module], axis=1)
+        gaps[module] = np.inf
+        if gaps.min() >= MIN_CENTRE_DISTANCE:
+            self._update_geometry()
+            if is_connected(self.adjacency):
+                self.bodies[module].position = (float(position[0]), float(position[1]))
+                return True
+        self.positions[module] = start
+        self._update_geometry()
+        return False
 
     def _count_loops(self, old_adjacency: np.ndarray, moving: np.ndarray) -> np.ndarray:
         """Count, per mover, the new non-target bonds it made that close a cycle."""

@@ -7,7 +7,7 @@ from scipy.spatial.distance import pdist
 import freeform_reconfig
 from freeform_reconfig.configuration import MIN_CENTRE_DISTANCE, bond_matrix, is_connected
 from freeform_reconfig.policies import RandomPolicy, greedy_policy, scripted_policy
-from freeform_reconfig.world import MAX_STEP_DISTANCE, World
+from freeform_reconfig.world import MAX_STEP_DISTANCE, MIN_ROLLING_SPEED, World
 
 ROLLOUTS = [
     ({"pair": "zigzag_to_line"}, "random"),
@@ -41,9 +41,14 @@ def test_invariants_hold_on_every_step(kwargs, policy_name):
         assert np.array_equal(env.world.adjacency, bond_matrix(positions)), f"stale bonds, {where}"
         assert is_connected(env.world.adjacency), f"structure split at {where}"
         travelled = np.linalg.norm(positions - before, axis=1)
-        assert travelled.max() <= MAX_STEP_DISTANCE + 1e-9, f"too fast at {where}"
+        # a module that arrives settles onto its slot: a roll plus at most a slot tolerance
+        settled = env.done_mask & ~done_before
+        limit = np.where(settled, MAX_STEP_DISTANCE + env.slot_tolerance, MAX_STEP_DISTANCE)
+        assert np.all(travelled <= limit + 1e-9), f"too fast at {where}"
+        slots = env.target_configuration().positions
+        assert np.allclose(positions[env.done_mask], slots[env.done_mask]), f"unsettled, {where}"
         moved = travelled > 0
-        assert np.array_equal(moved, env.last_moved), where
+        assert np.array_equal(moved & ~settled, env.last_moved & ~settled), where
         assert not (moved & done_before).any(), f"a done module moved at {where}"
         assert np.all(env.done_mask >= done_before), f"a module stopped being done at {where}"
         moves += int(moved.sum())
@@ -182,3 +187,66 @@ def test_a_module_slightly_inside_the_margin_still_rolls_without_collisions(gap)
     assert all(o.moving[1] for o in outcomes)
     assert sum(o.collisions.sum() for o in outcomes) == 0
     assert np.linalg.norm(world.positions[1]) == pytest.approx(gap)
+
+
+def _square_scene(velocity_3, module_3_asks_to_move, steps=4):
+    # module 2 rolls +x around module 0 into module 3, its neighbour on the top row
+    world = _world([[0, 0], [1, 0], [0, 1], [1, 1]])
+    velocities = np.zeros((4, 2))
+    velocities[2] = [1.0, 0.0]
+    velocities[3] = velocity_3
+    outcomes = _run(world, velocities, [False, False, True, module_3_asks_to_move], steps)
+    return world, outcomes
+
+
+@pytest.mark.parametrize(
+    ("velocity_3", "asks"),
+    [([0.0, 0.0], False), ([0.0, 0.0], True), ([0.3, 0.0], True)],
+    ids=["standing", "asking-at-zero-speed", "rolling-away"],
+)
+def test_a_collision_is_blamed_on_the_module_whose_own_motion_closed_the_gap(velocity_3, asks):
+    world, outcomes = _square_scene(velocity_3, asks)
+    collisions = np.sum([o.collisions for o in outcomes], axis=0)
+    assert collisions[2] >= 1, "the module that rolled into its neighbour is to blame"
+    assert collisions[[0, 1, 3]].tolist() == [0, 0, 0], collisions
+    assert pdist(world.positions).min() >= MIN_CENTRE_DISTANCE
+
+
+def test_the_victim_rolling_away_is_not_stopped():
+    world, outcomes = _square_scene([0.3, 0.0], True)
+    assert all(o.moving[3] for o in outcomes), "module 3's own move must go on"
+    # it rolled clockwise around module 1, each step at the request's projection on the tangent
+    assert np.linalg.norm(world.positions[3] - world.positions[1]) == pytest.approx(1.0)
+    expected = np.pi / 2
+    for _ in outcomes:
+        expected -= 0.3 * np.sin(expected) * MAX_STEP_DISTANCE
+    assert np.arctan2(*(world.positions[3] - world.positions[1])[::-1]) == pytest.approx(expected)
+
+
+def test_a_head_on_collision_blames_both_movers():
+    # on the line 0-1-2-3, module 4 (on 0 and 1) rolls clockwise over 1 while module 5 (on 2
+    # and 3) rolls counter-clockwise over 2: they meet above the gap between 1 and 2
+    top = np.sqrt(3) / 2
+    world = _world([[0, 0], [1, 0], [2, 0], [3, 0], [0.5, top], [2.5, top]])
+    velocities = np.zeros((6, 2))
+    velocities[4], velocities[5] = [top, 0.5], [-top, 0.5]
+    outcomes = _run(world, velocities, [False] * 4 + [True, True], steps=12)
+    assert [o.pivots[4] for o in outcomes[:2]] == [1, 1] and outcomes[0].pivots[5] == 2
+    collisions = np.sum([o.collisions for o in outcomes], axis=0)
+    assert collisions[4] >= 1 and collisions[5] >= 1, collisions
+    assert collisions[:4].sum() == 0, collisions
+    assert pdist(world.positions).min() >= MIN_CENTRE_DISTANCE
+
+
+def test_a_request_below_the_minimum_speed_is_no_move_and_leaves_a_pivot():
+    # module 1 asks to move radially away from its only neighbour: a zero tangential speed
+    world = _world([[0, 0], [1, 0]])
+    outcome = world.step(np.array([[0.0, 1.0], [1.0, 0.0]]), np.array([True, True]))
+    assert outcome.moving.tolist() == [True, False], "module 1 holds still and so pivots 0"
+    assert outcome.pivots.tolist() == [1, -1]
+    assert np.array_equal(world.positions[1], [1.0, 0.0])
+    only_1 = np.array([False, True])
+    slow = world.step(np.array([[0.0, 0.0], [0.0, 0.9 * MIN_ROLLING_SPEED]]), only_1)
+    assert not slow.moving.any()
+    fast = world.step(np.array([[0.0, 0.0], [0.0, 1.1 * MIN_ROLLING_SPEED]]), only_1)
+    assert fast.moving.tolist() == [False, True]
