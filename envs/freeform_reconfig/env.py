@@ -111,7 +111,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from . import library
-from .configuration import Configuration, bonds_of, load_pairs_file
+from .configuration import Configuration, bonds_of, is_real_number, load_pairs_file
 from .metrics import CONGRUENCE_TOLERANCE, congruence
 from .observations import observation_size, observe
 from .rewards import RewardCoefficients, mean_field_rewards, module_rewards, target_bond_share
@@ -155,25 +155,37 @@ class FreeformReconfigEnv(ParallelEnv):
     ):
         _require_int("num_modules", num_modules, minimum=2)
         _require_int("max_steps", max_steps, minimum=1)
-        _require_int("max_neighbours", max_neighbours, minimum=1)
+        _require_int("max_neighbours", max_neighbours, minimum=1, maximum=MAX_NEIGHBOURS)
+        for name, value in [
+            ("topology_coef", topology_coef),
+            ("geometry_coef", geometry_coef),
+            ("time_penalty", time_penalty),
+            ("neighbour_radius", neighbour_radius),
+        ]:
+            _require_number(name, value, positive=False)
         _require_number("sensing_radius", sensing_radius, positive=True)
-        _require_number("neighbour_radius", neighbour_radius, positive=False)
         _require_number("slot_tolerance", slot_tolerance, positive=True)
         _require_number("congruence_threshold", congruence_threshold, positive=True)
         if congruence_threshold > 1:
             raise ValueError(f"congruence_threshold must lie in (0, 1], got {congruence_threshold}")
-        if termination not in TERMINATIONS:
+        # the str check first: `in` on a numpy array would raise its own ambiguous-truth error
+        if not isinstance(termination, str) or termination not in TERMINATIONS:
             raise ValueError(f"termination must be one of {TERMINATIONS}, got {termination!r}")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+        _require_bool("reassign_slots", reassign_slots)
+        if render_mode is not None and (
+            not isinstance(render_mode, str) or render_mode not in self.metadata["render_modes"]
+        ):
             raise ValueError(
                 f"render_mode must be one of {self.metadata['render_modes']} or None, "
                 f"got {render_mode!r}"
             )
-        self.num_modules = num_modules
-        self.max_steps = max_steps
-        self.coefficients = RewardCoefficients(topology_coef, geometry_coef, time_penalty)
+        self.num_modules = int(num_modules)
+        self.max_steps = int(max_steps)
+        self.coefficients = RewardCoefficients(
+            float(topology_coef), float(geometry_coef), float(time_penalty)
+        )
         self.sensing_radius = float(sensing_radius)
-        self.max_neighbours = max_neighbours
+        self.max_neighbours = int(max_neighbours)
         self.neighbour_radius = float(neighbour_radius)
         self.termination = termination
         self.congruence_threshold = float(congruence_threshold)
@@ -542,8 +554,14 @@ def _place_target(start: Configuration, target: Configuration):
 
 def _resolve_pairs(num_modules, pair, pairs_file):
     if pairs_file is not None:
-        pairs = load_pairs_file(pairs_file)
+        pairs = load_pairs_file(pairs_file)  # checks that pairs_file is a path
         where = f"pairs_file {str(pairs_file)!r}"
+        if library.RANDOM_PAIR in pairs:
+            # pair="random" (and so this name) means a fresh random pair every episode
+            raise ValueError(
+                f"{where}: the pair name {library.RANDOM_PAIR!r} is reserved for random pairs; "
+                "rename that pair"
+            )
     else:
         pairs = {name: library.pair(name) for name in library.PAIRS}
         where = "the built-in library"
@@ -554,10 +572,21 @@ def _resolve_pairs(num_modules, pair, pairs_file):
             names = [library.DEFAULT_PAIR if num_modules == 12 else library.RANDOM_PAIR]
     elif isinstance(pair, str):
         names = [pair]
-    else:
+    elif isinstance(pair, (list, tuple)):  # ordered: episodes draw from it by index
         names = list(pair)
         if not names:
             raise ValueError("pair: an empty list of pair names")
+        for k, name in enumerate(names):
+            if not isinstance(name, str):
+                raise ValueError(
+                    f"pair: entry {k} of the list must be a pair name (str), got "
+                    f"{type(name).__name__} {name!r}"
+                )
+    else:
+        raise ValueError(
+            f"pair must be a pair name (str) or a list of pair names, got "
+            f"{type(pair).__name__} {pair!r}"
+        )
     for name in names:
         if name == library.RANDOM_PAIR:
             continue
@@ -568,21 +597,41 @@ def _resolve_pairs(num_modules, pair, pairs_file):
             )
         size = pairs[name][0].num_modules
         if size != num_modules:
+            origin = f"{where}, pair" if pairs_file is not None else "pair"
             raise ValueError(
-                f"pair {name!r} has {size} modules but num_modules is {num_modules}; use "
+                f"{origin} {name!r} has {size} modules but num_modules is {num_modules}; use "
                 f"pair='random' for other sizes"
             )
     return pairs, names
 
 
-def _require_int(name: str, value, *, minimum: int) -> None:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise ValueError(f"{name} must be an integer >= {minimum}, got {value!r}")
+# Largest max_neighbours: the observation has 7 + 6 * max_neighbours entries per module, and
+# no more than ~1000 modules fit within even a 15-diameter sensing radius (by area), so a
+# larger value can only be padding or a typo (1e9 would ask for tens of gigabytes).
+MAX_NEIGHBOURS = 1024
+
+
+def _require_int(name: str, value, *, minimum: int, maximum: int | None = None) -> None:
+    ok = isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if not ok or value < minimum or (maximum is not None and value > maximum):
+        bound = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
+        raise ValueError(f"{name} must be an integer {bound}, got {value!r}")
 
 
 def _require_number(name: str, value, *, positive: bool) -> None:
-    ok = isinstance(value, (int, float, np.number)) and not isinstance(value, bool)
-    ok = ok and np.isfinite(value) and (value > 0 if positive else value >= 0)
+    ok = is_real_number(value)  # not bool (True is no coefficient), complex, str or arrays
+    if ok:
+        try:
+            number = float(value)
+        except OverflowError:  # an int beyond float range is not finite here
+            number = float("inf")
+        ok = np.isfinite(number) and (number > 0 if positive else number >= 0)
     if not ok:
         bound = "> 0" if positive else ">= 0"
         raise ValueError(f"{name} must be a finite number {bound}, got {value!r}")
+
+
+def _require_bool(name: str, value) -> None:
+    # a flag: bool(value) would read "no", [0] and 2 as True
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name} must be True or False, got {value!r}")
