@@ -1,8 +1,10 @@
-"""rllib_altruism: Altruism PPO and its baselines for self-reconfiguring freeform modules.
+"""rllib_altruism: Altruism PPO and its baselines for self-reconfiguring freeform modular robots.
 
 Importing the package registers the simulator with Ray Tune's registry as
 ``"FreeformReconfig-v0"`` (an RLlib ``MultiAgentEnv``), so ``PPOConfig().environment(
-"FreeformReconfig-v0", env_config={...})`` works in any project after ``import rllib_altruism``.
+"FreeformReconfig-v0", env_config={...})`` works in any project after ``import rllib_altruism``,
+and the four algorithms by name (``AltruismPPO``, ``IPPO``, ``MFPPO``, ``CoPO``). All four are
+siblings on one base, `NeighbourPPOConfig` / `NeighbourPPO` (`rllib_altruism.neighbour_ppo`).
 """
 
 from ray.tune.registry import register_env, register_trainable
@@ -10,6 +12,7 @@ from ray.tune.registry import register_env, register_trainable
 from .altruism_ppo import AltruismPPO, AltruismPPOConfig
 from .baselines import IPPO, MFPPO, CoPO, CoPOConfig, IPPOConfig, MFPPOConfig
 from .env import ENV_NAME, FreeformReconfigMultiAgentEnv, make_env
+from .neighbour_ppo import NeighbourPPO, NeighbourPPOConfig
 
 register_env(ENV_NAME, make_env)
 
@@ -30,5 +33,7 @@ __all__ = [
     "IPPOConfig",
     "MFPPO",
     "MFPPOConfig",
+    "NeighbourPPO",
+    "NeighbourPPOConfig",
     "make_env",
 ]

@@ -5,11 +5,12 @@ info) are logged as means over the iteration's episodes, under
 ``result["env_runners"][<key>]`` with the keys below.
 
 Per sample call, i.e. per iteration (`on_sample_end`), the altruism factors the EnvRunner's
-module holds (AltruismPPO only): mean, std, min, max and one value per robot module, under
-``result["env_runners"][ALPHA_METRICS_KEY]``; for CoPO the LCF distribution's mean and std
-under ``result["env_runners"][LCF_METRICS_KEY]``. These are the alpha values the iteration's
-episodes were collected with (they reach the EnvRunners with the weights). Modules without
-alpha (not `AltruismTorchRLModule`) log nothing.
+RLModule holds (AltruismPPO only): mean, std, min, max and one value per robot, under
+``result["env_runners"][ALPHA_METRICS_KEY]`` (``robot_<i>``; also under the key of 0.1,
+``module_<i>``, for one more release); for CoPO the LCF distribution's mean and std under
+``result["env_runners"][LCF_METRICS_KEY]``. These are the alpha values the iteration's
+episodes were collected with (they reach the EnvRunners with the weights). RLModules without
+alpha (not `NeighbourPPOTorchRLModule`) log nothing.
 """
 
 from __future__ import annotations
@@ -50,7 +51,10 @@ ALPHA_MEAN = "mean"
 ALPHA_STD = "std"
 ALPHA_MIN = "min"
 ALPHA_MAX = "max"
-ALPHA_PER_MODULE_PREFIX = "module_"  # + robot module id: "module_7"
+ALPHA_PER_ROBOT_PREFIX = "robot_"  # + robot id: "robot_7"
+# The per-robot key of 0.1 ("module_7" read like an RLModule id): logged beside the new one
+# for one release, so dashboards and scripts have time to move.
+LEGACY_ALPHA_PER_ROBOT_PREFIX = "module_"
 
 # ---- CoPO's LCF distribution (units of pi/2) ----
 LCF_METRICS_KEY = "copo_lcf"
@@ -66,12 +70,13 @@ def alpha_statistics(alpha: np.ndarray) -> dict[str, float]:
         ALPHA_MIN: float(np.min(alpha)),
         ALPHA_MAX: float(np.max(alpha)),
     }
-    stats.update({f"{ALPHA_PER_MODULE_PREFIX}{i}": float(a) for i, a in enumerate(alpha)})
+    for prefix in (ALPHA_PER_ROBOT_PREFIX, LEGACY_ALPHA_PER_ROBOT_PREFIX):
+        stats.update({f"{prefix}{i}": float(a) for i, a in enumerate(alpha)})
     return stats
 
 
-class AltruismMetricsCallback(RLlibCallback):
-    """Logs the env's episode metrics and the modules' altruism factors."""
+class NeighbourPPOMetricsCallback(RLlibCallback):
+    """Logs the env's episode metrics and the mix's parameters (alpha, or CoPO's LCF)."""
 
     @override(RLlibCallback)
     def on_episode_end(self, *, episode, metrics_logger=None, **kwargs) -> None:
@@ -89,9 +94,9 @@ class AltruismMetricsCallback(RLlibCallback):
         if metrics_logger is None or env_runner is None:
             return
         mix = getattr(env_runner.config, "advantage_mix", None)
-        module = env_runner.module
-        modules = module.values() if isinstance(module, MultiRLModule) else [module]
-        for sub_module in modules:
+        rl_module = env_runner.module
+        rl_modules = rl_module.values() if isinstance(rl_module, MultiRLModule) else [rl_module]
+        for sub_module in rl_modules:
             sub_module = sub_module.unwrapped()
             if not hasattr(sub_module, "get_alpha"):
                 continue
@@ -117,3 +122,7 @@ def _last_episode_metrics(episode: Any) -> dict | None:
         if isinstance(info, dict) and INFO_EPISODE_METRICS in info:
             return info[INFO_EPISODE_METRICS]
     return None
+
+
+# The name of 0.1.0 (the callback serves all four algorithms); kept for one release.
+AltruismMetricsCallback = NeighbourPPOMetricsCallback

@@ -37,7 +37,7 @@ class FreeformReconfigMultiAgentEnv(MultiAgentEnv):
     def step(self, action_dict):
         observations, rewards, terminateds, truncateds, infos = self.par_env.step(action_dict)
         self.agents = list(self.par_env.agents)
-        # all modules stay until the episode ends, so "__all__" is any agent's flag
+        # all robots stay until the episode ends, so "__all__" is any agent's flag
         terminateds["__all__"] = all(terminateds.values())
         truncateds["__all__"] = all(truncateds.values()) and not terminateds["__all__"]
         return observations, rewards, terminateds, truncateds, infos

@@ -1,15 +1,15 @@
-"""The framework-free part of the altruism learner: the connector wiring and the meta-step loop.
+"""The framework-free part of the NeighbourPPO learner: the connector wiring and the meta step.
 
 `PPOLearner.build` prepends `AddOneTsToEpisodesAndTruncate` and appends RLlib's GAE piece.
-`AltruismLearner.build` then adds our two pieces around them:
+`NeighbourPPOLearner.build` then adds our two pieces around them:
 
     AddOneTsToEpisodesAndTruncate, (user pieces), AddObservationsFromEpisodesToBatch,
     **AddNeighbourSignalsToBatch**, AddColumnsFromEpisodesToTrainBatch, ..., NumpyToTensor,
-    GeneralAdvantageEstimation, **AltruismAdvantages**
+    GeneralAdvantageEstimation, **NeighbourAdvantages**
 
 so the infos become columns while the batch is still per episode, and the mix sees RLlib's
 own value targets. With ``meta_step=True`` the learner keeps the parameters from before the
-PPO update and the whole train batch, and after the update runs one meta step per module
+PPO update and the whole train batch, and after the update runs one meta step per RLModule
 (`_meta_step_for_module`, framework specific).
 """
 
@@ -22,7 +22,7 @@ from ray.rllib.algorithms.ppo.ppo_learner import PPOLearner
 from ray.rllib.connectors.learner import AddColumnsFromEpisodesToTrainBatch
 from ray.rllib.utils.annotations import override
 
-from rllib_altruism.connectors import AddNeighbourSignalsToBatch, AltruismAdvantages
+from rllib_altruism.connectors import AddNeighbourSignalsToBatch, NeighbourAdvantages
 from rllib_altruism.mixing import MIX_OWN
 
 # Learner metric keys (per RLlib module id).
@@ -32,8 +32,8 @@ META_GRADIENT_NORM_KEY = "meta_gradient_norm"
 META_OBJECTIVE_KEY = "meta_global_surrogate"
 
 
-class AltruismLearner(PPOLearner):
-    """PPOLearner + the neighbour-signal and altruism-advantage pieces + the meta step."""
+class NeighbourPPOLearner(PPOLearner):
+    """PPOLearner + the neighbour-signal and neighbour-advantage pieces + the meta step."""
 
     @override(PPOLearner)
     def build(self) -> None:
@@ -53,7 +53,7 @@ class AltruismLearner(PPOLearner):
                 ),
             )
         self._learner_connector.append(
-            AltruismAdvantages(
+            NeighbourAdvantages(
                 gamma=self.config.gamma,
                 lambda_=self.config.lambda_,
                 mix=self.config.advantage_mix,
@@ -97,7 +97,7 @@ class AltruismLearner(PPOLearner):
 
     @abc.abstractmethod
     def _remember_parameters_before_update(self) -> None:
-        """Keeps a copy of each module's parameters before the PPO update."""
+        """Keeps a copy of each RLModule's parameters before the PPO update."""
 
     @abc.abstractmethod
     def _forget_parameters_before_update(self) -> None:
@@ -105,4 +105,4 @@ class AltruismLearner(PPOLearner):
 
     @abc.abstractmethod
     def _meta_step_for_module(self, module_id: str, module: Any, batch: Any) -> None:
-        """One first-order meta-gradient step on the module's alpha (or LCF)."""
+        """One first-order meta-gradient step on the RLModule's alpha (or LCF)."""

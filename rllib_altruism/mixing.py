@@ -1,4 +1,4 @@
-"""How the four algorithms mix a module's own and its neighbours' advantages.
+"""How the four algorithms mix a robot's own and its neighbours' advantages.
 
 This is the one place where IPPO, MFPPO, CoPO and AltruismPPO differ in the policy loss:
 

@@ -1,9 +1,10 @@
-"""The RLModule shared by all robot modules: RLlib's default PPO torch module plus
+"""The RLModule of the NeighbourPPO family (one, shared by all robots): RLlib's default PPO
+torch module plus
 
 * two extra value heads on the critic's embedding: ``vf_mean_field`` (value of the mean-field
   reward stream, gives A_MF) and ``vf_global`` (value of the global reward, gives A_G for the
   meta steps; CoPO's neighbour and global critics are the same two heads);
-* the altruism factors, one ``alpha_i`` per robot module id, as a persistent torch buffer
+* the altruism factors, one ``alpha_i`` per robot id, as a persistent torch buffer
   (``altruism_alpha``). A buffer is part of ``state_dict()``, so alpha travels with the
   weights: `get_state`/`set_state`, checkpoints, and the weight sync to the EnvRunners (it is
   not listed as a non-inference attribute). It is not a parameter: the PPO optimiser never
@@ -14,7 +15,7 @@
   action]`` instead of ``obs`` (the actor still sees its local observation only).
 
 The settings come through ``model_config`` (the algorithm configs put them there, see
-`AltruismPPOConfig._model_config_auto_includes`); keys are the ``MODEL_*`` constants below.
+`NeighbourPPOConfig._model_config_auto_includes`); keys are the ``MODEL_*`` constants below.
 """
 
 from __future__ import annotations
@@ -35,12 +36,19 @@ from rllib_altruism.connectors.columns import NEIGHBOUR_MEAN_OBS_ACTIONS
 torch, nn = try_import_torch()
 
 # ---- model_config keys ----
-MODEL_NUM_ROBOT_MODULES = "altruism_num_robot_modules"
+MODEL_NUM_ROBOTS = "neighbour_ppo_num_robots"
+MODEL_NEIGHBOUR_VALUE_HEADS = "neighbour_ppo_neighbour_value_heads"
+MODEL_CRITIC_SEES_NEIGHBOURS = "neighbour_ppo_critic_sees_neighbours"
 MODEL_INITIAL_ALPHA = "altruism_initial_alpha"
-MODEL_NEIGHBOUR_VALUE_HEADS = "altruism_neighbour_value_heads"
-MODEL_CRITIC_SEES_NEIGHBOURS = "altruism_critic_sees_neighbours"
 MODEL_INITIAL_LCF_MEAN = "copo_initial_lcf_mean"
 MODEL_INITIAL_LCF_STD = "copo_initial_lcf_std"
+# The keys of 0.1.0 checkpoints (the class was then `AltruismTorchRLModule`), read when the
+# new key is missing, so such checkpoints still restore; kept for one release.
+_LEGACY_MODEL_KEYS = {
+    MODEL_NUM_ROBOTS: "altruism_num_robot_modules",
+    MODEL_NEIGHBOUR_VALUE_HEADS: "altruism_neighbour_value_heads",
+    MODEL_CRITIC_SEES_NEIGHBOURS: "altruism_critic_sees_neighbours",
+}
 
 # ---- value stream names (keys of `compute_value_streams`) ----
 VALUE_OWN = "own"
@@ -50,23 +58,26 @@ VALUE_GLOBAL = "global"
 ALPHA_BUFFER = "altruism_alpha"
 LCF_BUFFER = "lcf_parameters"
 
-DEFAULT_NUM_ROBOT_MODULES = 12  # freeform_reconfig's default task size
+DEFAULT_NUM_ROBOTS = 12  # freeform_reconfig's default task size
 # CoPO's reference keeps the LCF std inside exp([-20, 2]); the same clamp keeps sampling sane.
 LCF_LOG_STD_BOUNDS = (-20.0, 2.0)
 # atanh of +-1 is infinite: keep a stored LCF mean strictly inside (-1, 1).
 _LCF_MEAN_EDGE = 1e-6
 
 
-class AltruismTorchRLModule(DefaultPPOTorchRLModule):
+class NeighbourPPOTorchRLModule(DefaultPPOTorchRLModule):
     """Default PPO torch module + mean-field/global value heads + alpha and LCF state."""
 
     @override(DefaultPPOTorchRLModule)
     def setup(self):
         super().setup()
-        config = self.model_config
-        num_robot_modules = int(config.get(MODEL_NUM_ROBOT_MODULES, DEFAULT_NUM_ROBOT_MODULES))
+        config = dict(self.model_config)
+        for key, legacy_key in _LEGACY_MODEL_KEYS.items():
+            if key not in config and legacy_key in config:
+                config[key] = config[legacy_key]
+        num_robots = int(config.get(MODEL_NUM_ROBOTS, DEFAULT_NUM_ROBOTS))
         initial_alpha = config.get(MODEL_INITIAL_ALPHA, 0.0)
-        alpha = np.broadcast_to(np.asarray(initial_alpha, dtype=np.float32), (num_robot_modules,))
+        alpha = np.broadcast_to(np.asarray(initial_alpha, dtype=np.float32), (num_robots,))
         self.register_buffer(ALPHA_BUFFER, torch.tensor(alpha.copy()), persistent=True)
 
         lcf_mean = float(config.get(MODEL_INITIAL_LCF_MEAN, 0.0))
@@ -100,11 +111,11 @@ class AltruismTorchRLModule(DefaultPPOTorchRLModule):
 
     # ---- alpha and LCF state ----
     def get_alpha(self) -> np.ndarray:
-        """The altruism factors, indexed by robot module id (a copy)."""
+        """The altruism factors, indexed by robot id (a copy)."""
         return getattr(self, ALPHA_BUFFER).detach().cpu().numpy().copy()
 
     def set_alpha(self, alpha: Any) -> None:
-        """Overwrites the altruism factors (one per robot module id) in place."""
+        """Overwrites the altruism factors (one per robot id) in place."""
         buffer = getattr(self, ALPHA_BUFFER)
         values = torch.as_tensor(np.asarray(alpha, dtype=np.float32))
         if values.shape != buffer.shape:
@@ -162,7 +173,7 @@ class AltruismTorchRLModule(DefaultPPOTorchRLModule):
 
         Returns:
             ``{VALUE_OWN: (B,), VALUE_MEAN_FIELD: (B,), VALUE_GLOBAL: (B,)}``; the last two
-            only if the module has the neighbour value heads.
+            only if the RLModule has the neighbour value heads.
         """
         if embeddings is None:
             embeddings = self.compute_critic_embeddings(batch)
@@ -197,3 +208,7 @@ def lcf_mean_std_from_parameters(params: Any) -> tuple[Any, Any]:
     mean = torch.tanh(params[0]).clamp(-1 + _LCF_MEAN_EDGE, 1 - _LCF_MEAN_EDGE)
     std = torch.exp(params[1].clamp(*LCF_LOG_STD_BOUNDS))
     return mean, std
+
+
+# The name of 0.1.0, so that checkpoints pickled with it still restore; kept for one release.
+AltruismTorchRLModule = NeighbourPPOTorchRLModule

@@ -1,9 +1,6 @@
-"""Learner connector pieces of the altruism algorithm family."""
+"""Learner connector pieces of the NeighbourPPO family (AltruismPPO, IPPO, MFPPO, CoPO)."""
 
-from rllib_altruism.connectors.altruism_advantages import AltruismAdvantages
-from rllib_altruism.connectors.neighbour_signals import (
-    AddNeighbourSignalsToBatch,
-    robot_module_index,
-)
+from rllib_altruism.connectors.neighbour_advantages import NeighbourAdvantages
+from rllib_altruism.connectors.neighbour_signals import AddNeighbourSignalsToBatch, robot_index
 
-__all__ = ["AddNeighbourSignalsToBatch", "AltruismAdvantages", "robot_module_index"]
+__all__ = ["AddNeighbourSignalsToBatch", "NeighbourAdvantages", "robot_index"]

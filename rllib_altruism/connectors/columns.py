@@ -1,4 +1,4 @@
-"""Batch columns and env info keys that the altruism learner pipeline reads and writes.
+"""Batch columns and env info keys that the NeighbourPPO learner pipeline reads and writes.
 
 Info keys are the ones `freeform_reconfig` writes into every step's ``infos[agent]``.
 Column names are the extra train-batch columns (beside RLlib's `Columns` and
@@ -13,14 +13,14 @@ INFO_NEIGHBOURS = "neighbours"
 # ---- columns added from the infos stream (AddNeighbourSignalsToBatch) ----
 # Mean reward of the row's neighbours at that step (R^MF of eq. (2)); 0 without neighbours.
 MEAN_FIELD_REWARDS = "mean_field_rewards"
-# Mean reward of all modules at that step (the summand of eq. (4)).
+# Mean reward of all robots at that step (the summand of eq. (4)).
 GLOBAL_REWARDS = "global_rewards"
-# Integer id of the robot module the row belongs to ("module_7" -> 7); indexes alpha.
-ROBOT_MODULE_INDEX = "robot_module_index"
+# Integer id of the robot the row belongs to (agent "module_7" -> 7); indexes alpha.
+ROBOT_INDEX = "robot_index"
 # MFPPO only: [mean neighbour observation, mean neighbour action] at the row's timestep.
 NEIGHBOUR_MEAN_OBS_ACTIONS = "neighbour_mean_obs_actions"
 
-# ---- columns added by AltruismAdvantages (after RLlib's GAE piece) ----
+# ---- columns added by NeighbourAdvantages (after RLlib's GAE piece) ----
 OWN_ADVANTAGES = "own_advantages"  # raw A_i (before mixing / standardising)
 MEAN_FIELD_ADVANTAGES = "mean_field_advantages"  # raw A_MF
 # raw advantage of the neighbour signal the mix weighs (A_MF, or raw A_G with signal "global")

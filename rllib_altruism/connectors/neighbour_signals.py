@@ -1,8 +1,8 @@
 """Learner connector piece: moves the env's neighbour signals from the infos into batch columns.
 
 `freeform_reconfig` writes, with every step's reward, ``infos[agent]["mean_field_reward"]``
-(mean reward of the module's neighbours) and ``infos[agent]["global_reward"]`` (mean reward
-of all modules). No agent can compute these from its own observation, so they travel in the
+(mean reward of the robot's neighbours) and ``infos[agent]["global_reward"]`` (mean reward
+of all robots). No agent can compute these from its own observation, so they travel in the
 infos, and this piece turns them into per-row columns of the train batch, aligned row by row
 with ``Columns.REWARDS``:
 
@@ -12,7 +12,7 @@ with ``Columns.REWARDS``:
   reward (it is masked out of the loss; only its value prediction is used).
 
 It is a learner piece (not an env-to-module piece) because only the learner needs these
-numbers; the EnvRunners stay plain PPO samplers. `AltruismLearner.build` inserts it right
+numbers; the EnvRunners stay plain PPO samplers. `NeighbourPPOLearner.build` inserts it right
 before RLlib's `AddColumnsFromEpisodesToTrainBatch`, so it sees the elongated episodes and
 adds its items in the same episode order as RLlib's own columns.
 
@@ -37,20 +37,20 @@ from rllib_altruism.connectors.columns import (
     INFO_NEIGHBOURS,
     MEAN_FIELD_REWARDS,
     NEIGHBOUR_MEAN_OBS_ACTIONS,
-    ROBOT_MODULE_INDEX,
+    ROBOT_INDEX,
 )
 
 # Key `AddOneTsToEpisodesAndTruncate` sets in `shared_data` once it has elongated the episodes.
 _ELONGATED_FLAG = "_added_loss_mask_for_valid_episode_ts"
 
 
-def robot_module_index(agent_id: Any) -> int:
-    """The robot module's integer id from its agent id: ``"module_7"`` -> 7."""
+def robot_index(agent_id: Any) -> int:
+    """The robot's integer id from its agent id: ``"module_7"`` -> 7 (``"robot_7"`` too)."""
     try:
         return int(str(agent_id).rsplit("_", 1)[-1])
     except ValueError as err:
         raise ValueError(
-            f"agent id {agent_id!r} does not end in an integer module id ('module_<k>')"
+            f"agent id {agent_id!r} does not end in an integer robot id ('module_<k>')"
         ) from err
 
 
@@ -59,13 +59,13 @@ def _info_value(info: dict, key: str, agent_id: Any, t: int) -> float:
         return float(info[key])
     except KeyError as err:
         raise KeyError(
-            f"infos[{agent_id!r}] at step {t} lacks {key!r}; the altruism learners need the "
+            f"infos[{agent_id!r}] at step {t} lacks {key!r}; the NeighbourPPO learners need the "
             f"env to write {INFO_MEAN_FIELD_REWARD!r} and {INFO_GLOBAL_REWARD!r} every step"
         ) from err
 
 
 class AddNeighbourSignalsToBatch(ConnectorV2):
-    """Adds `MEAN_FIELD_REWARDS`, `GLOBAL_REWARDS`, `ROBOT_MODULE_INDEX` (and, for MFPPO,
+    """Adds `MEAN_FIELD_REWARDS`, `GLOBAL_REWARDS`, `ROBOT_INDEX` (and, for MFPPO,
     `NEIGHBOUR_MEAN_OBS_ACTIONS`) to the learner batch from the episodes' infos."""
 
     def __init__(
@@ -115,11 +115,11 @@ class AddNeighbourSignalsToBatch(ConnectorV2):
             for t, info in enumerate(step_infos):
                 mean_field[t] = _info_value(info, INFO_MEAN_FIELD_REWARD, agent_id, t)
                 global_[t] = _info_value(info, INFO_GLOBAL_REWARD, agent_id, t)
-            index = np.full(num_rows, robot_module_index(agent_id), dtype=np.int64)
+            index = np.full(num_rows, robot_index(agent_id), dtype=np.int64)
 
             self.add_n_batch_items(batch, MEAN_FIELD_REWARDS, mean_field, num_rows, sa_episode)
             self.add_n_batch_items(batch, GLOBAL_REWARDS, global_, num_rows, sa_episode)
-            self.add_n_batch_items(batch, ROBOT_MODULE_INDEX, index, num_rows, sa_episode)
+            self.add_n_batch_items(batch, ROBOT_INDEX, index, num_rows, sa_episode)
 
             if self.add_neighbour_mean_obs_actions:
                 ma_id = sa_episode.multi_agent_episode_id
@@ -137,7 +137,7 @@ class AddNeighbourSignalsToBatch(ConnectorV2):
 def neighbour_mean_obs_actions(episode: MultiAgentEpisode) -> dict[Any, np.ndarray]:
     """Per agent, the mean neighbour [observation, action] at each timestep of the chunk.
 
-    All modules stay agents for the whole episode and act every step, so the agents' chunks are
+    All robots stay agents for the whole episode and act every step, so the agents' chunks are
     aligned in time. The neighbours of timestep ``t`` are those reported with observation
     ``t`` (``get_infos(t)``); a reset info without neighbour ids falls back to the info of the
     first step.
@@ -153,7 +153,7 @@ def neighbour_mean_obs_actions(episode: MultiAgentEpisode) -> dict[Any, np.ndarr
             f"{sorted(lengths)} in episode {episode.id_}"
         )
     num_rows = lengths.pop()
-    agent_by_index = {robot_module_index(aid): aid for aid in agents}
+    agent_by_index = {robot_index(aid): aid for aid in agents}
     obs_actions = {
         aid: np.concatenate(
             [

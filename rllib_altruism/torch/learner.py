@@ -1,7 +1,7 @@
-"""The torch side of the altruism learner: the extra value losses and the meta-step maths.
+"""The torch side of the NeighbourPPO learner: the extra value losses and the meta-step maths.
 
 Loss. The PPO surrogate is RLlib's, unchanged: it reads ``Postprocessing.ADVANTAGES``, which
-`AltruismAdvantages` has already replaced by the mixed, standardised advantage. Added to it:
+`NeighbourAdvantages` has already replaced by the mixed, standardised advantage. Added to it:
 ``mean_field_vf_loss_coeff * L_MF + global_vf_loss_coeff * L_G``, each a squared error of its
 head clipped at ``vf_clip_param`` exactly like PPO's own value loss, masked the same way.
 
@@ -14,13 +14,13 @@ for the global objective ``J_G`` (eq. (4), estimated by the clipped surrogate on
     s_r = grad_theta J_G(theta') . grad_theta log pi_theta(a_r | s_r)     (theta = old params)
 
 ``s_r`` is computed exactly for all rows with two backward passes (a double-backward through a
-dummy per-row weight), so the cost does not grow with the number of robot modules. Then the
+dummy per-row weight), so the cost does not grow with the number of robots. Then the
 meta objective ``M(w) = mean_valid(s * standardise(A(w)))`` is differentiated with respect to
 ``w`` by autograd through `mixing.mix_advantages` and the standardisation (the update used
 the standardised mix, and its mean and std depend on ``w``), and Adam takes one ascent step;
 alpha is clamped into ``alpha_bounds``. The scalar ``eta`` is a positive constant that Adam's
 normalisation absorbs. Adam's moments live in the learner and are not checkpointed
-(alpha itself is, in the module state).
+(alpha itself is, in the RLModule state).
 """
 
 from __future__ import annotations
@@ -41,14 +41,14 @@ from rllib_altruism.connectors.columns import (
     MEAN_FIELD_VALUE_TARGETS,
     NEIGHBOUR_ADVANTAGES,
     OWN_ADVANTAGES,
-    ROBOT_MODULE_INDEX,
+    ROBOT_INDEX,
 )
 from rllib_altruism.learner import (
     GLOBAL_VF_LOSS_KEY,
     MEAN_FIELD_VF_LOSS_KEY,
     META_GRADIENT_NORM_KEY,
     META_OBJECTIVE_KEY,
-    AltruismLearner,
+    NeighbourPPOLearner,
 )
 from rllib_altruism.mixing import (
     MIN_ADVANTAGE_STD,
@@ -69,7 +69,7 @@ torch, nn = try_import_torch()
 _HALF_PI = np.pi / 2
 
 
-class AltruismTorchLearner(AltruismLearner, PPOTorchLearner):
+class NeighbourPPOTorchLearner(NeighbourPPOLearner, PPOTorchLearner):
     """PPOTorchLearner + mean-field/global value losses + the first-order meta step."""
 
     @override(PPOTorchLearner)
@@ -113,18 +113,18 @@ class AltruismTorchLearner(AltruismLearner, PPOTorchLearner):
         )
 
     # ---- meta step ----
-    @override(AltruismLearner)
+    @override(NeighbourPPOLearner)
     def _remember_parameters_before_update(self) -> None:
         self._parameters_before_update = {
             module_id: [p.detach().clone() for p in module.parameters()]
             for module_id, module in self.module._rl_modules.items()
         }
 
-    @override(AltruismLearner)
+    @override(NeighbourPPOLearner)
     def _forget_parameters_before_update(self) -> None:
         self._parameters_before_update = {}
 
-    @override(AltruismLearner)
+    @override(NeighbourPPOLearner)
     def _meta_step_for_module(self, module_id: str, module: Any, batch: Any) -> None:
         config = self.config.get_config_for_module(module_id)
         batch = {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
@@ -135,7 +135,7 @@ class AltruismTorchLearner(AltruismLearner, PPOTorchLearner):
         mix = config.advantage_mix
 
         parameter, optimiser = self._meta_optimiser(module_id, module, mix, config.meta_lr)
-        with torch.no_grad():  # the module state may have been set since the last step
+        with torch.no_grad():  # the RLModule state may have been set since the last step
             parameter.copy_(self._current_meta_values(module, mix))
         optimiser.zero_grad()
         mixed = _standardised(self._mixed_advantage(mix, parameter, batch), valid)
@@ -164,7 +164,7 @@ class AltruismTorchLearner(AltruismLearner, PPOTorchLearner):
         Args:
             module: The RLModule, holding the parameters after the PPO update.
             batch: The train batch (tensors), with ``GLOBAL_ADVANTAGES``.
-            parameters_before: The module's parameters before the update, in
+            parameters_before: The RLModule's parameters before the update, in
                 ``module.parameters()`` order.
             clip_param: PPO's clip parameter, also used in the global surrogate.
 
@@ -221,7 +221,7 @@ class AltruismTorchLearner(AltruismLearner, PPOTorchLearner):
     def _mixed_advantage(mix: str, parameter: Any, batch: dict) -> Any:
         own, neighbour = batch[OWN_ADVANTAGES], batch[NEIGHBOUR_ADVANTAGES]
         if mix == MIX_ALTRUISM:
-            alpha = parameter[batch[ROBOT_MODULE_INDEX].long()]
+            alpha = parameter[batch[ROBOT_INDEX].long()]
             return mix_advantages(mix, own, neighbour, alpha=alpha)
         # CoPO: re-express each row's LCF draw as mean + std * noise (reparameterisation) so
         # the gradient reaches the distribution's mean and std, as in CoPO's `rsample`.
@@ -270,3 +270,7 @@ def _copy_into(parameters: list, values: list) -> None:
     with torch.no_grad():
         for parameter, value in zip(parameters, values, strict=True):
             parameter.copy_(value)
+
+
+# The name of 0.1.0 (the learner serves all four algorithms); kept for one release.
+AltruismTorchLearner = NeighbourPPOTorchLearner

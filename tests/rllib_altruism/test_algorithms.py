@@ -1,6 +1,6 @@
 """The four algorithms on FreeformReconfig-v0: build, train, validate, checkpoint, sync alpha.
 
-One Ray session for the file (conftest's `ray_session`); every run is tiny (4 modules, 20-step
+One Ray session for the file (conftest's `ray_session`); every run is tiny (4 robots, 20-step
 episodes, 200 env steps per iteration, one epoch).
 """
 
@@ -24,6 +24,8 @@ from rllib_altruism import (
     CoPOConfig,
     IPPOConfig,
     MFPPOConfig,
+    NeighbourPPO,
+    NeighbourPPOConfig,
 )
 from rllib_altruism.altruism_ppo import SHARED_POLICY_ID
 from rllib_altruism.callbacks import ALPHA_METRICS_KEY, CONFLICT_RATE, CONGRUENCE, LCF_METRICS_KEY
@@ -31,7 +33,7 @@ from rllib_altruism.connectors.columns import (
     GLOBAL_ADVANTAGES,
     NEIGHBOUR_ADVANTAGES,
     OWN_ADVANTAGES,
-    ROBOT_MODULE_INDEX,
+    ROBOT_INDEX,
 )
 from rllib_altruism.learner import (
     GLOBAL_VF_LOSS_KEY,
@@ -39,10 +41,10 @@ from rllib_altruism.learner import (
     META_GRADIENT_NORM_KEY,
 )
 from rllib_altruism.mixing import MIX_ALTRUISM
-from rllib_altruism.torch.learner import AltruismTorchLearner
+from rllib_altruism.torch.learner import NeighbourPPOTorchLearner
 
-NUM_MODULES = 4
-ENV_CONFIG = {"num_modules": NUM_MODULES, "max_steps": 20}
+NUM_ROBOTS = 4
+ENV_CONFIG = {"num_modules": NUM_ROBOTS, "max_steps": 20}
 
 
 def tiny(config, num_env_runners=0, **training):
@@ -66,7 +68,7 @@ def learner_alpha(algo) -> np.ndarray:
 
 
 def remote_alpha_of(algo) -> np.ndarray:
-    """alpha as the (single) remote EnvRunner's module holds it."""
+    """alpha as the (single) remote EnvRunner's RLModule holds it."""
     (alpha,) = algo.env_runner_group.foreach_env_runner(
         lambda runner: runner.module[SHARED_POLICY_ID].get_alpha(), local_env_runner=False
     )
@@ -177,6 +179,29 @@ def test_algorithms_are_in_tunes_registry(name, algorithm):
     assert type(algorithm.get_default_config()).__name__ == f"{name}Config"
 
 
+CONFIGS = (AltruismPPOConfig, IPPOConfig, MFPPOConfig, CoPOConfig)
+
+
+@pytest.mark.parametrize("config_class", CONFIGS)
+def test_the_four_configs_are_siblings_on_the_neighbour_ppo_base(config_class):
+    assert config_class.__bases__ == (NeighbourPPOConfig,)
+    assert issubclass(config_class().algo_class, NeighbourPPO)
+    others = [other for other in CONFIGS if other is not config_class]
+    assert not any(isinstance(config_class(), other) for other in others)
+
+
+def test_the_base_config_sets_no_mix_and_says_which_to_use():
+    with pytest.raises(ValueError, match="NeighbourPPOConfig sets advantage_mix None.*IPPOConfig"):
+        validated(NeighbourPPOConfig())
+
+
+@pytest.mark.parametrize("config_class", [IPPOConfig, MFPPOConfig, CoPOConfig])
+def test_alpha_settings_belong_to_altruism_ppo_only(config_class):
+    with pytest.raises(TypeError, match="initial_alpha"):
+        config_class().training(initial_alpha=0.5)
+    assert not hasattr(config_class(), "alpha_bounds")
+
+
 def validated(config):
     config.environment("FreeformReconfig-v0", env_config=ENV_CONFIG).validate()
 
@@ -187,14 +212,14 @@ def test_alpha_outside_the_open_interval_is_refused(bad_alpha):
         validated(AltruismPPOConfig().training(initial_alpha=bad_alpha))
 
 
-def test_per_module_alpha_outside_the_interval_names_the_module():
-    with pytest.raises(ValueError, match="initial_alpha -1.0 of module 2"):
+def test_per_robot_alpha_outside_the_interval_names_the_robot():
+    with pytest.raises(ValueError, match="initial_alpha -1.0 of robot 2"):
         validated(AltruismPPOConfig().training(initial_alpha={"module_2": -1.0}))
 
 
-@pytest.mark.parametrize("unknown", [NUM_MODULES, "module_9", -1])
-def test_alpha_for_an_unknown_module_id_is_refused(unknown):
-    with pytest.raises(ValueError, match=f"module id {unknown!r}"):
+@pytest.mark.parametrize("unknown", [NUM_ROBOTS, "module_9", -1])
+def test_alpha_for_an_unknown_robot_id_is_refused(unknown):
+    with pytest.raises(ValueError, match=f"robot id {unknown!r}"):
         validated(AltruismPPOConfig().training(initial_alpha={unknown: 0.1}))
 
 
@@ -239,7 +264,7 @@ def test_copo_lcf_settings_are_validated():
         validated(CoPOConfig().training(initial_lcf_std=0.0))
 
 
-def test_valid_per_module_alpha_reaches_the_model_config():
+def test_valid_per_robot_alpha_reaches_the_model_config():
     config = AltruismPPOConfig().environment(env_config=ENV_CONFIG)
     config.training(initial_alpha={0: -0.25, "module_3": 0.75})
     config.validate()
@@ -266,7 +291,7 @@ def meta_batch(module, rows=6, seed=1):
             GLOBAL_ADVANTAGES: torch.randn(rows, generator=generator),
             OWN_ADVANTAGES: torch.randn(rows, generator=generator),
             NEIGHBOUR_ADVANTAGES: torch.randn(rows, generator=generator),
-            ROBOT_MODULE_INDEX: torch.tensor([0, 1, 1, 2, 4, 4][:rows]),
+            ROBOT_INDEX: torch.tensor([0, 1, 1, 2, 4, 4][:rows]),
             Columns.LOSS_MASK: torch.tensor([True, True, True, True, True, False][:rows]),
         }
     )
@@ -281,7 +306,7 @@ def test_policy_sensitivity_matches_a_per_row_gradient_loop():
         for parameter in module.parameters():
             parameter.add_(0.05 * torch.randn_like(parameter))
     clip = 0.2
-    sensitivity = AltruismTorchLearner.policy_sensitivity_to_global_objective(
+    sensitivity = NeighbourPPOTorchLearner.policy_sensitivity_to_global_objective(
         module, batch, before, clip
     )
     # the module is left with its new parameters
@@ -313,26 +338,26 @@ def test_policy_sensitivity_matches_a_per_row_gradient_loop():
         torch.testing.assert_close(sensitivity[row], expected, atol=1e-5, rtol=1e-4)
 
 
-def test_alpha_meta_gradient_is_each_modules_share():
+def test_alpha_meta_gradient_is_each_robots_share():
     module = small_module()
     batch = meta_batch(module)
     sensitivity = torch.randn(6)
     alpha = torch.tensor(module.get_alpha(), requires_grad=True)
-    mixed = AltruismTorchLearner._mixed_advantage(MIX_ALTRUISM, alpha, batch)
+    mixed = NeighbourPPOTorchLearner._mixed_advantage(MIX_ALTRUISM, alpha, batch)
     valid = batch[Columns.LOSS_MASK]
     (sensitivity * mixed)[valid].mean().backward()
     expected = torch.zeros(5)
     for row in range(6):
         if valid[row]:
-            index = int(batch[ROBOT_MODULE_INDEX][row])
+            index = int(batch[ROBOT_INDEX][row])
             share = sensitivity[row] * batch[NEIGHBOUR_ADVANTAGES][row]
             expected[index] += share / int(valid.sum())
     torch.testing.assert_close(alpha.grad, expected)
-    assert alpha.grad[3] == 0  # module 3 has no rows: its alpha gets no gradient
+    assert alpha.grad[3] == 0  # robot 3 has no rows: its alpha gets no gradient
 
 
 def test_meta_objective_sees_through_the_standardisation():
-    # one robot module whose neighbour advantage is a rescaled copy of its own: any alpha
+    # one robot whose neighbour advantage is a rescaled copy of its own: any alpha
     # gives the same standardised advantage, so the PPO update, and the meta gradient, must
     # not depend on alpha; the raw mix would push alpha up whenever sensitivity ~ A
     from rllib_altruism.torch.learner import _standardised
@@ -341,17 +366,17 @@ def test_meta_objective_sees_through_the_standardisation():
     batch = {
         OWN_ADVANTAGES: own,
         NEIGHBOUR_ADVANTAGES: 2.0 * own,
-        ROBOT_MODULE_INDEX: torch.zeros(8, dtype=torch.long),
+        ROBOT_INDEX: torch.zeros(8, dtype=torch.long),
     }
     valid = torch.ones(8, dtype=torch.bool)
     sensitivity = own.clone()
     alpha = torch.tensor([0.3], requires_grad=True)
-    mixed = AltruismTorchLearner._mixed_advantage(MIX_ALTRUISM, alpha, batch)
+    mixed = NeighbourPPOTorchLearner._mixed_advantage(MIX_ALTRUISM, alpha, batch)
     (sensitivity * _standardised(mixed, valid))[valid].mean().backward()
     assert abs(float(alpha.grad[0])) < 1e-5
     raw = torch.tensor([0.3], requires_grad=True)
     (
-        sensitivity * AltruismTorchLearner._mixed_advantage(MIX_ALTRUISM, raw, batch)
+        sensitivity * NeighbourPPOTorchLearner._mixed_advantage(MIX_ALTRUISM, raw, batch)
     ).mean().backward()
     assert float(raw.grad[0]) > 0.1, "the raw mix would have moved alpha"
 

@@ -1,4 +1,4 @@
-"""AltruismMetricsCallback: the env's episode metrics and the alpha / LCF statistics."""
+"""NeighbourPPOMetricsCallback: the env's episode metrics and the alpha / LCF statistics."""
 
 from __future__ import annotations
 
@@ -25,15 +25,15 @@ from rllib_altruism.callbacks import (
     LCF_METRICS_KEY,
     LCF_STD,
     RECONFIGURATION_TIME,
-    AltruismMetricsCallback,
+    NeighbourPPOMetricsCallback,
     alpha_statistics,
 )
 from rllib_altruism.mixing import MIX_ALTRUISM, MIX_COORDINATED, MIX_OWN
 from rllib_altruism.rl_module import (
     MODEL_INITIAL_ALPHA,
     MODEL_INITIAL_LCF_MEAN,
-    MODEL_NUM_ROBOT_MODULES,
-    AltruismTorchRLModule,
+    MODEL_NUM_ROBOTS,
+    NeighbourPPOTorchRLModule,
 )
 
 AGENTS = ("module_0", "module_1")
@@ -57,7 +57,7 @@ def episode_metrics(congruence: float) -> dict:
 
 
 def test_episode_metrics_are_logged_as_means_over_episodes():
-    logger, callback = MetricsLogger(), AltruismMetricsCallback()
+    logger, callback = MetricsLogger(), NeighbourPPOMetricsCallback()
     for congruence in (0.5, 1.0):
         callback.on_episode_end(
             episode=finished_episode(episode_metrics(congruence)),
@@ -75,7 +75,9 @@ def test_episode_without_metrics_logs_nothing():
     episode = finished_episode({})
     for sa in episode.agent_episodes.values():
         sa.infos[-1].pop("episode_metrics")
-    AltruismMetricsCallback().on_episode_end(episode=episode, metrics_logger=logger, env_index=0)
+    NeighbourPPOMetricsCallback().on_episode_end(
+        episode=episode, metrics_logger=logger, env_index=0
+    )
     assert not any(key in logger for key in EPISODE_METRIC_KEYS)
 
 
@@ -83,12 +85,12 @@ def env_runner_with(mix: str, alpha, lcf_mean=0.0):
     module = MultiRLModuleSpec(
         rl_module_specs={
             "shared_policy": RLModuleSpec(
-                module_class=AltruismTorchRLModule,
+                module_class=NeighbourPPOTorchRLModule,
                 observation_space=gym.spaces.Box(-1, 1, (3,), np.float32),
                 action_space=gym.spaces.Box(-1, 1, (2,), np.float32),
                 inference_only=True,
                 model_config={
-                    MODEL_NUM_ROBOT_MODULES: len(alpha),
+                    MODEL_NUM_ROBOTS: len(alpha),
                     MODEL_INITIAL_ALPHA: list(alpha),
                     MODEL_INITIAL_LCF_MEAN: lcf_mean,
                 },
@@ -101,25 +103,32 @@ def env_runner_with(mix: str, alpha, lcf_mean=0.0):
 def test_alpha_statistics_per_iteration():
     logger = MetricsLogger()
     runner = env_runner_with(MIX_ALTRUISM, [0.1, 0.5, 0.9])
-    AltruismMetricsCallback().on_sample_end(env_runner=runner, metrics_logger=logger, samples=[])
+    NeighbourPPOMetricsCallback().on_sample_end(
+        env_runner=runner, metrics_logger=logger, samples=[]
+    )
     alpha = logger.peek(ALPHA_METRICS_KEY)
     assert alpha[ALPHA_MEAN] == pytest.approx(0.5)
     assert alpha[ALPHA_STD] == pytest.approx(np.std([0.1, 0.5, 0.9]))
     assert (alpha[ALPHA_MIN], alpha[ALPHA_MAX]) == (pytest.approx(0.1), pytest.approx(0.9))
-    assert alpha["module_2"] == pytest.approx(0.9)
+    assert alpha["robot_2"] == pytest.approx(0.9)
+    assert alpha["module_2"] == pytest.approx(0.9)  # the 0.1.0 key, kept for one release
 
 
 def test_copo_logs_its_lcf_and_ippo_logs_no_parameter():
     logger = MetricsLogger()
     runner = env_runner_with(MIX_COORDINATED, [0.5, 0.5], lcf_mean=0.25)
-    AltruismMetricsCallback().on_sample_end(env_runner=runner, metrics_logger=logger, samples=[])
+    NeighbourPPOMetricsCallback().on_sample_end(
+        env_runner=runner, metrics_logger=logger, samples=[]
+    )
     lcf = logger.peek(LCF_METRICS_KEY)
     assert lcf[LCF_MEAN] == pytest.approx(0.25, abs=1e-5)
     assert lcf[LCF_STD] == pytest.approx(0.1)
 
     logger = MetricsLogger()
     runner = env_runner_with(MIX_OWN, [0.5, 0.5])
-    AltruismMetricsCallback().on_sample_end(env_runner=runner, metrics_logger=logger, samples=[])
+    NeighbourPPOMetricsCallback().on_sample_end(
+        env_runner=runner, metrics_logger=logger, samples=[]
+    )
     assert ALPHA_METRICS_KEY not in logger and LCF_METRICS_KEY not in logger
 
 
@@ -130,6 +139,9 @@ def test_alpha_statistics_keys():
         ALPHA_STD: 0.5,
         ALPHA_MIN: -0.5,
         ALPHA_MAX: 0.5,
+        "robot_0": -0.5,
+        "robot_1": 0.5,
+        # the per-robot keys of 0.1.0, kept for one release (README, Metrics)
         "module_0": -0.5,
         "module_1": 0.5,
     }

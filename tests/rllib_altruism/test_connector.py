@@ -33,8 +33,8 @@ from ray.rllib.evaluation.postprocessing import Postprocessing
 
 from rllib_altruism.connectors import (
     AddNeighbourSignalsToBatch,
-    AltruismAdvantages,
-    robot_module_index,
+    NeighbourAdvantages,
+    robot_index,
 )
 from rllib_altruism.connectors.columns import (
     GLOBAL_ADVANTAGES,
@@ -45,7 +45,7 @@ from rllib_altruism.connectors.columns import (
     MEAN_FIELD_VALUE_TARGETS,
     NEIGHBOUR_MEAN_OBS_ACTIONS,
     OWN_ADVANTAGES,
-    ROBOT_MODULE_INDEX,
+    ROBOT_INDEX,
 )
 from rllib_altruism.connectors.neighbour_signals import neighbour_mean_obs_actions
 from rllib_altruism.mixing import (
@@ -60,11 +60,11 @@ from rllib_altruism.rl_module import (
     MODEL_INITIAL_LCF_MEAN,
     MODEL_INITIAL_LCF_STD,
     MODEL_NEIGHBOUR_VALUE_HEADS,
-    MODEL_NUM_ROBOT_MODULES,
+    MODEL_NUM_ROBOTS,
     VALUE_GLOBAL,
     VALUE_MEAN_FIELD,
     VALUE_OWN,
-    AltruismTorchRLModule,
+    NeighbourPPOTorchRLModule,
 )
 
 POLICY = "shared_policy"
@@ -83,11 +83,11 @@ def stub_value_module(mix_lcf=(0.3, 0.1)):
     multi_module = MultiRLModuleSpec(
         rl_module_specs={
             POLICY: RLModuleSpec(
-                module_class=AltruismTorchRLModule,
+                module_class=NeighbourPPOTorchRLModule,
                 observation_space=gym.spaces.Box(-np.inf, np.inf, (4,), np.float32),
                 action_space=gym.spaces.Box(-1, 1, (2,), np.float32),
                 model_config={
-                    MODEL_NUM_ROBOT_MODULES: len(AGENTS),
+                    MODEL_NUM_ROBOTS: len(AGENTS),
                     MODEL_INITIAL_ALPHA: ALPHA.tolist(),
                     MODEL_NEIGHBOUR_VALUE_HEADS: True,
                     MODEL_INITIAL_LCF_MEAN: mix_lcf[0],
@@ -176,7 +176,7 @@ def reference_streams(episodes):
         for t in range(len(sa)):
             rows.append(
                 {
-                    "index": robot_module_index(agent),
+                    "index": robot_index(agent),
                     **{f"{n}_adv": per_stream[n][0][t] for n in per_stream},
                     **{f"{n}_target": per_stream[n][1][t] for n in per_stream},
                 }
@@ -201,7 +201,7 @@ def run_learner_pipeline(episodes, mix=MIX_ALTRUISM, neighbour_features=False):
             BatchIndividualItems(multi_agent=True),
             NumpyToTensor(as_learner_connector=True),
             GeneralAdvantageEstimation(gamma=GAMMA, lambda_=LAMBDA),
-            AltruismAdvantages(gamma=GAMMA, lambda_=LAMBDA, mix=mix, seed=0),
+            NeighbourAdvantages(gamma=GAMMA, lambda_=LAMBDA, mix=mix, seed=0),
         ]
     )
     batch = pipeline(
@@ -233,7 +233,7 @@ def test_streams_match_the_plain_loop_reference(episodes):
     def column(key):
         return batch[key][valid]
 
-    np.testing.assert_allclose(column(ROBOT_MODULE_INDEX), [r["index"] for r in expected])
+    np.testing.assert_allclose(column(ROBOT_INDEX), [r["index"] for r in expected])
     np.testing.assert_allclose(column(OWN_ADVANTAGES), [r["own_adv"] for r in expected], atol=1e-5)
     np.testing.assert_allclose(
         column(Postprocessing.VALUE_TARGETS), [r["own_target"] for r in expected], atol=1e-5
@@ -270,7 +270,7 @@ def test_altruism_advantage_is_the_standardised_mix_per_module_alpha(episodes):
 def test_module_without_neighbours_has_zero_mean_field_reward(episodes):
     batch = run_learner_pipeline(episodes)
     valid = real_rows(batch)
-    lonely = valid & (batch[ROBOT_MODULE_INDEX] == 2)
+    lonely = valid & (batch[ROBOT_INDEX] == 2)
     # No neighbours: the env's R^MF is 0 every step and must reach the batch as exactly 0 (its
     # A_MF is then only the mean-field head's own error, which the head learns away).
     np.testing.assert_array_equal(batch[MEAN_FIELD_REWARDS][lonely], 0.0)
@@ -283,7 +283,7 @@ def test_chunk_cut_mid_episode_bootstraps_from_the_appended_value(episodes):
     final_obs = np.asarray(cut.get_observations(-1))
     valid = real_rows(batch)
     # module_0's cut chunk: the last real row of its rows (module_0 rows come first).
-    last_row = np.flatnonzero(valid & (batch[ROBOT_MODULE_INDEX] == 0))[-1]
+    last_row = np.flatnonzero(valid & (batch[ROBOT_INDEX] == 0))[-1]
     reward = cut.get_rewards(-1)
     mf_reward = cut.get_infos(-1)["mean_field_reward"]
     obs = np.asarray(cut.get_observations(-2))
@@ -373,7 +373,7 @@ def test_neighbour_mean_obs_actions(episodes):
 def test_neighbour_features_reach_the_batch(episodes):
     batch = run_learner_pipeline(episodes, neighbour_features=True)
     assert batch[NEIGHBOUR_MEAN_OBS_ACTIONS].shape == (len(batch[Columns.OBS]), 4 + 2)
-    lonely = batch[ROBOT_MODULE_INDEX] == 2
+    lonely = batch[ROBOT_INDEX] == 2
     np.testing.assert_array_equal(batch[NEIGHBOUR_MEAN_OBS_ACTIONS][lonely], 0.0)
 
 
@@ -385,7 +385,7 @@ def test_missing_info_key_names_the_agent_and_key():
         run_learner_pipeline([episode])
 
 
-def test_robot_module_index():
-    assert robot_module_index("module_11") == 11
+def test_robot_index():
+    assert robot_index("module_11") == 11
     with pytest.raises(ValueError, match="'robot'"):
-        robot_module_index("robot")
+        robot_index("robot")

@@ -1,4 +1,4 @@
-"""AltruismTorchRLModule: the extra value heads, and alpha in the module state."""
+"""NeighbourPPOTorchRLModule: the extra value heads, and alpha in the module state."""
 
 from __future__ import annotations
 
@@ -15,25 +15,25 @@ from rllib_altruism.rl_module import (
     MODEL_CRITIC_SEES_NEIGHBOURS,
     MODEL_INITIAL_ALPHA,
     MODEL_NEIGHBOUR_VALUE_HEADS,
-    MODEL_NUM_ROBOT_MODULES,
+    MODEL_NUM_ROBOTS,
     VALUE_GLOBAL,
     VALUE_MEAN_FIELD,
     VALUE_OWN,
-    AltruismTorchRLModule,
+    NeighbourPPOTorchRLModule,
 )
 
-OBS_DIM, ACT_DIM, NUM_MODULES = 8, 2, 5
+OBS_DIM, ACT_DIM, NUM_ROBOTS = 8, 2, 5
 INITIAL_ALPHA = [0.1, 0.2, 0.3, 0.4, 0.5]
 
 
 def module_spec(inference_only=False, **model_config) -> RLModuleSpec:
     return RLModuleSpec(
-        module_class=AltruismTorchRLModule,
+        module_class=NeighbourPPOTorchRLModule,
         observation_space=gym.spaces.Box(-1, 1, (OBS_DIM,), np.float32),
         action_space=gym.spaces.Box(-1, 1, (ACT_DIM,), np.float32),
         inference_only=inference_only,
         model_config={
-            MODEL_NUM_ROBOT_MODULES: NUM_MODULES,
+            MODEL_NUM_ROBOTS: NUM_ROBOTS,
             MODEL_INITIAL_ALPHA: INITIAL_ALPHA,
             MODEL_NEIGHBOUR_VALUE_HEADS: True,
             "fcnet_hiddens": [16],
@@ -103,7 +103,7 @@ def test_alpha_survives_a_checkpoint_save_and_restore(tmp_path):
     module.set_alpha([0.05, -0.05, 0.5, -0.5, 0.0])
     module.save_to_path(tmp_path / "module")
     restored = RLModule.from_checkpoint(tmp_path / "module")
-    assert isinstance(restored, AltruismTorchRLModule)
+    assert isinstance(restored, NeighbourPPOTorchRLModule)
     np.testing.assert_allclose(restored.get_alpha(), [0.05, -0.05, 0.5, -0.5, 0.0])
 
 
@@ -133,3 +133,19 @@ def test_action_log_probs_match_the_train_distribution():
     logits = module.forward_train(batch)[Columns.ACTION_DIST_INPUTS]
     expected = module.get_train_action_dist_cls().from_logits(logits).logp(batch[Columns.ACTIONS])
     torch.testing.assert_close(module.action_log_probs(batch), expected)
+
+
+def test_a_model_config_of_0_1_0_builds_the_same_module():
+    # Checkpoints written by 0.1.0 hold its model_config keys and its class name.
+    from rllib_altruism.rl_module import AltruismTorchRLModule
+
+    spec = module_spec()
+    renamed = (MODEL_NUM_ROBOTS, MODEL_NEIGHBOUR_VALUE_HEADS)
+    spec.model_config = {k: v for k, v in spec.model_config.items() if k not in renamed} | {
+        "altruism_num_robot_modules": NUM_ROBOTS,
+        "altruism_neighbour_value_heads": True,
+    }
+    spec.module_class = AltruismTorchRLModule
+    module = spec.build()
+    assert module.get_alpha().shape == (NUM_ROBOTS,)
+    assert set(module.state_dict()) == set(module_spec().build().state_dict())

@@ -12,7 +12,7 @@ Order of operations per RLModule in the batch (one shared policy, so normally on
    episode-boundary convention as the own stream (RLlib's `compute_value_targets`, with the
    terminated / truncated flags `AddOneTsToEpisodesAndTruncate` placed on each chunk's last
    real step, so a chunk cut mid-episode bootstraps from the value of its appended row).
-4. Mix the raw advantages per row (`rllib_altruism.mixing`, the row's module's alpha or LCF).
+4. Mix the raw advantages per row (`rllib_altruism.mixing`, the row's robot's alpha or LCF).
 5. Standardise the mix once, over the valid (loss-mask) rows: this is where PPO's advantage
    standardisation happens for all four algorithms, and it overwrites
    ``Postprocessing.ADVANTAGES``. ``A_G`` is standardised the same way (meta steps only).
@@ -41,7 +41,7 @@ from rllib_altruism.connectors.columns import (
     MEAN_FIELD_VALUE_TARGETS,
     NEIGHBOUR_ADVANTAGES,
     OWN_ADVANTAGES,
-    ROBOT_MODULE_INDEX,
+    ROBOT_INDEX,
 )
 from rllib_altruism.mixing import (
     MIX_ALTRUISM,
@@ -59,7 +59,7 @@ SIGNAL_MEAN_FIELD = "mean_field"
 SIGNAL_GLOBAL = "global"
 
 
-class AltruismAdvantages(ConnectorV2):
+class NeighbourAdvantages(ConnectorV2):
     """Computes A_MF, A_G (with their value targets) and the mixed, standardised advantage."""
 
     def __init__(
@@ -103,11 +103,11 @@ class AltruismAdvantages(ConnectorV2):
             if not hasattr(module, "compute_value_streams"):
                 continue
             if module.is_stateful():
-                # AltruismPPOConfig.validate() refuses recurrent model configs; a custom
-                # stateful module gets here
+                # NeighbourPPOConfig.validate() refuses recurrent model configs; a custom
+                # stateful RLModule gets here
                 raise ValueError(
-                    f"RLModule {module_id!r} is stateful; the altruism advantage piece "
-                    "supports stateless modules only"
+                    f"RLModule {module_id!r} is stateful; the neighbour advantage piece "
+                    "supports stateless RLModules only"
                 )
             episode_lens = [len(e) for e in sa_episodes if e.module_id in (None, module_id)]
             results = self.compute_module_advantages(module, module_batch, episode_lens)
@@ -159,15 +159,15 @@ class AltruismAdvantages(ConnectorV2):
                 }
             )
         elif uses_neighbour_advantage(self.mix):
-            raise ValueError(f"mix {self.mix!r} needs a module built with the neighbour heads")
+            raise ValueError(f"mix {self.mix!r} needs an RLModule built with the neighbour heads")
 
         alpha = lcf = None
         if self.mix == MIX_ALTRUISM:
             all_alpha = module.get_alpha()
-            index = column(ROBOT_MODULE_INDEX).astype(np.int64)
+            index = column(ROBOT_INDEX).astype(np.int64)
             if index.size and index.max() >= len(all_alpha):
                 raise ValueError(
-                    f"robot module id {index.max()} has no alpha: the module holds "
+                    f"robot id {index.max()} has no alpha: the RLModule holds "
                     f"{len(all_alpha)}; set env_config['num_modules'] to the env's size"
                 )
             alpha = all_alpha[index]
@@ -179,7 +179,7 @@ class AltruismAdvantages(ConnectorV2):
         return {k: np.asarray(v, dtype=np.float32) for k, v in results.items()}
 
     def sample_lcf_radians(self, module, episode_lens: list[int], num_rows: int) -> np.ndarray:
-        """One LCF per (agent, episode chunk), drawn from the module's LCF distribution.
+        """One LCF per (agent, episode chunk), drawn from the RLModule's LCF distribution.
 
         As in decisionforce/CoPO, the LCF lives in [-1, 1] (units of pi/2) and is drawn once
         per agent and episode; here once per chunk, because the chunk is what the learner sees.
@@ -189,3 +189,7 @@ class AltruismAdvantages(ConnectorV2):
             raise ValueError(f"episode lengths {episode_lens} do not cover {num_rows} rows")
         draws = np.clip(self._lcf_rng.normal(mean, std, size=len(episode_lens)), -1.0, 1.0)
         return np.repeat(draws * np.pi / 2, episode_lens).astype(np.float32)
+
+
+# The name of 0.1.0 (the piece serves all four algorithms); kept for one release.
+AltruismAdvantages = NeighbourAdvantages
