@@ -401,12 +401,11 @@ class FreeformReconfigEnv(ParallelEnv):
         of its slot settles with the next step's move (at reset: at once).
         """
         if self.reassign_slots and not self._done.all():
-            free_modules = np.flatnonzero(~self._done)
-            free_slots = self._assignment[free_modules]
-            costs = cdist(self.world.positions[free_modules], self._target_slots[free_slots])
-            _, columns = linear_sum_assignment(costs)
-            if np.any(columns != np.arange(len(free_modules))):
-                self._assignment[free_modules] = free_slots[columns]
+            new = reassign_free_slots(
+                self.world.positions, self._target_slots, self._assignment, ~self._done
+            )
+            if new is not None:
+                self._assignment = new
                 self.world.target_adjacency = self._module_target_adjacency()
                 self._refresh_geometry()
 
@@ -445,20 +444,9 @@ class FreeformReconfigEnv(ParallelEnv):
     def episode_metrics(self) -> dict[str, float]:
         """Congruence, conflicts and time of the episode so far (reported on the last step)."""
         self._require_reset()
-        result = congruence(self.configuration(), self.target_configuration())
-        caused = self._conflict_counts > 0
-        metrics = {
-            "congruence": result.congruence,
-            "topological_congruence": result.topological_congruence,
-            "conflict_rate": float(caused.any(axis=1).mean()),
-            "reconfiguration_time": float(self.steps),
-            # the shape formed, bonds included
-            "success": float(result.congruence >= 1.0 and result.topological_congruence >= 1.0),
-        }
-        for k, kind in enumerate(CONFLICT_KINDS):
-            metrics[f"{kind}_rate"] = float(caused[:, k].mean())
-            metrics[f"{kind}_count"] = float(self._conflict_counts[:, k].sum())
-        return metrics
+        return episode_metrics(
+            self.configuration(), self.target_configuration(), self._conflict_counts, self.steps
+        )
 
     # --- rendering -------------------------------------------------------------------------
 
@@ -486,6 +474,48 @@ class FreeformReconfigEnv(ParallelEnv):
 
 
 # --- helpers --------------------------------------------------------------------------------
+
+
+def episode_metrics(
+    configuration: Configuration, target: Configuration, conflict_counts: np.ndarray, steps: int
+) -> dict[str, float]:
+    """The episode's metrics from its final configuration, target (row i: module i's slot),
+    conflicts caused per module and kind (N x 3, ``CONFLICT_KINDS``) and its length."""
+    result = congruence(configuration, target)
+    caused = conflict_counts > 0
+    metrics = {
+        "congruence": result.congruence,
+        "topological_congruence": result.topological_congruence,
+        "conflict_rate": float(caused.any(axis=1).mean()),
+        "reconfiguration_time": float(steps),
+        # the shape formed, bonds included
+        "success": float(result.congruence >= 1.0 and result.topological_congruence >= 1.0),
+    }
+    for k, kind in enumerate(CONFLICT_KINDS):
+        metrics[f"{kind}_rate"] = float(caused[:, k].mean())
+        metrics[f"{kind}_count"] = float(conflict_counts[:, k].sum())
+    return metrics
+
+
+def reassign_free_slots(positions: np.ndarray, slots: np.ndarray, assignment: np.ndarray, free):
+    """The optimal sharing of the free modules' slots among them (a new assignment array), or
+    None when the current one is optimal already.
+
+    Cheap certificate first: if every free module holds the nearest of the free slots, the
+    total distance is the sum of the row minima, a lower bound of any assignment, so the
+    solver is skipped (and ties keep the current sharing, on every path alike).
+    """
+    free_modules = np.flatnonzero(free)
+    free_slots = assignment[free_modules]
+    costs = cdist(positions[free_modules], slots[free_slots])
+    if np.all(np.diagonal(costs) <= costs.min(axis=1)):
+        return None
+    _, columns = linear_sum_assignment(costs)
+    if np.all(columns == np.arange(len(free_modules))):
+        return None
+    new = assignment.copy()
+    new[free_modules] = free_slots[columns]
+    return new
 
 
 def _checked_action(agent, action) -> np.ndarray:

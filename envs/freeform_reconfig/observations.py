@@ -48,35 +48,37 @@ def observe(
     sensing_radius: float,
     max_neighbours: int,
 ) -> np.ndarray:
-    """All modules' observations as one (N, observation_size) float32 array.
+    """All modules' observations as one (..., N, observation_size) float32 array.
 
-    ``offsets[i, j]`` is the position of j minus that of i; ``distances`` its norm with an
-    infinite diagonal.
+    ``offsets[..., i, j]`` is the position of j minus that of i; ``distances`` its norm with
+    an infinite diagonal. Leading axes (worlds of a batch) are carried through.
     """
-    n = len(distances)
-    obs = np.zeros((n, observation_size(max_neighbours)), dtype=np.float32)
-    slot_distance = np.linalg.norm(slot_offsets, axis=1)
+    n = distances.shape[-1]
+    lead = distances.shape[:-2]
+    obs = np.zeros((*lead, n, observation_size(max_neighbours)), dtype=np.float32)
+    slot_distance = np.linalg.norm(slot_offsets, axis=-1)
     safe = np.where(slot_distance > 0, slot_distance, 1.0)
-    obs[:, 0:2] = slot_offsets / safe[:, None]
-    obs[:, 2] = np.tanh(slot_distance / SLOT_DISTANCE_SCALE)
-    obs[:, 3] = adjacency.sum(axis=1) / MAX_BONDS
-    obs[:, 4] = done
-    obs[:, 5] = target_bond_share
-    obs[:, 6] = moved
+    obs[..., 0:2] = slot_offsets / safe[..., None]
+    obs[..., 2] = np.tanh(slot_distance / SLOT_DISTANCE_SCALE)
+    obs[..., 3] = adjacency.sum(axis=-1) / MAX_BONDS
+    obs[..., 4] = done
+    obs[..., 5] = target_bond_share
+    obs[..., 6] = moved
 
     k = min(max_neighbours, n - 1)
     if k <= 0:
         return obs
     # a full sort of each row is cheaper than partition-then-sort at these sizes
-    nearest = np.argsort(distances, axis=1)[:, :k]
-    rows = np.arange(n)[:, None]
-    seen = distances[rows, nearest] <= sensing_radius
-    features = np.zeros((n, k, NEIGHBOUR_FEATURES), dtype=np.float32)
-    features[..., 0:2] = offsets[rows, nearest] / sensing_radius
-    features[..., 2] = adjacency[rows, nearest]
-    features[..., 3] = moved[nearest]
-    features[..., 4] = done[nearest]
+    nearest = np.argsort(distances, axis=-1)[..., :k]
+    seen = np.take_along_axis(distances, nearest, axis=-1) <= sensing_radius
+    features = np.zeros((*lead, n, k, NEIGHBOUR_FEATURES), dtype=np.float32)
+    features[..., 0:2] = np.take_along_axis(offsets, nearest[..., None], axis=-2) / sensing_radius
+    features[..., 2] = np.take_along_axis(adjacency, nearest, axis=-1)
+    # per-module flags of the neighbours: index each world's flags by its rows' neighbours
+    flat = nearest.reshape(*lead, n * k)
+    features[..., 3] = np.take_along_axis(moved, flat, axis=-1).reshape(nearest.shape)
+    features[..., 4] = np.take_along_axis(done, flat, axis=-1).reshape(nearest.shape)
     features[..., 5] = 1.0
     features[~seen] = 0.0
-    obs[:, OWN_FEATURES : OWN_FEATURES + NEIGHBOUR_FEATURES * k] = features.reshape(n, -1)
+    obs[..., OWN_FEATURES : OWN_FEATURES + NEIGHBOUR_FEATURES * k] = features.reshape(*lead, n, -1)
     return obs

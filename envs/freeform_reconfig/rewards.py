@@ -39,8 +39,8 @@ class RewardCoefficients:
 
 def target_bond_share(adjacency: np.ndarray, target_adjacency: np.ndarray) -> np.ndarray:
     """Per module: share of its target bonds that hold (1 for a module with none)."""
-    wanted = target_adjacency.sum(axis=1)
-    held = (adjacency & target_adjacency).sum(axis=1)
+    wanted = target_adjacency.sum(axis=-1)
+    held = (adjacency & target_adjacency).sum(axis=-1)
     return np.where(wanted > 0, held / np.maximum(wanted, 1), 1.0)
 
 
@@ -60,6 +60,7 @@ def module_rewards(
 
 
 def mean_field_rewards(rewards: np.ndarray, neighbours: np.ndarray) -> np.ndarray:
-    """Mean reward over each module's neighbours (boolean N x N, no self); 0 with none."""
-    counts = neighbours.sum(axis=1)
-    return np.where(counts > 0, neighbours @ rewards / np.maximum(counts, 1), 0.0)
+    """Mean reward over each module's neighbours (boolean (..., N, N), no self); 0 with none."""
+    counts = neighbours.sum(axis=-1)
+    total = np.einsum("...ij,...j->...i", neighbours, rewards)
+    return np.where(counts > 0, total / np.maximum(counts, 1), 0.0)
