@@ -1,16 +1,18 @@
 """The framework-free part of the NeighbourPPO learner: the connector wiring and the meta step.
 
 `PPOLearner.build` prepends `AddOneTsToEpisodesAndTruncate` and appends RLlib's GAE piece.
-`NeighbourPPOLearner.build` then adds our two pieces around them:
+`NeighbourPPOLearner.build` then puts our two pieces in, the second *in place of* RLlib's GAE
+piece (it computes the own stream's GAE with the other streams, from one critic pass):
 
     AddOneTsToEpisodesAndTruncate, (user pieces), AddObservationsFromEpisodesToBatch,
     **AddNeighbourSignalsToBatch**, AddColumnsFromEpisodesToTrainBatch, ..., NumpyToTensor,
-    GeneralAdvantageEstimation, **NeighbourAdvantages**
+    **NeighbourAdvantages**
 
-so the infos become columns while the batch is still per episode, and the mix sees RLlib's
-own value targets. With ``meta_step=True`` the learner keeps the parameters from before the
-PPO update and the whole train batch, and after the update runs one meta step per RLModule
-(`_meta_step_for_module`, framework specific).
+so the infos become columns while the batch is still per episode. The last piece also marks
+the rows that acted (`columns.ACTED`) and drops the rows the update does not need (see
+`rllib_altruism.connectors.neighbour_advantages`). With ``meta_step=True`` the learner keeps
+the parameters from before the PPO update and the whole train batch, and after the update runs
+one meta step per RLModule (`_meta_step_for_module`, framework specific).
 """
 
 from __future__ import annotations
@@ -19,10 +21,14 @@ import abc
 from typing import Any
 
 from ray.rllib.algorithms.ppo.ppo_learner import PPOLearner
-from ray.rllib.connectors.learner import AddColumnsFromEpisodesToTrainBatch
+from ray.rllib.connectors.learner import (
+    AddColumnsFromEpisodesToTrainBatch,
+    GeneralAdvantageEstimation,
+)
 from ray.rllib.utils.annotations import override
 
 from rllib_altruism.connectors import AddNeighbourSignalsToBatch, NeighbourAdvantages
+from rllib_altruism.connectors.columns import OBS_DONE_INDEX
 from rllib_altruism.mixing import MIX_OWN
 
 # Learner metric keys (per RLlib module id).
@@ -52,12 +58,16 @@ class NeighbourPPOLearner(PPOLearner):
                     add_neighbour_mean_obs_actions=self.config.critic_sees_neighbours
                 ),
             )
+        learn_from_all_rows = self.config.learn_from_done_rows
+        self._learner_connector.remove(GeneralAdvantageEstimation)
         self._learner_connector.append(
             NeighbourAdvantages(
                 gamma=self.config.gamma,
                 lambda_=self.config.lambda_,
                 mix=self.config.advantage_mix,
                 neighbour_signal=self.config.neighbour_signal,
+                done_flag_index=None if learn_from_all_rows else OBS_DONE_INDEX,
+                done_row_keep_share=1.0 if learn_from_all_rows else self.config.done_row_keep_share,
                 seed=self.config.seed,
             )
         )

@@ -35,7 +35,11 @@ from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.utils.annotations import override
 
 from rllib_altruism.callbacks import NeighbourPPOMetricsCallback
-from rllib_altruism.connectors.neighbour_advantages import SIGNAL_GLOBAL, SIGNAL_MEAN_FIELD
+from rllib_altruism.connectors.neighbour_advantages import (
+    DEFAULT_DONE_ROW_KEEP_SHARE,
+    SIGNAL_GLOBAL,
+    SIGNAL_MEAN_FIELD,
+)
 from rllib_altruism.mixing import MIXES
 from rllib_altruism.rl_module import (
     DEFAULT_NUM_ROBOTS,
@@ -90,6 +94,8 @@ class NeighbourPPOConfig(PPOConfig):
         self.global_vf_loss_coeff = 1.0
         self.meta_step = False
         self.meta_lr = DEFAULT_META_LR
+        self.learn_from_done_rows = False
+        self.done_row_keep_share = DEFAULT_DONE_ROW_KEEP_SHARE
 
         self.multi_agent(policies={SHARED_POLICY_ID}, policy_mapping_fn=map_to_shared_policy)
         # The env's episode metrics and alpha / LCF in every result (replace to log other
@@ -121,6 +127,8 @@ class NeighbourPPOConfig(PPOConfig):
         global_vf_loss_coeff: float | None = NotProvided,
         meta_step: bool | None = NotProvided,
         meta_lr: float | None = NotProvided,
+        learn_from_done_rows: bool | None = NotProvided,
+        done_row_keep_share: float | None = NotProvided,
         **kwargs,
     ) -> NeighbourPPOConfig:
         """Sets the training settings; PPO's own arguments pass through unchanged.
@@ -138,6 +146,15 @@ class NeighbourPPOConfig(PPOConfig):
                 population-based outer loop, which sets alpha itself). Needs the global value
                 head, so IPPO and MFPPO refuse it.
             meta_lr: Learning rate (> 0) of the meta step's Adam optimiser.
+            learn_from_done_rows: If False (default), the rows of a robot that was done
+                before the step (the env ignored its action) leave the policy loss, the
+                advantage standardisation and the meta step, and all but
+                `done_row_keep_share` of them leave the train batch; they still train the
+                value heads (`rllib_altruism.connectors.neighbour_advantages` says why). If
+                True, every row trains the policy, as in plain PPO (for ablations).
+            done_row_keep_share: Share in [0, 1] of the done rows kept, drawn at random each
+                iteration, to train the value heads (1 keeps all; ignored with
+                ``learn_from_done_rows=True``).
 
         Returns:
             This config.
@@ -149,6 +166,8 @@ class NeighbourPPOConfig(PPOConfig):
             global_vf_loss_coeff=global_vf_loss_coeff,
             meta_step=meta_step,
             meta_lr=meta_lr,
+            learn_from_done_rows=learn_from_done_rows,
+            done_row_keep_share=done_row_keep_share,
         )
         return self
 
@@ -181,6 +200,13 @@ class NeighbourPPOConfig(PPOConfig):
                 raise ValueError(f"{name} must be a number >= 0, got {value!r}")
         if not isinstance(self.meta_lr, (int, float)) or self.meta_lr <= 0:
             raise ValueError(f"meta_lr must be a number > 0, got {self.meta_lr!r}")
+        if not isinstance(self.learn_from_done_rows, bool):
+            raise ValueError(
+                f"learn_from_done_rows must be True or False, got {self.learn_from_done_rows!r}"
+            )
+        share = self.done_row_keep_share
+        if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 <= share <= 1:
+            raise ValueError(f"done_row_keep_share must be a number in [0, 1], got {share!r}")
         for key in STATEFUL_MODEL_KEYS:
             if self.model_config.get(key):
                 raise ValueError(

@@ -10,6 +10,13 @@ INFO_MEAN_FIELD_REWARD = "mean_field_reward"
 INFO_GLOBAL_REWARD = "global_reward"
 INFO_NEIGHBOURS = "neighbours"
 
+INFO_MODULE_INDEX = "module_index"  # the vector env's slot -> robot id (b * N + i -> i)
+
+# Index of the done flag in freeform_reconfig's observation vector
+# (envs/freeform_reconfig/observations.py): 1 when the robot was done before the step, so the
+# env ignored the row's action.
+OBS_DONE_INDEX = 4
+
 # ---- columns added from the infos stream (AddNeighbourSignalsToBatch) ----
 # Mean reward of the row's neighbours at that step (R^MF of eq. (2)); 0 without neighbours.
 MEAN_FIELD_REWARDS = "mean_field_rewards"
@@ -20,7 +27,11 @@ ROBOT_INDEX = "robot_index"
 # MFPPO only: [mean neighbour observation, mean neighbour action] at the row's timestep.
 NEIGHBOUR_MEAN_OBS_ACTIONS = "neighbour_mean_obs_actions"
 
-# ---- columns added by NeighbourAdvantages (after RLlib's GAE piece) ----
+# ---- columns added by NeighbourAdvantages (in place of RLlib's GAE piece) ----
+# Bool: the robot was not done before the step, so its action did something. Only these rows
+# train the policy (surrogate, entropy, KL), enter the advantage statistics and the meta step;
+# all kept rows train the value heads.
+ACTED = "acted"
 OWN_ADVANTAGES = "own_advantages"  # raw A_i (before mixing / standardising)
 MEAN_FIELD_ADVANTAGES = "mean_field_advantages"  # raw A_MF
 # raw advantage of the neighbour signal the mix weighs (A_MF, or raw A_G with signal "global")

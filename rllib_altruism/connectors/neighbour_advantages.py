@@ -1,21 +1,35 @@
-"""Learner connector piece, placed after RLlib's GAE piece: the neighbour and global
-advantages, and the mixed advantage the PPO loss uses.
+"""Learner connector piece, in place of RLlib's GAE piece: the advantages of all reward
+streams, the mixed advantage the PPO loss uses, and the rows the update learns from.
 
 Order of operations per RLModule in the batch (one shared policy, so normally one):
 
-1. One no-grad pass of the critic encoder and all value heads (own, mean-field, global).
-2. Raw own advantage ``A_i = value_target - V_i``. RLlib's GAE piece has already written the
-   own value targets and a *standardised* ``A_i``; the raw one is recovered from the targets
-   (same weights, same inputs, so the same V the GAE piece used).
-3. GAE on the mean-field reward stream with ``V_MF`` -> raw ``A_MF`` and its value targets;
-   GAE on the global reward stream with ``V_G`` -> ``A_G`` and targets. Same gamma, lambda and
-   episode-boundary convention as the own stream (RLlib's `compute_value_targets`, with the
-   terminated / truncated flags `AddOneTsToEpisodesAndTruncate` placed on each chunk's last
-   real step, so a chunk cut mid-episode bootstraps from the value of its appended row).
-4. Mix the raw advantages per row (`rllib_altruism.mixing`, the row's robot's alpha or LCF).
-5. Standardise the mix once, over the valid (loss-mask) rows: this is where PPO's advantage
-   standardisation happens for all four algorithms, and it overwrites
-   ``Postprocessing.ADVANTAGES``. ``A_G`` is standardised the same way (meta steps only).
+1. One no-grad pass of the critic encoder and all value heads (own, mean-field, global), on
+   every row including the bootstrap row `AddOneTsToEpisodesAndTruncate` appends to each
+   chunk. This piece replaces RLlib's `GeneralAdvantageEstimation` (which would run its own
+   pass of the own head first) so the critic runs once.
+2. GAE on each stream with its head: own reward -> raw ``A_i`` and PPO's value targets;
+   mean-field reward -> raw ``A_MF`` and targets; global reward -> ``A_G`` and targets. Same
+   gamma, lambda and episode-boundary convention for all (RLlib's `compute_value_targets`,
+   with the terminated / truncated flags `AddOneTsToEpisodesAndTruncate` places on each chunk's
+   last real step, so a chunk cut mid-episode bootstraps from the value of its appended row).
+   Every real row's reward is in the returns, done rows' included: what happens after a robot
+   is done (the time penalty, bonds its neighbours form with it, its neighbours' progress) is
+   part of the return of the actions that got it there.
+3. Mix the raw advantages per row (`rllib_altruism.mixing`, the row's robot's alpha or LCF).
+4. Standardise the mix once, over the rows that *acted* (loss-mask rows whose robot was not
+   done before the step, read from the observation's done flag): this is where PPO's advantage
+   standardisation happens for all four algorithms (``Postprocessing.ADVANTAGES``). ``A_G`` is
+   standardised the same way (meta steps only). A done robot holds still whatever it is told,
+   so its row's advantage says nothing about its action: it must neither enter the policy
+   gradient (the loss reads `ACTED`) nor move the statistics the acting rows are scaled by.
+5. Drop rows the update does not need: the bootstrap rows (their values were used in step 2)
+   and all but a random ``done_row_keep_share`` of the done rows. Done rows still train the
+   value heads: their values are the bootstrap of every arrival step and enter the GAE sums of
+   the acting rows before them, and the rewards after a robot is done are real returns the
+   heads must predict. A uniform subsample of them leaves each head's regression target (the
+   conditional mean return of a state) unchanged, and done states (a robot standing still on
+   its slot) vary little, so a quarter of them teaches the heads what all of them would, at a
+   fraction of the learner's time.
 """
 
 from __future__ import annotations
@@ -32,6 +46,7 @@ from ray.rllib.utils.numpy import convert_to_numpy
 from ray.rllib.utils.postprocessing.value_predictions import compute_value_targets
 
 from rllib_altruism.connectors.columns import (
+    ACTED,
     GLOBAL_ADVANTAGES,
     GLOBAL_REWARDS,
     GLOBAL_VALUE_TARGETS,
@@ -58,9 +73,12 @@ torch, _ = try_import_torch()
 SIGNAL_MEAN_FIELD = "mean_field"
 SIGNAL_GLOBAL = "global"
 
+# The share of done rows kept for the value heads by default (see step 5 above).
+DEFAULT_DONE_ROW_KEEP_SHARE = 0.25
+
 
 class NeighbourAdvantages(ConnectorV2):
-    """Computes A_MF, A_G (with their value targets) and the mixed, standardised advantage."""
+    """GAE of all streams, the mixed standardised advantage, `ACTED`, and the row selection."""
 
     def __init__(
         self,
@@ -71,6 +89,8 @@ class NeighbourAdvantages(ConnectorV2):
         lambda_: float,
         mix: str,
         neighbour_signal: str = "mean_field",
+        done_flag_index: int | None = None,
+        done_row_keep_share: float = 1.0,
         seed: int | None = None,
         **kwargs,
     ):
@@ -82,7 +102,12 @@ class NeighbourAdvantages(ConnectorV2):
             mix: One of `rllib_altruism.mixing.MIXES`.
             neighbour_signal: The stream the mix weighs against the own one: "mean_field"
                 (A_MF) or "global" (the raw A_G).
-            seed: Seed of the LCF sampler (CoPO only).
+            done_flag_index: Index of the "done before this step" flag in the observation
+                (`columns.OBS_DONE_INDEX` for freeform_reconfig); rows with the flag set did
+                not act. None: every row acted (learn from all rows, as plain PPO does).
+            done_row_keep_share: Share in [0, 1] of the done rows kept (drawn at random) for
+                the value heads; the others leave the batch.
+            seed: Seed of the LCF sampler (CoPO) and of the done-row subsample.
         """
         super().__init__(input_observation_space, input_action_space, **kwargs)
         self.gamma = gamma
@@ -90,8 +115,13 @@ class NeighbourAdvantages(ConnectorV2):
         self.mix = mix
         if neighbour_signal not in (SIGNAL_MEAN_FIELD, SIGNAL_GLOBAL):
             raise ValueError(f"unknown neighbour_signal {neighbour_signal!r}")
+        if not 0.0 <= done_row_keep_share <= 1.0:
+            raise ValueError(f"done_row_keep_share must lie in [0, 1], got {done_row_keep_share!r}")
         self.neighbour_signal = neighbour_signal
+        self.done_flag_index = done_flag_index
+        self.done_row_keep_share = float(done_row_keep_share)
         self._lcf_rng = np.random.default_rng(seed)
+        self._keep_rng = np.random.default_rng(None if seed is None else seed + 1)
 
     @override(ConnectorV2)
     def __call__(self, *, rl_module, batch: dict[str, Any], episodes: list, **kwargs) -> Any:
@@ -100,8 +130,6 @@ class NeighbourAdvantages(ConnectorV2):
         )
         for module_id, module_batch in batch.items():
             module = rl_module[module_id].unwrapped()
-            if not hasattr(module, "compute_value_streams"):
-                continue
             if module.is_stateful():
                 # NeighbourPPOConfig.validate() refuses recurrent model configs; a custom
                 # stateful RLModule gets here
@@ -111,23 +139,46 @@ class NeighbourAdvantages(ConnectorV2):
                 )
             episode_lens = [len(e) for e in sa_episodes if e.module_id in (None, module_id)]
             results = self.compute_module_advantages(module, module_batch, episode_lens)
+            keep = results.pop("_keep")
             device = module_batch[Columns.OBS].device
-            module_batch.update({k: torch.from_numpy(v).to(device) for k, v in results.items()})
+            index = torch.from_numpy(np.flatnonzero(keep)).to(device)
+            for key, value in list(module_batch.items()):
+                if isinstance(value, torch.Tensor) and value.shape[:1] == keep.shape:
+                    module_batch[key] = value.index_select(0, index)
+            module_batch.update(
+                {k: torch.from_numpy(v[keep]).to(device) for k, v in results.items()}
+            )
         return batch
+
+    def acted_rows(self, observations: np.ndarray) -> np.ndarray:
+        """Rows whose robot was not done before the step (its action had an effect)."""
+        if self.done_flag_index is None:
+            return np.ones(len(observations), dtype=bool)
+        return observations[:, self.done_flag_index] < 0.5
 
     def compute_module_advantages(
         self, module, module_batch: dict[str, Any], episode_lens: list[int]
     ) -> dict[str, np.ndarray]:
-        """The numpy maths for one RLModule's rows (see the module docstring for the order)."""
+        """The numpy maths for one RLModule's rows (see the module docstring for the order).
+
+        Returns:
+            The new columns over all rows of `module_batch`, and under ``"_keep"`` the bool
+            mask of the rows the train batch keeps.
+        """
         with torch.no_grad():
-            values = convert_to_numpy(module.compute_value_streams(module_batch))
+            if hasattr(module, "compute_value_streams"):
+                values = convert_to_numpy(module.compute_value_streams(module_batch))
+            else:  # any RLModule with RLlib's ValueFunctionAPI: the own stream only
+                values = {VALUE_OWN: convert_to_numpy(module.compute_values(module_batch))}
 
         def column(key: str) -> np.ndarray:
             return convert_to_numpy(module_batch[key])
 
-        valid = None
+        num_rows = len(values[VALUE_OWN])
+        valid = np.ones(num_rows, dtype=bool)
         if Columns.LOSS_MASK in module_batch:
             valid = column(Columns.LOSS_MASK).astype(bool)
+        acted = self.acted_rows(column(Columns.OBS)) & valid
         terminateds = column(Columns.TERMINATEDS).astype(np.float32)
         truncateds = column(Columns.TRUNCATEDS).astype(np.float32)
 
@@ -142,10 +193,10 @@ class NeighbourAdvantages(ConnectorV2):
             )
             return targets - stream_values, targets
 
-        own = (column(Postprocessing.VALUE_TARGETS) - values[VALUE_OWN]).astype(np.float32)
-        results = {OWN_ADVANTAGES: own}
+        own, own_targets = gae(values[VALUE_OWN], column(Columns.REWARDS))
+        results = {OWN_ADVANTAGES: own, Postprocessing.VALUE_TARGETS: own_targets}
         neighbour = None
-        if module.has_neighbour_value_heads:
+        if getattr(module, "has_neighbour_value_heads", False):
             mean_field, mf_targets = gae(values[VALUE_MEAN_FIELD], column(MEAN_FIELD_REWARDS))
             global_, global_targets = gae(values[VALUE_GLOBAL], column(GLOBAL_REWARDS))
             neighbour = mean_field if self.neighbour_signal == SIGNAL_MEAN_FIELD else global_
@@ -154,7 +205,7 @@ class NeighbourAdvantages(ConnectorV2):
                     MEAN_FIELD_ADVANTAGES: mean_field,
                     NEIGHBOUR_ADVANTAGES: neighbour,
                     MEAN_FIELD_VALUE_TARGETS: mf_targets,
-                    GLOBAL_ADVANTAGES: standardise(global_, valid),
+                    GLOBAL_ADVANTAGES: standardise(global_, acted),
                     GLOBAL_VALUE_TARGETS: global_targets,
                 }
             )
@@ -172,11 +223,15 @@ class NeighbourAdvantages(ConnectorV2):
                 )
             alpha = all_alpha[index]
         elif self.mix == MIX_COORDINATED:
-            lcf = self.sample_lcf_radians(module, episode_lens, len(own))
+            lcf = self.sample_lcf_radians(module, episode_lens, num_rows)
             results[LCF_RADIANS] = lcf
         mixed = mix_advantages(self.mix, own, neighbour, alpha=alpha, lcf_rad=lcf)
-        results[Postprocessing.ADVANTAGES] = standardise(mixed, valid).astype(np.float32)
-        return {k: np.asarray(v, dtype=np.float32) for k, v in results.items()}
+        results[Postprocessing.ADVANTAGES] = standardise(mixed, acted)
+        results = {k: np.asarray(v, dtype=np.float32) for k, v in results.items()}
+        results[ACTED] = acted
+        kept_done = self._keep_rng.random(num_rows) < self.done_row_keep_share
+        results["_keep"] = valid & (acted | kept_done)
+        return results
 
     def sample_lcf_radians(self, module, episode_lens: list[int], num_rows: int) -> np.ndarray:
         """One LCF per (agent, episode chunk), drawn from the RLModule's LCF distribution.

@@ -1,9 +1,12 @@
 """The torch side of the NeighbourPPO learner: the extra value losses and the meta-step maths.
 
-Loss. The PPO surrogate is RLlib's, unchanged: it reads ``Postprocessing.ADVANTAGES``, which
-`NeighbourAdvantages` has already replaced by the mixed, standardised advantage. Added to it:
+Loss. PPO's arithmetic as RLlib's `PPOTorchLearner` has it (clipped surrogate on
+``Postprocessing.ADVANTAGES``, the mixed standardised advantage `NeighbourAdvantages` wrote;
+entropy bonus; KL penalty; clipped squared value error), with one change: the policy terms
+average over the rows that acted (`columns.ACTED`: the robot was not done before the step), the
+value terms over every row of the batch. Added to it:
 ``mean_field_vf_loss_coeff * L_MF + global_vf_loss_coeff * L_G``, each a squared error of its
-head clipped at ``vf_clip_param`` exactly like PPO's own value loss, masked the same way.
+head clipped at ``vf_clip_param`` exactly like PPO's own value loss.
 
 Meta step (first order, as CoPO updates its LCF; Peng et al. 2021, decisionforce/CoPO). One PPO
 update moves the policy roughly as ``theta' = theta + eta * grad_theta E[log pi_theta * A(w)]``
@@ -14,13 +17,13 @@ for the global objective ``J_G`` (eq. (4), estimated by the clipped surrogate on
     s_r = grad_theta J_G(theta') . grad_theta log pi_theta(a_r | s_r)     (theta = old params)
 
 ``s_r`` is computed exactly for all rows with two backward passes (a double-backward through a
-dummy per-row weight), so the cost does not grow with the number of robots. Then the
-meta objective ``M(w) = mean_valid(s * standardise(A(w)))`` is differentiated with respect to
-``w`` by autograd through `mixing.mix_advantages` and the standardisation (the update used
-the standardised mix, and its mean and std depend on ``w``), and Adam takes one ascent step;
-alpha is clamped into ``alpha_bounds``. The scalar ``eta`` is a positive constant that Adam's
-normalisation absorbs. Adam's moments live in the learner and are not checkpointed
-(alpha itself is, in the RLModule state).
+dummy per-row weight), so the cost does not grow with the number of robots. Then the meta
+objective ``M(w) = mean_acted(s * standardise(A(w)))`` (over the rows that acted, as the update)
+is differentiated with respect to ``w`` by autograd through `mixing.mix_advantages` and the
+standardisation (the update used the standardised mix, and its mean and std depend on ``w``),
+and Adam takes one ascent step; alpha is clamped into ``alpha_bounds``. The scalar ``eta`` is
+a positive constant that Adam's normalisation absorbs. Adam's moments live in the learner and
+are not checkpointed (alpha itself is, in the RLModule state).
 """
 
 from __future__ import annotations
@@ -28,13 +31,21 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from ray.rllib.algorithms.ppo.ppo import (
+    LEARNER_RESULTS_KL_KEY,
+    LEARNER_RESULTS_VF_EXPLAINED_VAR_KEY,
+    LEARNER_RESULTS_VF_LOSS_UNCLIPPED_KEY,
+)
 from ray.rllib.algorithms.ppo.torch.ppo_torch_learner import PPOTorchLearner
 from ray.rllib.core.columns import Columns
+from ray.rllib.core.learner.learner import ENTROPY_KEY, POLICY_LOSS_KEY, VF_LOSS_KEY
 from ray.rllib.evaluation.postprocessing import Postprocessing
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.framework import try_import_torch
+from ray.rllib.utils.torch_utils import explained_variance
 
 from rllib_altruism.connectors.columns import (
+    ACTED,
     GLOBAL_ADVANTAGES,
     GLOBAL_VALUE_TARGETS,
     LCF_RADIANS,
@@ -61,6 +72,7 @@ from rllib_altruism.rl_module import (
     LCF_BUFFER,
     VALUE_GLOBAL,
     VALUE_MEAN_FIELD,
+    VALUE_OWN,
     lcf_mean_std_from_parameters,
 )
 
@@ -81,36 +93,75 @@ class NeighbourPPOTorchLearner(NeighbourPPOLearner, PPOTorchLearner):
     # ---- loss ----
     @override(PPOTorchLearner)
     def compute_loss_for_module(self, *, module_id, config, batch, fwd_out):
-        total_loss = super().compute_loss_for_module(
-            module_id=module_id, config=config, batch=batch, fwd_out=fwd_out
-        )
+        """PPO's loss (RLlib's arithmetic) with two masks, plus the extra value heads' losses.
+
+        The policy terms (clipped surrogate, entropy bonus, KL penalty) average over the rows
+        that acted (`ACTED`); the value terms (PPO's own head and, with the extra heads,
+        ``mean_field_vf_loss_coeff * L_MF + global_vf_loss_coeff * L_G``) over all rows of
+        the batch. Each value term is a squared error clipped at ``vf_clip_param`` as PPO's.
+        All heads read the critic embedding of `forward_train` (one critic pass).
+        """
         module = self.module[module_id].unwrapped()
-        if not getattr(module, "has_neighbour_value_heads", False):
-            return total_loss
-        masked_mean = _masked_mean_fn(batch)
-        streams = module.compute_value_streams(
-            batch, embeddings=fwd_out[Columns.EMBEDDINGS], include_own=False
-        )
+        value_rows = _row_weights(batch, Columns.LOSS_MASK)
+        policy_rows = value_rows * _row_weights(batch, ACTED)
+        policy_mean, value_mean = _weighted_mean_fn(policy_rows), _weighted_mean_fn(value_rows)
 
-        def clipped_squared_error(values, targets):
-            return torch.clamp(torch.pow(values - targets, 2.0), 0, config.vf_clip_param)
+        dist = module.get_train_action_dist_cls().from_logits(fwd_out[Columns.ACTION_DIST_INPUTS])
+        ratio = torch.exp(dist.logp(batch[Columns.ACTIONS]) - batch[Columns.ACTION_LOGP])
+        advantages = batch[Postprocessing.ADVANTAGES]
+        surrogate = torch.min(
+            advantages * ratio,
+            advantages * torch.clamp(ratio, 1 - config.clip_param, 1 + config.clip_param),
+        )
+        mean_surrogate = policy_mean(surrogate)
+        mean_entropy = policy_mean(dist.entropy())
+        entropy_coeff = self.entropy_coeff_schedulers_per_module[module_id].get_current_value()
+        total_loss = -mean_surrogate - entropy_coeff * mean_entropy
+        mean_kl = torch.zeros((), device=ratio.device)
+        if config.use_kl_loss:
+            previous = module.get_exploration_action_dist_cls().from_logits(
+                batch[Columns.ACTION_DIST_INPUTS]
+            )
+            mean_kl = policy_mean(previous.kl(dist))
+            total_loss = total_loss + self.curr_kl_coeffs_per_module[module_id] * mean_kl
 
-        mean_field_loss = masked_mean(
-            clipped_squared_error(streams[VALUE_MEAN_FIELD], batch[MEAN_FIELD_VALUE_TARGETS])
-        )
-        global_loss = masked_mean(
-            clipped_squared_error(streams[VALUE_GLOBAL], batch[GLOBAL_VALUE_TARGETS])
-        )
-        self.metrics.log_dict(
-            {MEAN_FIELD_VF_LOSS_KEY: mean_field_loss, GLOBAL_VF_LOSS_KEY: global_loss},
-            key=module_id,
-            window=1,
-        )
-        return (
-            total_loss
-            + config.mean_field_vf_loss_coeff * mean_field_loss
-            + config.global_vf_loss_coeff * global_loss
-        )
+        def squared_error(values, targets):
+            error = torch.pow(values - targets, 2.0)
+            return error, torch.clamp(error, 0, config.vf_clip_param)
+
+        embeddings = fwd_out.get(Columns.EMBEDDINGS)
+        if hasattr(module, "compute_value_streams"):
+            streams = module.compute_value_streams(batch, embeddings=embeddings)
+        else:
+            streams = {VALUE_OWN: module.compute_values(batch, embeddings=embeddings)}
+        own_values = streams[VALUE_OWN]
+        own_error, own_clipped = squared_error(own_values, batch[Postprocessing.VALUE_TARGETS])
+        mean_vf_loss = value_mean(own_clipped)
+        total_loss = total_loss + config.vf_loss_coeff * mean_vf_loss
+        metrics = {
+            POLICY_LOSS_KEY: -mean_surrogate,
+            VF_LOSS_KEY: mean_vf_loss,
+            LEARNER_RESULTS_VF_LOSS_UNCLIPPED_KEY: value_mean(own_error),
+            LEARNER_RESULTS_VF_EXPLAINED_VAR_KEY: explained_variance(
+                batch[Postprocessing.VALUE_TARGETS], own_values
+            ),
+            ENTROPY_KEY: mean_entropy,
+            LEARNER_RESULTS_KL_KEY: mean_kl,
+        }
+        if getattr(module, "has_neighbour_value_heads", False):
+            _, mean_field_clipped = squared_error(
+                streams[VALUE_MEAN_FIELD], batch[MEAN_FIELD_VALUE_TARGETS]
+            )
+            _, global_clipped = squared_error(streams[VALUE_GLOBAL], batch[GLOBAL_VALUE_TARGETS])
+            metrics[MEAN_FIELD_VF_LOSS_KEY] = value_mean(mean_field_clipped)
+            metrics[GLOBAL_VF_LOSS_KEY] = value_mean(global_clipped)
+            total_loss = (
+                total_loss
+                + config.mean_field_vf_loss_coeff * metrics[MEAN_FIELD_VF_LOSS_KEY]
+                + config.global_vf_loss_coeff * metrics[GLOBAL_VF_LOSS_KEY]
+            )
+        self.metrics.log_dict(metrics, key=module_id, window=1)
+        return total_loss
 
     # ---- meta step ----
     @override(NeighbourPPOLearner)
@@ -245,17 +296,22 @@ def _standardised(advantages: Any, valid: Any) -> Any:
 
 
 def _valid_rows(batch: dict) -> Any:
-    if Columns.LOSS_MASK in batch:
-        return batch[Columns.LOSS_MASK].bool()
-    return torch.ones_like(batch[Postprocessing.ADVANTAGES], dtype=torch.bool)
+    """The rows that train the policy: loss-mask rows that acted (bool, (B,))."""
+    return (_row_weights(batch, Columns.LOSS_MASK) * _row_weights(batch, ACTED)).bool()
 
 
-def _masked_mean_fn(batch: dict):
-    if Columns.LOSS_MASK not in batch:
-        return torch.mean
-    mask = batch[Columns.LOSS_MASK]
-    num_valid = torch.sum(mask)
-    return lambda values: torch.sum(values[mask]) / num_valid
+def _row_weights(batch: dict, key: str) -> Any:
+    """The bool column `key` as float weights; all ones when the batch lacks it."""
+    if key in batch:
+        return batch[key].float()
+    rows = next(v for v in batch.values() if isinstance(v, torch.Tensor))
+    return torch.ones(len(rows), device=rows.device)
+
+
+def _weighted_mean_fn(weights: Any):
+    """Mean over the rows with weight 1 (0 when there are none)."""
+    count = weights.sum().clamp(min=1.0)
+    return lambda values: (values * weights).sum() / count
 
 
 def _gradients(scalar: Any, parameters: list) -> list:

@@ -1,7 +1,7 @@
 """The learner connector maths against plain-loop references, on hand-made episodes.
 
 The pipeline under test is the learner's own order of pieces (see `rllib_altruism.learner`):
-RLlib's defaults, our infos-to-columns piece, RLlib's GAE piece, then our advantage piece. The
+RLlib's defaults, our infos-to-columns piece, then our advantage piece in place of RLlib's GAE. The
 value "network" is a stub that reads its three values from the observation, so every number in
 the reference loops below is known.
 """
@@ -21,7 +21,6 @@ from ray.rllib.connectors.learner import (
     AddObservationsFromEpisodesToBatch,
     AddOneTsToEpisodesAndTruncate,
     BatchIndividualItems,
-    GeneralAdvantageEstimation,
     LearnerConnectorPipeline,
     NumpyToTensor,
 )
@@ -37,6 +36,7 @@ from rllib_altruism.connectors import (
     robot_index,
 )
 from rllib_altruism.connectors.columns import (
+    ACTED,
     GLOBAL_ADVANTAGES,
     GLOBAL_VALUE_TARGETS,
     LCF_RADIANS,
@@ -107,20 +107,40 @@ def stub_value_module(mix_lcf=(0.3, 0.1)):
     return multi_module
 
 
-def make_episode(rng, length: int, terminated: bool, own_scale=5.0, mf_scale=0.2):
+# Where the stub observation carries the "done before this step" flag (the env's is at
+# `columns.OBS_DONE_INDEX`; the stub's first three entries are its values).
+STUB_DONE_INDEX = 3
+
+
+def make_episode(
+    rng,
+    length: int,
+    terminated: bool,
+    own_scale=5.0,
+    mf_scale=0.2,
+    done_agents=(),
+    done_reward_scale=1.0,
+):
     """One MultiAgentEpisode chunk with random values, rewards and the env's info keys.
 
-    The reset info is empty, as freeform_reconfig's is.
+    The reset info is empty, as freeform_reconfig's is. The robots in `done_agents` are done
+    throughout (their observations carry the done flag at `STUB_DONE_INDEX`, the others 0);
+    their rewards are scaled by `done_reward_scale`.
     """
     observations = [
         {a: rng.normal(size=4).astype(np.float32) for a in AGENTS} for _ in range(length + 1)
     ]
+    for step in observations:
+        for agent, obs in step.items():
+            obs[STUB_DONE_INDEX] = 1.0 if agent in done_agents else 0.0
     actions = [
         {a: rng.uniform(-1, 1, size=2).astype(np.float32) for a in AGENTS} for _ in range(length)
     ]
     rewards, infos = [], [{a: {} for a in AGENTS}]
     for _ in range(length):
         step_rewards = {a: float(rng.normal() * own_scale) for a in AGENTS}
+        for agent in done_agents:
+            step_rewards[agent] *= done_reward_scale
         global_reward = float(rng.normal())
         rewards.append(step_rewards)
         infos.append(
@@ -184,7 +204,7 @@ def reference_streams(episodes):
     return rows
 
 
-def run_learner_pipeline(episodes, mix=MIX_ALTRUISM, neighbour_features=False):
+def run_learner_pipeline(episodes, mix=MIX_ALTRUISM, neighbour_features=False, **advantage_kwargs):
     """The learner's piece order on (copies of) the episodes with the stub value module."""
     episodes = copy.deepcopy(episodes)  # AddOneTsToEpisodesAndTruncate elongates in place
     pipeline = LearnerConnectorPipeline(
@@ -200,8 +220,7 @@ def run_learner_pipeline(episodes, mix=MIX_ALTRUISM, neighbour_features=False):
             ),
             BatchIndividualItems(multi_agent=True),
             NumpyToTensor(as_learner_connector=True),
-            GeneralAdvantageEstimation(gamma=GAMMA, lambda_=LAMBDA),
-            NeighbourAdvantages(gamma=GAMMA, lambda_=LAMBDA, mix=mix, seed=0),
+            NeighbourAdvantages(gamma=GAMMA, lambda_=LAMBDA, mix=mix, seed=0, **advantage_kwargs),
         ]
     )
     batch = pipeline(
@@ -383,6 +402,58 @@ def test_missing_info_key_names_the_agent_and_key():
     del episode.agent_episodes["module_1"].infos[1]["mean_field_reward"]
     with pytest.raises(KeyError, match="module_1.*mean_field_reward"):
         run_learner_pipeline([episode])
+
+
+# ---- rows whose action the env ignored (the robot was done before the step) ----
+
+
+def done_row_episodes(done_reward_scale=1.0):
+    """Two chunks in which module_2 is done throughout (so its rows never acted)."""
+    rng = np.random.default_rng(5)
+    done = {"done_agents": ("module_2",), "done_reward_scale": done_reward_scale}
+    return [
+        make_episode(rng, 3, terminated=True, **done),
+        make_episode(rng, 2, terminated=False, **done),
+    ]
+
+
+def test_done_rows_are_marked_and_left_out_of_the_statistics():
+    episodes = done_row_episodes()
+    expected = reference_streams(episodes)
+    batch = run_learner_pipeline(episodes, done_flag_index=STUB_DONE_INDEX, done_row_keep_share=1.0)
+    acted = batch[ACTED]
+    np.testing.assert_array_equal(acted, batch[ROBOT_INDEX] != 2)
+    own = np.array([r["own_adv"] for r in expected])
+    mean_field = np.array([r["mf_adv"] for r in expected])
+    mixed = own + ALPHA[[r["index"] for r in expected]] * mean_field
+    reference = standardise(mixed, acted)
+    np.testing.assert_allclose(batch[Postprocessing.ADVANTAGES][acted], reference[acted], atol=1e-4)
+    # the statistics over all rows (plain PPO's) differ, so the test tells the two apart
+    assert np.abs(standardise(mixed)[acted] - reference[acted]).max() > 0.05
+
+
+def test_a_done_rows_advantage_does_not_move_the_statistics():
+    def acting_advantages(scale, **kwargs):
+        batch = run_learner_pipeline(done_row_episodes(scale), **kwargs)
+        return batch[Postprocessing.ADVANTAGES][batch[ROBOT_INDEX] != 2]
+
+    masked = {"done_flag_index": STUB_DONE_INDEX}
+    # the done robot's advantages x100: the acting rows' standardised advantages stay put ...
+    np.testing.assert_allclose(acting_advantages(1.0, **masked), acting_advantages(100.0, **masked))
+    # ... where statistics over every row (no done flag) would move them
+    assert np.abs(acting_advantages(1.0) - acting_advantages(100.0)).max() > 0.1
+
+
+@pytest.mark.parametrize("share, kept_done_rows", [(0.0, 0), (1.0, 5)])
+def test_done_rows_leave_the_batch_but_for_the_kept_share(share, kept_done_rows):
+    batch = run_learner_pipeline(
+        done_row_episodes(), done_flag_index=STUB_DONE_INDEX, done_row_keep_share=share
+    )
+    # the bootstrap rows are gone in both cases (their values were used), acting rows all stay
+    assert batch[Columns.LOSS_MASK].all()
+    assert batch[ACTED].sum() == 2 * (3 + 2)
+    assert (~batch[ACTED]).sum() == kept_done_rows
+    assert len(batch[Columns.OBS]) == len(batch[Postprocessing.VALUE_TARGETS])
 
 
 def test_robot_index():
