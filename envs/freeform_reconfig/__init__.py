@@ -5,6 +5,8 @@ Faces:
 * :func:`parallel_env` -- the PettingZoo ``ParallelEnv`` (see :mod:`freeform_reconfig.env`
   for the documentation page: spaces, rewards, termination, arguments).
 * :func:`env` -- the same as an AEC env, through PettingZoo's converter.
+* :func:`vector_env` -- B worlds as one ``gymnasium.vector.VectorEnv``, a slot per module
+  (the fast training path; see :mod:`freeform_reconfig.vector_env`).
 * :func:`congruence` -- rigid-motion invariant similarity of any two configurations.
 * :class:`Configuration`, :func:`load_pairs_file`, the built-in :data:`PAIRS`.
 
@@ -23,6 +25,7 @@ from .configuration import (
 from .env import CONFLICT_KINDS, FreeformReconfigEnv
 from .library import DEFAULT_PAIR, PAIR_DIFFICULTY, PAIRS, RANDOM_PAIR, random_configuration
 from .metrics import CongruenceResult, congruence
+from .vector_env import FreeformReconfigVectorEnv, vector_env
 
 ENV_NAME = "FreeformReconfig-v0"
 
@@ -63,10 +66,12 @@ __all__ = [
     "Configuration",
     "CongruenceResult",
     "FreeformReconfigEnv",
+    "FreeformReconfigVectorEnv",
     "congruence",
     "env",
     "load_pairs_file",
     "parallel_env",
     "random_configuration",
+    "vector_env",
     "write_pairs_file",
 ]

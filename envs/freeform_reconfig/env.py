@@ -497,18 +497,25 @@ def episode_metrics(
     return metrics
 
 
+def holds_nearest_free_slots(distances: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """(...) bool: every free module holds the nearest of the free modules' slots.
+
+    ``distances[..., i, j]``: from module i to the slot module j holds. Then the total distance
+    is the sum of the row minima, a lower bound of any assignment: the sharing is optimal
+    already, and the solver can be skipped (ties keep the current sharing, on every path).
+    """
+    nearest = np.where(free[..., None, :], distances, np.inf).min(axis=-1)
+    own = np.diagonal(distances, axis1=-2, axis2=-1)
+    return np.all(~free | (own <= nearest), axis=-1)
+
+
 def reassign_free_slots(positions: np.ndarray, slots: np.ndarray, assignment: np.ndarray, free):
     """The optimal sharing of the free modules' slots among them (a new assignment array), or
-    None when the current one is optimal already.
-
-    Cheap certificate first: if every free module holds the nearest of the free slots, the
-    total distance is the sum of the row minima, a lower bound of any assignment, so the
-    solver is skipped (and ties keep the current sharing, on every path alike).
-    """
+    None when the current one is optimal already (see :func:`holds_nearest_free_slots`)."""
     free_modules = np.flatnonzero(free)
     free_slots = assignment[free_modules]
     costs = cdist(positions[free_modules], slots[free_slots])
-    if np.all(np.diagonal(costs) <= costs.min(axis=1)):
+    if holds_nearest_free_slots(costs, np.ones(len(free_modules), dtype=bool)):
         return None
     _, columns = linear_sum_assignment(costs)
     if np.all(columns == np.arange(len(free_modules))):

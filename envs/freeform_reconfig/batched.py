@@ -1,0 +1,326 @@
+"""B independent worlds stepped together: the fast path of :class:`freeform_reconfig.world.World`.
+
+Same rules as ``World`` (read its docstring: rolling around a still pivot in ``SUBSTEPS``,
+``MIN_ROLLING_SPEED``, collisions blamed on the module whose own motion closed the gap, breaks
+undone and blamed, loops counted), with every array carrying a leading world axis, so one numpy
+call serves all B worlds where ``World`` serves one. ``World`` stays the reference: the tests
+step B single worlds and one batch with the same actions and compare everything.
+
+Contacts come from pymunk, as in ``World``: one ``Space`` holds the B * N modules, world b laid
+``b * WORLD_SPACING_PER_MODULE * N`` along x so that worlds never meet (pairs from two worlds
+are dropped all the same). Where ``World`` moves its bodies by velocities and collects contacts
+in a Python callback, the batch writes all positions and reads all of pymunk's arbiters with
+one ``pymunk.batch`` call each per substep. pymunk keeps an arbiter a few steps after its
+shapes part, so a pair counts as in contact when its centres are closer than the collision
+shapes' diameter, the test pymunk's circle-circle narrow phase makes.
+
+The resolution loops of ``World`` (stopping colliders, undoing breaks) repeat until nothing
+changes; here each round acts on all worlds at once, and a world with nothing left to resolve
+is unchanged by further rounds, so each world ends exactly where ``World`` would.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pymunk
+import pymunk.batch
+
+from .configuration import BOND_DISTANCE, MIN_CENTRE_DISTANCE, MODULE_RADIUS
+from .world import (
+    COLLISION_MARGIN,
+    MAX_STEP_DISTANCE,
+    MIN_ROLLING_SPEED,
+    MODULE_COLLISION_TYPE,
+    PENETRATION_DISTANCE,
+    ROUNDING_SLACK,
+    SUBSTEP_SECONDS,
+    SUBSTEPS,
+)
+
+# Gap between the origins of neighbouring worlds in the shared pymunk space, per module: a
+# connected structure of N unit disks spans at most N, and a start sits near its origin, so
+# 4N leaves room for every world to drift during an episode without meeting the next one.
+WORLD_SPACING_PER_MODULE = 4.0
+
+
+@dataclass
+class BatchedStepOutcome:
+    """What happened to each module of each world in one step (arrays of shape (B, N))."""
+
+    moving: np.ndarray
+    pivots: np.ndarray
+    collisions: np.ndarray
+    loops: np.ndarray
+    breaks: np.ndarray
+
+
+def reachability(adjacency: np.ndarray) -> np.ndarray:
+    """Boolean (..., N, N): j is connected to i through bonds (i reaches itself)."""
+    n = adjacency.shape[-1]
+    reach = adjacency.astype(np.float32)
+    reach[..., np.arange(n), np.arange(n)] = 1.0
+    for _ in range(max(1, int(np.ceil(np.log2(max(n, 2)))))):
+        reach = np.minimum(reach @ reach, 1.0)
+    return reach > 0
+
+
+class BatchedWorld:
+    """Positions (B, N, 2) of B worlds of N modules, their bond graphs, one pymunk space."""
+
+    def __init__(self, num_worlds: int, num_modules: int):
+        self.num_worlds, self.num_modules = num_worlds, num_modules
+        self.positions = np.zeros((num_worlds, num_modules, 2))
+        self.target_adjacency = np.zeros((num_worlds, num_modules, num_modules), dtype=bool)
+        shift = WORLD_SPACING_PER_MODULE * num_modules * np.arange(num_worlds)
+        self._world_origin = np.stack([shift, np.zeros(num_worlds)], axis=-1)[:, None, :]
+        self._build_space()
+        self._update_geometry()
+
+    # --- scene -----------------------------------------------------------------------------
+
+    def _build_space(self) -> None:
+        self.space = pymunk.Space()
+        self.space.gravity = (0.0, 0.0)
+        for _ in range(self.num_worlds * self.num_modules):
+            body = pymunk.Body(mass=1.0, moment=pymunk.moment_for_circle(1.0, 0, MODULE_RADIUS))
+            shape = pymunk.Circle(body, MODULE_RADIUS - COLLISION_MARGIN)
+            shape.collision_type = MODULE_COLLISION_TYPE
+            shape.sensor = True  # contacts are reported, never resolved by pymunk
+            self.space.add(body, shape)
+        # arbiters name bodies by id: map ids back to flat indices b * N + i (body order)
+        ids = pymunk.batch.Buffer()
+        pymunk.batch.get_space_bodies(self.space, pymunk.batch.BodyFields.BODY_ID, ids)
+        body_ids = np.frombuffer(ids.int_buf(), dtype=np.int64).copy()
+        self._id_order = np.argsort(body_ids)
+        self._sorted_ids = body_ids[self._id_order]
+        self._position_buffer = pymunk.batch.Buffer()
+        self._arbiter_buffer = pymunk.batch.Buffer()
+        self._arbiter_fields = (
+            pymunk.batch.ArbiterFields.BODY_A_ID | pymunk.batch.ArbiterFields.BODY_B_ID
+        )
+
+    def _write_positions(self, positions: np.ndarray) -> None:
+        # bodies were added world by world, module by module: flat index b * N + i
+        placed = np.ascontiguousarray(positions + self._world_origin, dtype=np.float64)
+        self._position_buffer.set_float_buf(placed.tobytes())
+        pymunk.batch.set_space_bodies(
+            self.space, pymunk.batch.BodyFields.POSITION, self._position_buffer
+        )
+
+    def _contacts(self, positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Flat index pairs of the modules whose collision shapes overlap at ``positions``."""
+        self._arbiter_buffer.clear()
+        pymunk.batch.get_space_arbiters(self.space, self._arbiter_fields, self._arbiter_buffer)
+        ids = np.frombuffer(self._arbiter_buffer.int_buf(), dtype=np.int64).reshape(-1, 2)
+        if not len(ids):
+            return ids[:, 0], ids[:, 1]
+        first, second = self._id_order[np.searchsorted(self._sorted_ids, ids.T)]
+        flat = positions.reshape(-1, 2)
+        touching = np.linalg.norm(flat[first] - flat[second], axis=1) < PENETRATION_DISTANCE
+        return first[touching], second[touching]
+
+    def set_world(self, world: int, positions: np.ndarray, target_adjacency: np.ndarray) -> None:
+        """Start world ``world`` anew from ``positions`` (N x 2)."""
+        self.positions[world] = positions
+        self.target_adjacency[world] = target_adjacency
+        self._update_geometry()
+
+    def _update_geometry(self) -> None:
+        """``offsets[b, i, j]`` = p_j - p_i, ``distances`` (inf diagonal), ``adjacency``."""
+        self.offsets = self.positions[:, None, :, :] - self.positions[:, :, None, :]
+        self.distances = np.sqrt(np.einsum("bijk,bijk->bij", self.offsets, self.offsets))
+        diagonal = np.arange(self.num_modules)
+        self.distances[:, diagonal, diagonal] = np.inf
+        self.adjacency = self.distances <= BOND_DISTANCE
+
+    # --- motion ----------------------------------------------------------------------------
+
+    def choose_pivots(self, velocities: np.ndarray, wants_to_move: np.ndarray):
+        """As :meth:`World.choose_pivots`, for all worlds: (B, N) pivots and speeds."""
+        offsets = self.offsets
+        tangential = (
+            offsets[..., 1] * velocities[..., 0:1] - offsets[..., 0] * velocities[..., 1:2]
+        ) / self.distances
+        reachable_speed = np.where(self.adjacency, np.abs(tangential), 0.0).max(axis=-1)
+        movers = wants_to_move & (reachable_speed >= MIN_ROLLING_SPEED)
+        usable = self.adjacency & movers[..., :, None] & ~movers[..., None, :]
+        score = np.where(usable, np.abs(tangential), -1.0)
+        pivots = np.argmax(score, axis=-1)
+        best = np.take_along_axis(score, pivots[..., None], axis=-1)[..., 0]
+        rolls = best >= MIN_ROLLING_SPEED
+        speeds = np.take_along_axis(tangential, pivots[..., None], axis=-1)[..., 0]
+        return np.where(rolls, pivots, -1), np.where(rolls, speeds, 0.0)
+
+    def step(self, velocities: np.ndarray, wants_to_move: np.ndarray) -> BatchedStepOutcome:
+        """Roll every module that wants to move and has a pivot, in all worlds at once."""
+        shape = (self.num_worlds, self.num_modules)
+        pivots, speeds = self.choose_pivots(velocities, wants_to_move)
+        worlds, movers = np.nonzero(pivots >= 0)
+        collisions = np.zeros(shape, dtype=np.int64)
+        breaks = np.zeros(shape, dtype=np.int64)
+        start_positions = self.positions.copy()
+        old_adjacency = self.adjacency
+        if len(movers):
+            self._roll(worlds, movers, pivots[worlds, movers], speeds[worlds, movers], collisions)
+            self._update_geometry()
+            self._undo_breaks(worlds, movers, start_positions, old_adjacency, breaks)
+        moving = np.zeros(shape, dtype=bool)
+        moving[worlds, movers] = np.any(
+            self.positions[worlds, movers] != start_positions[worlds, movers], axis=-1
+        )
+        loops = self._count_loops(old_adjacency, moving)
+        pivots[~moving] = -1
+        return BatchedStepOutcome(moving, pivots, collisions, loops, breaks)
+
+    def _roll(self, worlds, movers, pivots, speeds, collisions) -> None:
+        """Roll the movers (flat lists of (world, module)) in SUBSTEPS, stopping colliders."""
+        centres = self.positions[worlds, pivots]
+        arms = self.positions[worlds, movers] - centres
+        radii = np.hypot(arms[:, 0], arms[:, 1])
+        angles = np.arctan2(arms[:, 1], arms[:, 0])
+        turn_per_substep = speeds * MAX_STEP_DISTANCE / radii / SUBSTEPS
+        thetas = angles + turn_per_substep * np.arange(1, SUBSTEPS + 1)[:, None]
+        goals = centres + radii[:, None] * np.stack([np.cos(thetas), np.sin(thetas)], axis=-1)
+        rolling = np.ones(len(movers), dtype=bool)
+        current = self.positions[worlds, movers].copy()
+        state = self.positions.copy()
+        for goal in goals:
+            state[worlds, movers] = np.where(rolling[:, None], goal, current)
+            self._write_positions(state)
+            self.space.step(SUBSTEP_SECONDS)
+            first, second = self._contacts(state)
+            if len(first):
+                blocked = self._closing_contacts(
+                    worlds, movers, rolling, current, goal, first, second
+                )
+                if blocked.any():
+                    self._stop(worlds, movers, blocked, rolling, current, goal, collisions)
+            current[rolling] = goal[rolling]
+            if not rolling.any():
+                break
+        self.positions[worlds, movers] = current
+
+    def _closing_contacts(self, worlds, movers, rolling, current, goal, first, second):
+        """Per mover: rolling, and its own motion this substep took it into a contact.
+
+        The same judgement as :meth:`World._closing_contacts`, on contacts of all worlds.
+        """
+        n = self.num_modules
+        flat_movers = worlds * n + movers
+        is_rolling = np.zeros(self.num_worlds * n, dtype=bool)
+        is_rolling[flat_movers[rolling]] = True
+        # only a pair in one world with a rolling end can close in (still pairs may overlap
+        # within the margin for good)
+        relevant = (first // n == second // n) & (is_rolling[first] | is_rolling[second])
+        first, second = first[relevant], second[relevant]
+        if not len(first):
+            return np.zeros(len(movers), dtype=bool)
+        before = self.positions.reshape(-1, 2).copy()
+        before[flat_movers] = current
+        after = before.copy()
+        after[flat_movers[rolling]] = goal[rolling]
+
+        def gap(a, b):
+            return np.linalg.norm(a - b, axis=1)
+
+        gap_before = gap(before[first], before[second]) - ROUNDING_SLACK
+        first_closes = gap(after[first], before[second]) < gap_before
+        second_closes = gap(before[first], after[second]) < gap_before
+        pair_closes = gap(after[first], after[second]) < gap_before
+        neither = pair_closes & ~first_closes & ~second_closes
+        culprits = np.zeros(self.num_worlds * n, dtype=bool)
+        culprits[first[first_closes | neither]] = True
+        culprits[second[second_closes | neither]] = True
+        return culprits[flat_movers] & rolling
+
+    def _stop(self, worlds, movers, blocked, rolling, current, goal, collisions) -> None:
+        """Put blocked movers back and stop them; then any rolling mover of the same world that
+        landed on a stopped one, until none does (as :meth:`World._stop`)."""
+        shape = (self.num_worlds, self.num_modules)
+        positions = np.zeros((*shape, 2))
+        is_stopped = np.zeros(shape, dtype=bool)
+        positions[worlds, movers] = np.where(rolling[:, None], goal, current)
+        while blocked.any():
+            rolling &= ~blocked
+            np.add.at(collisions, (worlds[blocked], movers[blocked]), 1)
+            positions[worlds[blocked], movers[blocked]] = current[blocked]
+            is_stopped[worlds, movers] = ~rolling
+            # only worlds with a new stop are checked (World's loop runs on only those), on
+            # world-local pairs: A * N^2 distances, not (all movers)^2
+            concerned = np.zeros(self.num_worlds, dtype=bool)
+            concerned[worlds[blocked]] = True
+            local = positions[concerned]
+            gaps = local[:, :, None, :] - local[:, None, :, :]
+            near = np.einsum("bijk,bijk->bij", gaps, gaps) < PENETRATION_DISTANCE**2
+            landed = np.zeros(shape, dtype=bool)
+            landed[concerned] = (near & is_stopped[concerned][:, None, :]).any(axis=-1)
+            blocked = rolling & landed[worlds, movers]
+
+    def _undo_breaks(self, worlds, movers, start_positions, old_adjacency, breaks) -> None:
+        """Put back the movers that split their structure, until every world is whole and
+        nothing put back overlaps a mover (as :meth:`World._undo_breaks`, all worlds per round)."""
+        is_mover = np.zeros((self.num_worlds, self.num_modules), dtype=bool)
+        is_mover[worlds, movers] = True
+        undone = np.zeros_like(is_mover)
+        while True:
+            lost = old_adjacency & ~self.adjacency
+            split_world = np.zeros(self.num_worlds, dtype=bool)
+            splitters = np.zeros_like(is_mover)
+            lost_any = lost.any(axis=(1, 2))
+            # a graph that lost no bond is as connected as before: skip the closure
+            if lost_any.any():
+                reach = reachability(self.adjacency[lost_any])
+                split_world[lost_any] = ~reach.all(axis=(1, 2))
+                splitters[lost_any] = (lost[lost_any] & ~reach).any(axis=-1)
+                splitters &= is_mover & ~undone
+            # (cannot happen, see World._undo_breaks; never loop forever)
+            nobody = split_world & ~splitters.any(axis=-1)
+            splitters[nobody] = (is_mover & ~undone)[nobody]
+            landed = (self.distances < PENETRATION_DISTANCE) & undone[:, None, :]
+            landers = landed.any(axis=-1) & is_mover & ~undone
+            culprits = np.where(split_world[:, None], splitters, landers)
+            if not culprits.any():
+                break
+            breaks[split_world[:, None] & culprits] += 1
+            undone |= culprits
+            self.positions[culprits] = start_positions[culprits]
+            self._update_geometry()
+
+    def _count_loops(self, old_adjacency: np.ndarray, moving: np.ndarray) -> np.ndarray:
+        """Per mover, the new non-target bonds it made that close a cycle (as ``World``)."""
+        loops = np.zeros(moving.shape, dtype=np.int64)
+        gained = np.triu(self.adjacency & ~old_adjacency & ~self.target_adjacency, k=1)
+        if not gained.any():
+            return loops
+        worlds, us, vs = np.nonzero(gained)
+        without = self.adjacency[worlds].copy()
+        edges = np.arange(len(worlds))
+        without[edges, us, vs] = without[edges, vs, us] = False
+        closes = reachability(without)[edges, us, vs]
+        np.add.at(loops, (worlds[closes], us[closes]), moving[worlds[closes], us[closes]])
+        np.add.at(loops, (worlds[closes], vs[closes]), moving[worlds[closes], vs[closes]])
+        return loops
+
+    def settle(self, arrivals: np.ndarray, slots: np.ndarray) -> np.ndarray:
+        """Settle arriving modules (B, N mask) onto their slots (B, N, 2) where valid.
+
+        As :meth:`World.settle` applied to a world's arrivals in module order: round k tries
+        every world's k-th arrival at once. Returns the (B, N) mask of modules that settled.
+        """
+        settled = np.zeros_like(arrivals)
+        order = np.cumsum(arrivals, axis=-1) - 1  # rank of each arrival within its world
+        for rank in range(int(arrivals.sum(axis=-1).max(initial=0))):
+            worlds, modules = np.nonzero(arrivals & (order == rank))
+            previous = self.positions[worlds, modules].copy()
+            self.positions[worlds, modules] = slots[worlds, modules]
+            self._update_geometry()
+            gaps = self.distances[worlds, modules].min(axis=-1)
+            whole = reachability(self.adjacency[worlds]).all(axis=(1, 2))
+            valid = (gaps >= MIN_CENTRE_DISTANCE) & whole
+            self.positions[worlds[~valid], modules[~valid]] = previous[~valid]
+            settled[worlds[valid], modules[valid]] = True
+        if arrivals.any():
+            self._update_geometry()
+        return settled

@@ -1,0 +1,355 @@
+"""B worlds as one ``gymnasium.vector.VectorEnv`` with a slot per robot module: the training path.
+
+All modules share one policy, so a module is one slot of a vector env, the convention of
+SuperSuit's ``pettingzoo_env_to_vec_env_v1`` for parameter-shared training: slot ``b * N + i``
+is module i of world b, and ``num_envs == B * N``. RLlib's ``SingleAgentEnvRunner`` samples
+such an env at a fraction of the per-agent cost of its multi-agent runner.
+
+=====================  ======================================================================
+Import                 ``freeform_reconfig.vector_env(num_worlds=B, **env_kwargs)``
+Arguments              ``num_worlds`` (1) and every argument of ``parallel_env`` except
+                       ``render_mode``
+Slots                  ``B * num_modules``; slot ``b * N + i`` is ``module_i`` of world b
+Spaces                 ``single_observation_space`` / ``single_action_space``: the parallel
+                       env's per-agent spaces; ``observation_space`` / ``action_space``
+                       batched over the slots
+Autoreset              ``AutoresetMode.NEXT_STEP`` per world: the step after a world's last
+                       step resets it (its slots' actions are ignored, rewards are 0,
+                       terminations and truncations False, observations the new start)
+Seeding                ``reset(seed=s)`` seeds world b as ``parallel_env(...).reset(seed=s+b)``
+=====================  ======================================================================
+
+Everything else is the parallel env's (:mod:`freeform_reconfig.env`): observations, actions,
+rewards, conflicts, termination, the episode metrics. The worlds are stepped together by
+:class:`freeform_reconfig.batched.BatchedWorld`; world b follows exactly what
+``parallel_env(**env_kwargs)`` does with the same seed and actions (the tests compare them).
+
+Infos (a gymnasium vector info dict: arrays with a leading slot axis, with ``_key`` masks):
+``mean_field_reward``, ``global_reward`` (floats), ``module_index`` (int: i of slot b*N+i),
+``done`` (bool), ``conflicts`` (int, (slots, 3), kinds in ``CONFLICT_KINDS`` order) on every
+step, and on a world's last step ``episode_metrics`` (a dict of float arrays, masked to the
+slots of the worlds that ended). Bad actions (NaN, inf, wrong shape) raise a ``ValueError``
+naming the slot, its world and module, and leave every world unchanged.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+from scipy.optimize import linear_sum_assignment
+
+from . import library
+from .batched import BatchedWorld
+from .configuration import Configuration, bonds_of
+from .env import (
+    ACTION_SIZE,
+    CONFLICT_KINDS,
+    FreeformReconfigEnv,
+    _place_target,
+    _require_int,
+    episode_metrics,
+    holds_nearest_free_slots,
+)
+from .observations import observe
+from .rewards import mean_field_rewards, module_rewards, target_bond_share
+
+# More worlds than this in one process buy no speed (the arrays outgrow the caches) and
+# usually mean a typo: refuse them with a message rather than exhaust memory.
+MAX_WORLDS = 4096
+
+
+class FreeformReconfigVectorEnv(VectorEnv):
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
+
+    def __init__(self, num_worlds: int = 1, **env_kwargs):
+        _require_int("num_worlds", num_worlds, minimum=1)
+        if num_worlds > MAX_WORLDS:
+            raise ValueError(f"num_worlds must be at most {MAX_WORLDS}, got {num_worlds}")
+        if env_kwargs.get("render_mode") is not None:
+            raise ValueError("render_mode: the vector env does not render; use parallel_env")
+        # the reference env checks every argument and holds the pairs, spaces and settings
+        self.reference = FreeformReconfigEnv(**env_kwargs)
+        self.num_worlds, self.num_modules = int(num_worlds), self.reference.num_modules
+        self.num_envs = self.num_worlds * self.num_modules
+        agent = self.reference.possible_agents[0]
+        self.single_observation_space = self.reference.observation_space(agent)
+        self.single_action_space = self.reference.action_space(agent)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = None
+        self.world = BatchedWorld(self.num_worlds, self.num_modules)
+        self._generators = [np.random.default_rng() for _ in range(self.num_worlds)]
+        self._module_index = np.tile(np.arange(self.num_modules), self.num_worlds)
+        self._ended = np.zeros(self.num_worlds, dtype=bool)
+        shape = (self.num_worlds, self.num_modules)
+        self._target_slots = np.zeros((*shape, 2))
+        self._assignment = np.zeros(shape, dtype=np.int64)
+        self._slot_adjacency = np.zeros((*shape, self.num_modules), dtype=bool)
+        self._done = np.zeros(shape, dtype=bool)
+        self._moved = np.zeros(shape, dtype=bool)
+        self._conflict_counts = np.zeros((*shape, len(CONFLICT_KINDS)), dtype=np.int64)
+        self._steps = np.zeros(self.num_worlds, dtype=np.int64)
+        self._pair_names = [""] * self.num_worlds
+        self._has_reset = False
+
+    # --- reset -----------------------------------------------------------------------------
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None:
+            seeds = [seed + b for b in range(self.num_worlds)] if np.isscalar(seed) else seed
+            if len(seeds) != self.num_worlds:
+                raise ValueError(
+                    f"reset(seed=...): a list of seeds needs one per world ({self.num_worlds}), "
+                    f"got {len(seeds)}"
+                )
+            self._generators = [np.random.default_rng(s) for s in seeds]
+        self._reset_worlds(np.ones(self.num_worlds, dtype=bool))
+        self._has_reset = True
+        return self._observations(), self._infos(np.zeros(self.num_worlds, dtype=bool))
+
+    def _reset_worlds(self, worlds: np.ndarray) -> None:
+        """Start each world in the mask on a new pair, as ``FreeformReconfigEnv.reset`` does."""
+        reference = self.reference
+        for b in np.flatnonzero(worlds):
+            rng = self._generators[b]
+            name = reference._pair_names[rng.integers(len(reference._pair_names))]
+            if name == library.RANDOM_PAIR:
+                start, target = library.random_pair(self.num_modules, rng)
+            else:
+                start, target = reference._pairs[name]
+            self._pair_names[b] = name
+            self._target_slots[b], self._assignment[b] = _place_target(start, target)
+            self._slot_adjacency[b] = target.adjacency()
+            assignment = self._assignment[b]
+            self.world.set_world(
+                b, start.positions, self._slot_adjacency[b][np.ix_(assignment, assignment)]
+            )
+        self._steps[worlds] = 0
+        self._moved[worlds] = False
+        self._done[worlds] = False
+        self._conflict_counts[worlds] = 0
+        self._ended[worlds] = False
+        self._refresh_geometry()
+        self._settle_arrivals(worlds)
+        self._update_assignment(worlds)
+        self._settle_arrivals(worlds)
+
+    # --- step: validate actions -> move -> bonds and conflicts -> rewards -> obs and infos ---
+
+    def step(self, actions):
+        if not self._has_reset:
+            raise RuntimeError("call reset() before step()")
+        commands = self._validated_actions(actions)
+        resetting = self._ended.copy()  # next-step autoreset: these worlds start anew now
+        active = ~resetting
+        wants_to_move = (commands[..., 2] > 0) & ~self._done & active[:, None]
+
+        before_distance, before_share = self._slot_distance, self._bond_share
+        outcome = self.world.step(commands[..., :2], wants_to_move)
+        self._steps[active] += 1
+        self._moved = outcome.moving
+        self._refresh_geometry()
+        self._settle_arrivals(active)
+
+        conflicts = np.stack([outcome.collisions, outcome.loops, outcome.breaks], axis=-1)
+        self._conflict_counts += conflicts
+        reference = self.reference
+        rewards = module_rewards(
+            reference.coefficients,
+            slot_distance_before=before_distance,
+            slot_distance_after=self._slot_distance,
+            bond_share_before=before_share,
+            bond_share_after=self._bond_share,
+        )
+        world = self.world
+        neighbours = world.adjacency | (world.distances <= reference.neighbour_radius)
+        mean_field = mean_field_rewards(rewards, neighbours)
+        global_reward = np.broadcast_to(rewards.mean(axis=-1, keepdims=True), rewards.shape)
+
+        self._update_assignment(outcome.moving.any(axis=-1))
+        if reference.termination == "distributed":
+            finished = self._done.all(axis=-1)
+        else:
+            on_slot = self._slot_distance <= reference.slot_tolerance
+            finished = on_slot.mean(axis=-1) >= reference.congruence_threshold
+        finished &= active
+        truncated = active & ~finished & (self._steps >= reference.max_steps)
+        ending = finished | truncated
+        metrics = self._episode_metrics(ending)
+
+        if resetting.any():
+            self._reset_worlds(resetting)
+            rewards[resetting] = mean_field[resetting] = 0.0
+            global_reward = np.where(resetting[:, None], 0.0, global_reward)
+            conflicts[resetting] = 0
+        self._ended = ending
+        infos = self._infos(ending, metrics)
+        infos["mean_field_reward"] = mean_field.reshape(-1)
+        infos["global_reward"] = global_reward.reshape(-1)
+        infos["conflicts"] = conflicts.reshape(-1, len(CONFLICT_KINDS))
+        slots = np.ones(self.num_envs, dtype=bool)
+        for key in ("mean_field_reward", "global_reward", "conflicts"):
+            infos[f"_{key}"] = slots
+        return (
+            self._observations(),
+            rewards.reshape(-1),
+            np.repeat(finished, self.num_modules),
+            np.repeat(truncated, self.num_modules),
+            infos,
+        )
+
+    def _validated_actions(self, actions) -> np.ndarray:
+        """(B, N, 3) clipped actions with the velocity's norm capped at 1, as the parallel env."""
+        try:
+            commands = np.array(actions, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"actions must be a numeric array of shape ({self.num_envs}, {ACTION_SIZE})"
+            ) from None
+        if commands.shape != (self.num_envs, ACTION_SIZE):
+            raise ValueError(
+                f"actions must have shape ({self.num_envs}, {ACTION_SIZE}) (slots x action), "
+                f"got {commands.shape}"
+            )
+        finite = np.isfinite(commands).all(axis=1)
+        if not finite.all():
+            slot = int(np.flatnonzero(~finite)[0])
+            world, module = divmod(slot, self.num_modules)
+            raise ValueError(
+                f"action of slot {slot} (world {world}, module_{module}) is not finite: "
+                f"{commands[slot].tolist()}"
+            )
+        np.clip(commands, -1.0, 1.0, out=commands)
+        velocities = commands[:, :2]
+        norms = np.linalg.norm(velocities, axis=1, keepdims=True)
+        np.divide(velocities, np.maximum(norms, 1.0), out=velocities)
+        return commands.reshape(self.num_worlds, self.num_modules, ACTION_SIZE)
+
+    # --- derived state (FreeformReconfigEnv's, with a world axis) ---------------------------
+
+    def _slots_of_modules(self) -> np.ndarray:
+        return np.take_along_axis(self._target_slots, self._assignment[..., None], axis=1)
+
+    def _refresh_geometry(self) -> None:
+        self._slot_offsets = self._slots_of_modules() - self.world.positions
+        self._slot_distance = np.linalg.norm(self._slot_offsets, axis=-1)
+        self._bond_share = target_bond_share(self.world.adjacency, self.world.target_adjacency)
+
+    def _module_target_adjacency(self, worlds: np.ndarray) -> np.ndarray:
+        assignment = self._assignment[worlds]
+        index = np.arange(len(assignment))[:, None, None]
+        return self._slot_adjacency[worlds][index, assignment[:, :, None], assignment[:, None, :]]
+
+    def _settle_arrivals(self, worlds: np.ndarray) -> None:
+        """As ``FreeformReconfigEnv._settle_arrivals``, in the worlds of the mask."""
+        arrivals = (
+            worlds[:, None] & ~self._done & (self._slot_distance <= self.reference.slot_tolerance)
+        )
+        if arrivals.any():
+            self._done |= self.world.settle(arrivals, self._slots_of_modules())
+            self._refresh_geometry()
+
+    def _update_assignment(self, worlds: np.ndarray) -> None:
+        """As ``FreeformReconfigEnv._update_assignment``, in the worlds of the mask."""
+        if not self.reference.reassign_slots:
+            return
+        changed = np.zeros(self.num_worlds, dtype=bool)
+        free = ~self._done
+        held = self._slots_of_modules()
+        gaps = self.world.positions[:, :, None, :] - held[:, None, :, :]
+        distances = np.sqrt(np.einsum("bijk,bijk->bij", gaps, gaps))
+        # as reassign_free_slots: the solver runs only where the certificate fails, and the
+        # sharing changes only where it found another optimum
+        unsettled = worlds & free.any(axis=-1) & ~holds_nearest_free_slots(distances, free)
+        for b in np.flatnonzero(unsettled):
+            free_modules = np.flatnonzero(free[b])
+            _, columns = linear_sum_assignment(distances[b][np.ix_(free_modules, free_modules)])
+            if np.any(columns != np.arange(len(free_modules))):
+                held_slots = self._assignment[b, free_modules]
+                self._assignment[b, free_modules] = held_slots[columns]
+                changed[b] = True
+        if changed.any():
+            self.world.target_adjacency[changed] = self._module_target_adjacency(changed)
+            self._refresh_geometry()
+
+    def _episode_metrics(self, worlds: np.ndarray) -> dict[str, np.ndarray] | None:
+        """Per slot, the metrics of the episodes that ended (NaN elsewhere), or None."""
+        if not worlds.any():
+            return None
+        metrics: dict[str, np.ndarray] = {}
+        slots = self._slots_of_modules()
+        for b in np.flatnonzero(worlds):
+            configuration = Configuration(
+                self.world.positions[b].copy(), bonds_of(self.world.adjacency[b])
+            )
+            target = Configuration(slots[b].copy(), bonds_of(self.world.target_adjacency[b]))
+            values = episode_metrics(
+                configuration, target, self._conflict_counts[b], int(self._steps[b])
+            )
+            for key, value in values.items():
+                column = metrics.setdefault(key, np.full(self.num_worlds, np.nan))
+                column[b] = value
+        return {key: np.repeat(column, self.num_modules) for key, column in metrics.items()}
+
+    def _observations(self) -> np.ndarray:
+        world, reference = self.world, self.reference
+        observations = observe(
+            offsets=world.offsets,
+            distances=world.distances,
+            adjacency=world.adjacency,
+            slot_offsets=self._slot_offsets,
+            done=self._done,
+            moved=self._moved,
+            target_bond_share=self._bond_share,
+            sensing_radius=reference.sensing_radius,
+            max_neighbours=reference.max_neighbours,
+        )
+        return observations.reshape(self.num_envs, -1)
+
+    def _infos(self, ending: np.ndarray, metrics: dict | None = None) -> dict:
+        slots = np.ones(self.num_envs, dtype=bool)
+        infos = {
+            "module_index": self._module_index,
+            "_module_index": slots,
+            "done": self._done.reshape(-1).copy(),
+            "_done": slots,
+        }
+        if metrics is not None:
+            mask = np.repeat(ending, self.num_modules)
+            infos["episode_metrics"] = {
+                **metrics,
+                **{f"_{key}": mask for key in metrics},
+            }
+            infos["_episode_metrics"] = mask
+        return infos
+
+    # --- public state, per world -------------------------------------------------------------
+
+    def configuration(self, world: int) -> Configuration:
+        """World ``world``'s positions and bonds (as ``FreeformReconfigEnv.configuration``)."""
+        return Configuration(
+            self.world.positions[world].copy(), bonds_of(self.world.adjacency[world])
+        )
+
+    def target_configuration(self, world: int) -> Configuration:
+        """World ``world``'s target slots, row i module i's, and target bonds."""
+        return Configuration(
+            self._slots_of_modules()[world], bonds_of(self.world.target_adjacency[world])
+        )
+
+    @property
+    def done_mask(self) -> np.ndarray:
+        """(B, N): on its slot and holding still."""
+        return self._done
+
+    def pair_name(self, world: int) -> str:
+        return self._pair_names[world]
+
+    def close(self, **kwargs):
+        pass
+
+
+def vector_env(num_worlds: int = 1, **env_kwargs) -> FreeformReconfigVectorEnv:
+    """B worlds, a slot per module; other arguments as :func:`freeform_reconfig.parallel_env`."""
+    return FreeformReconfigVectorEnv(num_worlds=num_worlds, **env_kwargs)
