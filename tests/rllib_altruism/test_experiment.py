@@ -9,11 +9,15 @@ import textwrap
 
 import pytest
 import yaml
+from ray.tune.registry import get_trainable_cls
 
+import rllib_altruism  # noqa: F401  (registers our algorithms and env)
 from rllib_altruism.cli import EXIT_OK, EXIT_USAGE, main
 from rllib_altruism.experiment import (
+    CheckpointSettings,
     ExperimentEntry,
     ExperimentFileError,
+    ExperimentLoader,
     Overrides,
     deep_merge,
     experiment_from_config,
@@ -117,7 +121,7 @@ def test_experiment_name_may_not_be_a_path(tmp_path, capsys):
 
 
 def test_typed_twin_fields_are_the_allowed_keys():
-    assert [f.name for f in dataclasses.fields(ExperimentEntry)] == [
+    assert list(ExperimentEntry.model_fields) == [
         "run", "env", "stop", "config", "checkpoint_config",
         "num_samples", "storage_path", "max_failures", "time_budget_s",
     ]  # fmt: skip
@@ -126,7 +130,11 @@ def test_typed_twin_fields_are_the_allowed_keys():
 def test_misspelt_entry_key_fails_loudly(tmp_path, capsys):
     path = write(tmp_path, TINY_PPO.replace("stop:", "stpo:"))
     assert_one_line_fault(
-        capsys, path, f"{path}:4:", "tiny.stpo", "unknown experiment key; did you mean 'stop'?"
+        capsys,
+        path,
+        f"{path}:4:",
+        "tiny.stpo",
+        "unknown key of an experiment entry; did you mean 'stop'?",
     )
 
 
@@ -152,13 +160,15 @@ def test_run_is_required(tmp_path, capsys):
 def test_entry_value_of_the_wrong_type(tmp_path, capsys):
     path = write(tmp_path, TINY_PPO + "  num_samples: many\n")
     assert_one_line_fault(
-        capsys, path, "tiny.num_samples", "must be a whole number, got 'many' (a string)"
+        capsys, path, "tiny.num_samples", "expected a whole number, got 'many' (a string)"
     )
 
 
 def test_num_samples_must_be_positive(tmp_path, capsys):
     path = write(tmp_path, TINY_PPO + "  num_samples: 0\n")
-    assert_one_line_fault(capsys, path, "tiny.num_samples", "must be at least 1, got 0")
+    assert_one_line_fault(
+        capsys, path, "tiny.num_samples", "greater than or equal to 1, got 0 (a whole number)"
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -221,7 +231,7 @@ def test_env_config_key_of_our_env_is_checked(tmp_path, capsys):
         path,
         f"{path}:9:",
         "tiny.config.env_config.num_module",
-        "unknown argument of FreeformReconfig-v0; did you mean 'num_modules'?",
+        "unknown key of FreeformReconfigEnv's arguments; did you mean 'num_modules'?",
     )
 
 
@@ -231,7 +241,7 @@ def test_env_config_value_of_our_env_is_type_checked(tmp_path, capsys):
     )
     path = write(tmp_path, text)
     assert_one_line_fault(
-        capsys, path, "tiny.config.env_config.num_modules", "expected a number, got 'twelve'"
+        capsys, path, "tiny.config.env_config.num_modules", "expected a whole number, got 'twelve'"
     )
 
 
@@ -260,23 +270,57 @@ def test_unknown_config_key(tmp_path, capsys):
 @pytest.mark.parametrize(
     "setting, expected",
     [
-        ("lr: fast", "expected a number or a list, got 'fast' (a string)"),
-        ("vf_clip_param: ten", "expected a number, got 'ten' (a string)"),
-        ("explore: 'yes'", "expected true or false, got 'yes' (a string)"),
-        ("gamma: [0.9]", "expected a number, got [0.9] (a list)"),
-        ("env_config: [1]", "expected a mapping, got [1] (a list)"),
-        ("policy_mapping_fn: my_fn", "takes a Python object"),
+        # RLlib's update_from_dict refuses it: the fault names the key.
+        ("env_config: [1]", "tiny.config.env_config: RLlib refuses it: 'list' object"),
+        ("callbacks: no_such_package.Callbacks", "tiny.config.callbacks: RLlib refuses it:"),
+        # A file cannot hold a Python object.
+        ("policy_mapping_fn: my_fn", "tiny.config.policy_mapping_fn: takes a Python object"),
     ],
 )
-def test_config_value_of_the_wrong_type(tmp_path, capsys, setting, expected):
+def test_config_value_rllib_or_the_file_format_refuses_names_the_key(
+    tmp_path, capsys, setting, expected
+):
     path = write(tmp_path, TINY_PPO + f"    {setting}\n")
-    key = setting.split(":")[0]
-    assert_one_line_fault(capsys, path, f"{path}:9:", f"tiny.config.{key}", expected)
+    assert_one_line_fault(capsys, path, f"{path}:9:", expected)
+
+
+def test_config_value_rllib_validate_refuses_is_passed_on(tmp_path, capsys):
+    # validate() judges the whole config; its message names the setting.
+    path = write(tmp_path, TINY_PPO + "    lr: fast\n")
+    assert_one_line_fault(
+        capsys, path, f"{path}:5:", "tiny.config: RLlib refuses it: Invalid `lr` (fast)"
+    )
 
 
 def test_grid_search_candidates_are_checked_one_by_one(tmp_path, capsys):
     path = write(tmp_path, TINY_PPO + "    lr:\n      grid_search: [0.001, fast]\n")
-    assert_one_line_fault(capsys, path, "tiny.config.lr.grid_search[1]", "got 'fast' (a string)")
+    assert_one_line_fault(
+        capsys,
+        path,
+        f"{path}:10:",
+        "tiny.config.lr.grid_search[1]: RLlib refuses it: Invalid `lr` (fast)",
+    )
+
+
+def test_grid_search_candidates_of_env_config_and_model_config_are_checked(tmp_path, capsys):
+    ours = TINY_PPO.replace("CartPole-v1", "FreeformReconfig-v0")
+    path = write(tmp_path, ours + "    env_config:\n      num_modules: {grid_search: [4, 6.5]}\n")
+    assert_one_line_fault(
+        capsys,
+        path,
+        f"{path}:10:",
+        "tiny.config.env_config.num_modules.grid_search[1]: expected a whole number, got 6.5",
+    )
+    path = write(
+        tmp_path,
+        ours + "    model_config:\n      grid_search: [{}, {fcnet_hiddens: 8}]\n",
+        "m.yaml",
+    )
+    assert_one_line_fault(
+        capsys,
+        path,
+        "tiny.config.model_config.grid_search[1].fcnet_hiddens: expected a list, got 8",
+    )
 
 
 def test_eval_search_spaces_are_refused(tmp_path, capsys):
@@ -352,7 +396,7 @@ def test_config_resolves_to_what_the_algorithm_builds(tmp_path):
 def test_stop_threshold_must_be_a_number(tmp_path, capsys):
     path = write(tmp_path, TINY_PPO.replace("{training_iteration: 1}", "{training_iteration: x}"))
     assert_one_line_fault(
-        capsys, path, f"{path}:4:", "tiny.stop.training_iteration", "expected a number"
+        capsys, path, f"{path}:4:", "tiny.stop.training_iteration", "expected a number, got 'x'"
     )
 
 
@@ -362,7 +406,7 @@ def test_unknown_checkpoint_config_field(tmp_path, capsys):
         capsys,
         path,
         "tiny.checkpoint_config.checkpoint_freq",
-        "unknown field of ray.tune.CheckpointConfig; did you mean 'checkpoint_frequency'?",
+        "unknown key of ray.tune.CheckpointConfig; did you mean 'checkpoint_frequency'?",
     )
 
 
@@ -379,7 +423,7 @@ def test_checkpoint_config_value_tune_refuses(tmp_path, capsys):
         capsys,
         path,
         "tiny.checkpoint_config.checkpoint_score_order",
-        "must be 'max' or 'min', got 'up'",
+        "input should be 'max' or 'min', got 'up' (a string)",
     )
 
 
@@ -586,4 +630,154 @@ def test_callbacks_may_be_a_class_path(tmp_path):
 
 def test_callbacks_class_path_that_does_not_resolve(tmp_path, capsys):
     path = write(tmp_path, TINY_PPO + "    callbacks: no_such_package.Callbacks\n")
-    assert_one_line_fault(capsys, path, "tiny.config: RLlib refuses it:", "no_such_package")
+    assert_one_line_fault(capsys, path, "tiny.config.callbacks: RLlib refuses it:", "no_such_pack")
+
+
+# ---------------------------------------------------------------------------------------------
+# Issue 11: what RLlib accepts is accepted, what would fail inside Ray fails here
+# ---------------------------------------------------------------------------------------------
+
+OURS = """\
+ours:
+  run: {run}
+  env: FreeformReconfig-v0
+  stop: {{training_iteration: 1}}
+  config:
+    train_batch_size_per_learner: 64
+    minibatch_size: 32
+    num_epochs: 1
+"""
+
+
+def exit_code_and_ray_in_a_fresh_interpreter(path) -> tuple[int, bool, str]:
+    """`train file PATH` (no --dry-run) in a fresh interpreter: its exit code, whether Ray was
+    started, and its stderr."""
+    script = (
+        "import json, ray; from rllib_altruism.cli import main; "
+        f"code = main(['train', 'file', {str(path)!r}]); "
+        "print(json.dumps([code, ray.is_initialized()]))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=120
+    )
+    code, ray_started = json.loads(done.stdout.strip().splitlines()[-1])
+    return code, ray_started, done.stderr
+
+
+@pytest.mark.parametrize("run", ["PPO", "AltruismPPO"])
+def test_an_entropy_schedule_rllib_accepts_is_accepted(tmp_path, run):
+    text = OURS.format(run=run) + "    entropy_coeff: [[0, 0.01], [1000, 0.0]]\n"
+    (experiment,) = load_experiment_file(write(tmp_path, text))
+    built = get_trainable_cls(run).get_default_config().update_from_dict(experiment.config)
+    assert built.entropy_coeff == [[0, 0.01], [1000, 0.0]]
+
+
+def test_yaml_1_2_floats_are_numbers(tmp_path):
+    text = OURS.format(run="PPO") + "    lr: 1e-3\n"
+    (experiment,) = load_experiment_file(write(tmp_path, text))
+    assert experiment.config["lr"] == 0.001 and isinstance(experiment.config["lr"], float)
+
+
+@pytest.mark.parametrize(
+    "text, value",
+    [
+        ("1e-3", 0.001),
+        ("-2.5E+4", -25000.0),
+        ("3e2", 300.0),
+        ("1.5e3", 1500.0),  # YAML 1.1 wants a signed exponent here
+        ("0.5", 0.5),
+        (".5", 0.5),
+        ("1_000.5", 1000.5),  # PyYAML's own YAML 1.1 form stays a number
+        (".inf", float("inf")),
+        ("12", 12),
+        ("-7", -7),
+        ("1e", "1e"),
+        ("e3", "e3"),
+        ("1.2.3", "1.2.3"),
+        ("line_to_L", "line_to_L"),
+    ],
+)
+def test_the_loader_reads_yaml_1_2_floats_and_leaves_the_rest(text, value):
+    loaded = yaml.load(f"x: {text}", Loader=ExperimentLoader)["x"]
+    assert loaded == value and type(loaded) is type(value)
+
+
+def test_the_loader_still_refuses_python_objects():
+    with pytest.raises(yaml.YAMLError, match="could not determine a constructor"):
+        yaml.load("x: !!python/name:os.system", Loader=ExperimentLoader)
+
+
+def test_env_config_that_is_not_whole_numbers_exits_2_before_ray(tmp_path):
+    text = OURS.format(run="AltruismPPO") + "    env_config: {num_modules: 12.5, max_steps: 20.7}\n"
+    path = write(tmp_path, text)
+    code, ray_started, err = exit_code_and_ray_in_a_fresh_interpreter(path)
+    assert (code, ray_started) == (EXIT_USAGE, False), err
+    assert err.count("\n") == 1, err
+    assert f"{path}:9: ours.config.env_config.num_modules: expected a whole number, got 12.5" in err
+
+
+def test_misspelt_model_config_key_exits_2_before_ray(tmp_path):
+    text = OURS.format(run="IPPO") + "    model_config: {fcnet_activatoin: relu}\n"
+    path = write(tmp_path, text)
+    code, ray_started, err = exit_code_and_ray_in_a_fresh_interpreter(path)
+    assert (code, ray_started) == (EXIT_USAGE, False), err
+    assert err.count("\n") == 1, err
+    assert f"{path}:9: ours.config.model_config.fcnet_activatoin: unknown key of" in err
+    assert "did you mean 'fcnet_activation'?" in err
+
+
+def test_model_config_values_follow_rllibs_default_model_config(tmp_path, capsys):
+    path = write(tmp_path, OURS.format(run="PPO") + "    model_config: {fcnet_hiddens: 64}\n")
+    assert_one_line_fault(
+        capsys, path, "ours.config.model_config.fcnet_hiddens: expected a list, got 64"
+    )
+    good = (
+        OURS.format(run="PPO") + "    model_config: {fcnet_hiddens: [64], vf_share_layers: true}\n"
+    )
+    (experiment,) = load_experiment_file(write(tmp_path, good, "good.yaml"))
+    assert experiment.config["_model_config"] == {"fcnet_hiddens": [64], "vf_share_layers": True}
+
+
+def test_env_config_value_the_env_itself_refuses(tmp_path, capsys):
+    text = OURS.format(run="IPPO") + "    env_config: {congruence_threshold: 1.5}\n"
+    path = write(tmp_path, text)
+    assert_one_line_fault(
+        capsys,
+        path,
+        f"{path}:9:",
+        "ours.config.env_config: FreeformReconfig-v0 refuses it:",
+        "congruence_threshold",
+    )
+
+
+def test_env_config_of_our_env_accepts_what_the_signature_does(tmp_path):
+    text = OURS.format(run="MFPPO") + (
+        "    env_config: {num_modules: 6, pair: random, max_steps: 30, time_penalty: 0,"
+        " reassign_slots: false}\n"
+    )
+    (experiment,) = load_experiment_file(write(tmp_path, text))
+    assert experiment.config["env_config"]["time_penalty"] == 0
+
+
+def test_checkpoint_settings_are_tunes_checkpoint_config_fields():
+    from ray.tune import CheckpointConfig
+
+    public = {f.name for f in dataclasses.fields(CheckpointConfig) if not f.name.startswith("_")}
+    assert set(CheckpointSettings.model_fields) == public
+
+
+def test_max_failures_minus_one_means_retry_without_end_as_in_tune(tmp_path, capsys):
+    (experiment,) = load_experiment_file(write(tmp_path, TINY_PPO + "  max_failures: -1\n"))
+    assert experiment.max_failures == -1
+    path = write(tmp_path, TINY_PPO + "  max_failures: -2\n", "bad.yaml")
+    assert_one_line_fault(capsys, path, "tiny.max_failures", "greater than or equal to -1")
+
+
+def test_an_unknown_setting_of_our_algorithm_suggests_ours(tmp_path, capsys):
+    path = write(tmp_path, OURS.format(run="AltruismPPO") + "    initial_alpah: 0.3\n")
+    assert_one_line_fault(
+        capsys,
+        path,
+        "ours.config.initial_alpah: unknown setting of AltruismPPOConfig",
+        "did you mean 'initial_alpha'?",
+    )
