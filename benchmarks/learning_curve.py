@@ -3,8 +3,8 @@
     python benchmarks/learning_curve.py [--pairs line_to_arch line_to_L]
         [--algorithms AltruismPPO IPPO] [--minutes 60] [--seed 0] [--out-dir DIR]
 
-For each pair, the random policy's and the scripted policy's levels are measured first (the
-floors); then each algorithm trains on that pair for ``--minutes`` of wall-clock time
+For each pair, the floors (hold still, random, scripted, greedy: ``benchmarks/floors.py``)
+are measured first; then each algorithm trains on that pair for ``--minutes`` of wall-clock time
 (AltruismPPO with alpha fixed), one run after another so they do not share the two cores.
 Every iteration's mean episode congruence and conflict rate (from the metrics callback) is
 recorded against the env steps sampled so far. Writes ``learning_curve.json`` (rewritten
@@ -24,10 +24,9 @@ from pathlib import Path
 import numpy as np
 import ray
 import torch
+from floors import floor_levels, max_steps_of  # benchmarks/floors.py, beside this script
 
-import freeform_reconfig
 import rllib_altruism
-from freeform_reconfig.policies import RandomPolicy, scripted_policy
 from rllib_altruism import AltruismPPOConfig, CoPOConfig, IPPOConfig, MFPPOConfig
 from rllib_altruism.callbacks import CONFLICT_RATE, CONGRUENCE, SUCCESS
 from rllib_altruism.cli import start_local_ray
@@ -38,34 +37,12 @@ ALGORITHMS = {
     "MFPPO": MFPPOConfig,
     "CoPO": CoPOConfig,
 }
-# Episodes long enough for the farthest module of the pair to arrive, and not much longer:
-# shorter episodes mean more of them per hour.
-MAX_STEPS = {"line_to_hook": 30, "line_to_arch": 40, "line_to_L": 120, "line_to_T": 120}
-DEFAULT_MAX_STEPS = 200
-FLOOR_EPISODES = 20
 # PPO settings for this task (documented in the README's benchmark section).
 TRAIN_BATCH = 4000  # env steps per iteration (x 12 modules = rows per update)
 MINIBATCH = 2000
 EPOCHS = 6
 LEARNING_RATE = 3e-4
 HIDDEN_LAYERS = [128, 128]
-
-
-def floor_levels(pair: str, max_steps: int, seed: int) -> dict[str, dict[str, float]]:
-    levels = {}
-    for name, policy in (("random", RandomPolicy(seed)), ("scripted", scripted_policy)):
-        env = freeform_reconfig.parallel_env(pair=pair, max_steps=max_steps)
-        metrics = []
-        for episode in range(FLOOR_EPISODES):
-            observations, _ = env.reset(seed=seed + episode)
-            while env.agents:
-                observations, _, _, _, infos = env.step(policy(observations))
-            metrics.append(next(iter(infos.values()))["episode_metrics"])
-        levels[name] = {
-            key: float(np.mean([m[key] for m in metrics]))
-            for key in (CONGRUENCE, CONFLICT_RATE, SUCCESS)
-        }
-    return levels
 
 
 def train_curve(algorithm_name, pair, max_steps, minutes, seed, on_iteration) -> list[dict]:
@@ -119,7 +96,7 @@ def plot(result: dict, path: Path) -> None:
             for name, curve in entry["curves"].items():
                 if curve:
                     ax.plot([p["env_steps"] for p in curve], [p[key] for p in curve], label=name)
-            for floor, style in (("random", ":"), ("scripted", "--")):
+            for floor, style in (("hold_still", "-."), ("random", ":"), ("scripted", "--")):
                 ax.axhline(
                     entry["floors"][floor][key],
                     color="0.4",
@@ -175,7 +152,7 @@ def main(argv=None) -> dict:
     start_local_ray(num_cpus=2)
     try:
         for pair in args.pairs:
-            max_steps = MAX_STEPS.get(pair, DEFAULT_MAX_STEPS)
+            max_steps = max_steps_of(pair)
             entry = {
                 "max_steps": max_steps,
                 "floors": floor_levels(pair, max_steps, args.seed),
