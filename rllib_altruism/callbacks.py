@@ -2,7 +2,10 @@
 
 Per episode (`on_episode_end`), the env's ``episode_metrics`` (written into every agent's last
 info) are logged as means over the iteration's episodes, under
-``result["env_runners"][<key>]`` with the keys below.
+``result["env_runners"][<key>]`` with the keys below; so is `GLOBAL_RETURN`, eq. (4) per
+episode: the mean over robots of the episode return (the sum of the robots' returns over the
+number of robots on the multi-agent path; a slot's return on the vector path, where an episode
+is one robot's). It is the population-based outer loop's metric (`rllib_altruism.meta`).
 
 Per sample call, i.e. per iteration (`on_sample_end`), the altruism factors the EnvRunner's
 RLModule holds (AltruismPPO only): mean, std, min, max and one value per robot, under
@@ -44,6 +47,8 @@ EPISODE_METRIC_KEYS = (
     SUCCESS,
 )
 INFO_EPISODE_METRICS = "episode_metrics"
+# Eq. (4) per episode: the mean over robots of the episode return.
+GLOBAL_RETURN = "global_return"
 
 # ---- alpha metric keys ----
 ALPHA_METRICS_KEY = "altruism_alpha"
@@ -79,9 +84,14 @@ class NeighbourPPOMetricsCallback(RLlibCallback):
     """Logs the env's episode metrics and the mix's parameters (alpha, or CoPO's LCF)."""
 
     @override(RLlibCallback)
-    def on_episode_end(self, *, episode, metrics_logger=None, **kwargs) -> None:
+    def on_episode_end(
+        self, *, episode, metrics_logger=None, prev_episode_chunks=(), **kwargs
+    ) -> None:
         if metrics_logger is None:
             return
+        metrics_logger.log_value(
+            GLOBAL_RETURN, global_return(episode, prev_episode_chunks), reduce="mean"
+        )
         metrics = _last_episode_metrics(episode)
         if metrics is None:
             return
@@ -109,6 +119,18 @@ class NeighbourPPOMetricsCallback(RLlibCallback):
                 metrics_logger.log_value((LCF_METRICS_KEY, LCF_MEAN), mean, window=1)
                 metrics_logger.log_value((LCF_METRICS_KEY, LCF_STD), std, window=1)
             return  # one shared policy: its parameters are the population's
+
+
+def global_return(episode: Any, prev_episode_chunks: Any = ()) -> float:
+    """Eq. (4) of one finished episode: its return summed over all its chunks, per robot.
+
+    A MultiAgentEpisode's return is the sum over its robots (agents), so it is divided by
+    their number; a SingleAgentEpisode (the vector path's slot) is one robot's.
+    """
+    chunks = [*(prev_episode_chunks or ()), episode]
+    total = sum(float(chunk.get_return()) for chunk in chunks)
+    agent_ids = getattr(episode, "agent_ids", None)
+    return total / max(len(agent_ids), 1) if agent_ids is not None else total
 
 
 def _last_episode_metrics(episode: Any) -> dict | None:

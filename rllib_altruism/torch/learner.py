@@ -22,8 +22,9 @@ objective ``M(w) = mean_acted(s * standardise(A(w)))`` (over the rows that acted
 is differentiated with respect to ``w`` by autograd through `mixing.mix_advantages` and the
 standardisation (the update used the standardised mix, and its mean and std depend on ``w``),
 and Adam takes one ascent step; alpha is clamped into ``alpha_bounds``. The scalar ``eta`` is
-a positive constant that Adam's normalisation absorbs. Adam's moments live in the learner and
-are not checkpointed (alpha itself is, in the RLModule state).
+a positive constant that Adam's normalisation absorbs. Adam's moments are part of the
+learner's state (`META_OPTIMIZER_STATE`, beside RLlib's optimiser state), so a restored run
+continues exactly; alpha itself is in the RLModule state.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+import tree
 from ray.rllib.algorithms.ppo.ppo import (
     LEARNER_RESULTS_KL_KEY,
     LEARNER_RESULTS_VF_EXPLAINED_VAR_KEY,
@@ -42,6 +44,7 @@ from ray.rllib.core.learner.learner import ENTROPY_KEY, POLICY_LOSS_KEY, VF_LOSS
 from ray.rllib.evaluation.postprocessing import Postprocessing
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.framework import try_import_torch
+from ray.rllib.utils.numpy import convert_to_numpy
 from ray.rllib.utils.torch_utils import explained_variance
 
 from rllib_altruism.connectors.columns import (
@@ -79,6 +82,9 @@ from rllib_altruism.rl_module import (
 torch, nn = try_import_torch()
 
 _HALF_PI = np.pi / 2
+# The learner-state key of the meta step's Adam state (per RLModule id), beside RLlib's own
+# ``COMPONENT_OPTIMIZER``: checkpoints and `get_state` carry the moments with the weights.
+META_OPTIMIZER_STATE = "meta_optimizer"
 
 
 class NeighbourPPOTorchLearner(NeighbourPPOLearner, PPOTorchLearner):
@@ -89,6 +95,38 @@ class NeighbourPPOTorchLearner(NeighbourPPOLearner, PPOTorchLearner):
         super().build()
         self._parameters_before_update: dict[str, list] = {}
         self._meta_optimisers: dict[str, tuple[Any, Any]] = {}
+
+    # ---- state: the meta step's optimiser ----
+    @override(PPOTorchLearner)
+    def get_state(self, components=None, *, not_components=None, **kwargs) -> dict:
+        state = super().get_state(components, not_components=not_components, **kwargs)
+        if self._meta_optimisers and self._check_component(
+            META_OPTIMIZER_STATE, components, not_components
+        ):
+            state[META_OPTIMIZER_STATE] = {
+                module_id: convert_to_numpy(optimiser.state_dict())
+                for module_id, (_, optimiser) in self._meta_optimisers.items()
+            }
+        return state
+
+    @override(PPOTorchLearner)
+    def set_state(self, state: dict) -> None:
+        super().set_state(state)
+        for module_id, optimiser_state in state.get(META_OPTIMIZER_STATE, {}).items():
+            config = self.config.get_config_for_module(module_id)
+            module = self.module[module_id].unwrapped()
+            self._meta_optimisers.pop(module_id, None)
+            _, optimiser = self._meta_optimiser(
+                module_id, module, config.advantage_mix, config.meta_lr
+            )
+            optimiser.load_state_dict(
+                tree.map_structure(
+                    lambda x: torch.as_tensor(x) if isinstance(x, np.ndarray) else x,
+                    optimiser_state,
+                )
+            )
+            for group in optimiser.param_groups:  # the config's rate, not the saved one
+                group["lr"] = config.meta_lr
 
     # ---- loss ----
     @override(PPOTorchLearner)
