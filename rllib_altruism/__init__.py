@@ -1,17 +1,20 @@
 """rllib_altruism: Altruism PPO and its baselines for self-reconfiguring freeform modular robots.
 
 Importing the package registers the simulator with Ray Tune's registry as
-``"FreeformReconfig-v0"`` (an RLlib ``MultiAgentEnv``), so ``PPOConfig().environment(
+``"FreeformReconfig-v0"`` (an RLlib ``MultiAgentEnv``; asked for ``num_envs`` slots by a
+vector entry point, `freeform_reconfig.vector_env`), so ``PPOConfig().environment(
 "FreeformReconfig-v0", env_config={...})`` works in any project after ``import rllib_altruism``,
 and the four algorithms by name (``AltruismPPO``, ``IPPO``, ``MFPPO``, ``CoPO``). All four are
-siblings on one base, `NeighbourPPOConfig` / `NeighbourPPO` (`rllib_altruism.neighbour_ppo`).
+siblings on one base, `NeighbourPPOConfig` / `NeighbourPPO` (`rllib_altruism.neighbour_ppo`),
+and sample through the vector env by default (``env_runners(vector_sampling=False)``: the
+``MultiAgentEnv``).
 """
 
 from ray.tune.registry import register_env, register_trainable
 
 from .altruism_ppo import AltruismPPO, AltruismPPOConfig
 from .baselines import IPPO, MFPPO, CoPO, CoPOConfig, IPPOConfig, MFPPOConfig
-from .env import ENV_NAME, FreeformReconfigMultiAgentEnv, make_env
+from .env import ENV_NAME, FreeformReconfigMultiAgentEnv, SlotEnvRunner, make_env
 from .neighbour_ppo import NeighbourPPO, NeighbourPPOConfig
 
 register_env(ENV_NAME, make_env)
@@ -35,5 +38,6 @@ __all__ = [
     "MFPPOConfig",
     "NeighbourPPO",
     "NeighbourPPOConfig",
+    "SlotEnvRunner",
     "make_env",
 ]

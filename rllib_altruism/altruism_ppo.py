@@ -19,7 +19,7 @@ from ray.rllib.utils.annotations import override
 
 from rllib_altruism.connectors.neighbour_signals import robot_index
 from rllib_altruism.mixing import MIX_ALTRUISM
-from rllib_altruism.neighbour_ppo import SHARED_POLICY_ID, NeighbourPPO, NeighbourPPOConfig
+from rllib_altruism.neighbour_ppo import NeighbourPPO, NeighbourPPOConfig, shared_module
 from rllib_altruism.rl_module import MODEL_INITIAL_ALPHA
 
 # Half-way altruistic: each robot weighs its neighbours' progress half as much as its own.
@@ -146,8 +146,9 @@ class AltruismPPO(NeighbourPPO):
 
     def get_alpha(self) -> np.ndarray:
         """The shared policy's alpha vector (indexed by robot id), from the Learner."""
+        module_id = self.config.module_id
         results = self.learner_group.foreach_learner(
-            lambda learner: learner.module[SHARED_POLICY_ID].unwrapped().get_alpha()
+            lambda learner: learner.module[module_id].unwrapped().get_alpha()
         )
         return next(iter(results)).get()
 
@@ -174,8 +175,9 @@ class AltruismPPO(NeighbourPPO):
         self._set_alpha_everywhere(np.array(vector, dtype=np.float32))
 
     def _set_alpha_everywhere(self, vector: np.ndarray) -> None:
+        module_id = self.config.module_id
         self.learner_group.foreach_learner(
-            lambda learner: learner.module[SHARED_POLICY_ID].unwrapped().set_alpha(vector)
+            lambda learner: learner.module[module_id].unwrapped().set_alpha(vector)
         )
         # Straight to the EnvRunners' RLModules: a weight sync would skip them, because they
         # only accept weights newer (by update count) than the ones they hold.
@@ -188,5 +190,6 @@ class AltruismPPO(NeighbourPPO):
 
 def _set_env_runner_alpha(env_runner: Any, alpha: np.ndarray) -> None:
     # A local EnvRunner beside remote ones may hold no RLModule at all.
-    if getattr(env_runner, "module", None) is not None:
-        env_runner.module[SHARED_POLICY_ID].unwrapped().set_alpha(alpha)
+    module = shared_module(env_runner)
+    if module is not None:
+        module.set_alpha(alpha)

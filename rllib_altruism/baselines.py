@@ -63,6 +63,9 @@ class MFPPOConfig(NeighbourPPOConfig):
 
     advantage_mix = MIX_OWN
     critic_sees_neighbours = True
+    # The neighbour features need each robot's neighbours and all robots of a world in one
+    # episode: the multi-agent path has both, the vector env neither (issue 9 revisits it).
+    default_vector_sampling = False
 
     def __init__(self, algo_class=None):
         super().__init__(algo_class=algo_class or MFPPO)

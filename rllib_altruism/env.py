@@ -1,7 +1,15 @@
-"""The simulator as an RLlib ``MultiAgentEnv``, registered as ``"FreeformReconfig-v0"``.
+"""The simulator for RLlib, registered as ``"FreeformReconfig-v0"``: two faces of one env.
 
-RLlib's own ``ParallelPettingZooEnv`` keeps a stale ``agents`` list and renders with a mode
-argument PettingZoo no longer takes, so this thin adapter forwards the parallel env directly.
+* Multi-agent: `make_env(env_config)` returns `FreeformReconfigMultiAgentEnv`, an RLlib
+  ``MultiAgentEnv`` (one agent per robot). RLlib's own ``ParallelPettingZooEnv`` keeps a stale
+  ``agents`` list and renders with a mode argument PettingZoo no longer takes, so this thin
+  adapter forwards the parallel env directly.
+* Vector: when RLlib's `SingleAgentEnvRunner` (``gym_env_vectorize_mode="vector_entry_point"``)
+  asks the same creator for ``num_envs`` slots, `make_env` returns
+  :func:`freeform_reconfig.vector_env` with ``num_envs / num_modules`` worlds (slot
+  ``b * N + i`` is robot i of world b). `SlotEnvRunner` is that runner with
+  ``num_envs_per_env_runner`` counting worlds, as it does on the multi-agent path.
+
 ``env_config`` holds the keyword arguments of :func:`freeform_reconfig.parallel_env`.
 """
 
@@ -9,6 +17,8 @@ from __future__ import annotations
 
 import gymnasium as gym
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
+from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
+from ray.rllib.utils.annotations import override
 
 import freeform_reconfig
 
@@ -49,5 +59,56 @@ class FreeformReconfigMultiAgentEnv(MultiAgentEnv):
         self.par_env.close()
 
 
-def make_env(config) -> FreeformReconfigMultiAgentEnv:
-    return FreeformReconfigMultiAgentEnv(dict(config or {}))
+# The key RLlib's SingleAgentEnvRunner adds to env_config for a vector entry point.
+NUM_ENVS_KEY = "num_envs"
+
+
+def num_robots_of(env_config) -> int:
+    """N, the robots per world, as the env builds it from `env_config`."""
+    return freeform_reconfig.parallel_env(**_env_kwargs(env_config)).num_modules
+
+
+def make_env(config) -> FreeformReconfigMultiAgentEnv | gym.vector.VectorEnv:
+    """The env creator registered as ``"FreeformReconfig-v0"``.
+
+    Returns the ``MultiAgentEnv``; or, when `config` holds ``num_envs`` (RLlib's vector entry
+    point), the vector env with that many slots, ``num_envs / num_modules`` worlds.
+    """
+    config = dict(config or {})
+    if NUM_ENVS_KEY not in config:
+        return FreeformReconfigMultiAgentEnv(config)
+    num_slots = config.pop(NUM_ENVS_KEY)
+    num_robots = num_robots_of(config)
+    if not isinstance(num_slots, int) or num_slots < 1 or num_slots % num_robots:
+        raise ValueError(
+            f"num_envs {num_slots!r}: the vector env has one slot per robot, so the number of "
+            f"slots must be a positive multiple of num_modules ({num_robots})"
+        )
+    return freeform_reconfig.vector_env(num_worlds=num_slots // num_robots, **config)
+
+
+def _env_kwargs(env_config) -> dict:
+    kwargs = dict(env_config or {})
+    kwargs.pop(NUM_ENVS_KEY, None)
+    return kwargs
+
+
+class SlotEnvRunner(SingleAgentEnvRunner):
+    """RLlib's `SingleAgentEnvRunner` over the vector env, ``num_envs_per_env_runner`` worlds.
+
+    RLlib's runner asks the env creator for ``num_envs_per_env_runner`` sub-envs and checks
+    the env has that many; for this env a sub-env is a slot (one robot), so this runner asks
+    for ``worlds * N`` slots and otherwise runs RLlib's code unchanged: one sample call steps
+    ``rollout_fragment_length`` world steps in each of its slots. The setting keeps the
+    meaning it has on the multi-agent path, worlds per EnvRunner.
+    """
+
+    @override(SingleAgentEnvRunner)
+    def make_env(self) -> None:
+        # self.config is this runner's own unfrozen copy
+        worlds = self.config.num_envs_per_env_runner
+        self.config.num_envs_per_env_runner = worlds * num_robots_of(self.config.env_config)
+        try:
+            super().make_env()
+        finally:
+            self.config.num_envs_per_env_runner = worlds

@@ -23,14 +23,42 @@ The pieces (see each file):
 
 `NeighbourPPOConfig` itself sets no mix: build one of the four configs (or a subclass that
 sets ``advantage_mix``).
+
+Sampling paths (``env_runners(vector_sampling=...)``):
+
+* ``vector_sampling=True`` (the default; MFPPO excepted): RLlib's `SingleAgentEnvRunner`
+  (our `rllib_altruism.env.SlotEnvRunner`, ``gym_env_vectorize_mode="vector_entry_point"``)
+  over `freeform_reconfig.vector_env`, one slot per robot, one RLModule
+  (``DEFAULT_MODULE_ID``). The robot id comes from the slot's ``module_index`` info.
+* ``vector_sampling=False``: RLlib's `MultiAgentEnvRunner` over the ``MultiAgentEnv``, one
+  agent per robot, all mapped to `SHARED_POLICY_ID`. The robot id comes from the agent id.
+
+Both paths count alike: ``num_envs_per_env_runner`` is worlds per EnvRunner, and an *env
+step* is one world step (N robot rows). ``train_batch_size(_per_learner)`` and
+``rollout_fragment_length`` are in world steps on both paths, so one iteration trains on
+``train_batch_size * N`` rows either way (``minibatch_size`` counts rows, as always). RLlib
+itself counts a vector slot's step as an env step, so on the vector path
+`total_train_batch_size` (what RLlib's sampling loop reads) is ``N`` times the world-step
+batch, and RLlib's ``num_env_steps_sampled*`` metrics (and ``episode_return_mean``, a robot's
+return rather than the sum over robots) are per slot; ``num_agent_steps_sampled*`` (agent =
+robot) means the same on both paths. `module_id` names the RLModule of the config's path; a
+checkpoint of one path restores into an algorithm of the other (`NeighbourPPO`).
 """
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.algorithms.ppo import PPO, PPOConfig
+from ray.rllib.core import (
+    COMPONENT_LEARNER,
+    COMPONENT_LEARNER_GROUP,
+    COMPONENT_RL_MODULE,
+    DEFAULT_MODULE_ID,
+)
+from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.utils.annotations import override
 
@@ -40,6 +68,7 @@ from rllib_altruism.connectors.neighbour_advantages import (
     SIGNAL_GLOBAL,
     SIGNAL_MEAN_FIELD,
 )
+from rllib_altruism.env import SlotEnvRunner
 from rllib_altruism.mixing import MIXES
 from rllib_altruism.rl_module import (
     DEFAULT_NUM_ROBOTS,
@@ -64,9 +93,34 @@ STATEFUL_MODEL_KEYS = ("use_lstm", "use_attention")
 DEFAULT_META_LR = 0.01
 
 
+# RLlib's default when no vector entry point is asked for (the multi-agent path's value).
+_DEFAULT_VECTORIZE_MODE = "sync"
+VECTOR_ENTRY_POINT = "vector_entry_point"
+
+
 def map_to_shared_policy(agent_id: Any, episode: Any = None, **kwargs) -> str:
     """Policy mapping: every robot acts with the shared policy."""
     return SHARED_POLICY_ID
+
+
+def shared_module(env_runner: Any) -> Any:
+    """The shared policy's RLModule (unwrapped) on an EnvRunner of either path, or None.
+
+    A `SingleAgentEnvRunner` holds the RLModule itself, a `MultiAgentEnvRunner` a
+    MultiRLModule with it under `SHARED_POLICY_ID`.
+    """
+    module = getattr(env_runner, "module", None)
+    if module is None:
+        return None
+    if isinstance(module, MultiRLModule):
+        module = (
+            module[SHARED_POLICY_ID] if SHARED_POLICY_ID in module else module[DEFAULT_MODULE_ID]
+        )
+    return module.unwrapped()
+
+
+def _map_to_default_module(agent_id: Any, episode: Any = None, **kwargs) -> str:
+    return DEFAULT_MODULE_ID
 
 
 class NeighbourPPOConfig(PPOConfig):
@@ -84,6 +138,8 @@ class NeighbourPPOConfig(PPOConfig):
     neighbour_value_heads: bool = False
     # Whether the critic also sees the neighbours' mean observation and action (MFPPO).
     critic_sees_neighbours: bool = False
+    # The sampling path a new config starts on (see the module docstring).
+    default_vector_sampling: bool = True
 
     def __init__(self, algo_class=None):
         super().__init__(algo_class=algo_class or NeighbourPPO)
@@ -97,26 +153,116 @@ class NeighbourPPOConfig(PPOConfig):
         self.learn_from_done_rows = False
         self.done_row_keep_share = DEFAULT_DONE_ROW_KEEP_SHARE
 
-        self.multi_agent(policies={SHARED_POLICY_ID}, policy_mapping_fn=map_to_shared_policy)
+        self.vector_sampling = self.default_vector_sampling
         # The env's episode metrics and alpha / LCF in every result (replace to log other
         # things; chain `NeighbourPPOMetricsCallback` in a list to keep them).
         self.callbacks(NeighbourPPOMetricsCallback)
 
     @override(PPOConfig)
-    def get_rollout_fragment_length(self, worker_index: int = 0) -> int:
-        """RLlib's "auto" fragment length, capped at `MAX_AUTO_ROLLOUT_FRAGMENT_LENGTH`.
+    def env_runners(
+        self, *, vector_sampling: bool | None = NotProvided, **kwargs
+    ) -> NeighbourPPOConfig:
+        """Sets the EnvRunner settings; RLlib's arguments pass through unchanged.
 
-        RLlib 2.60's MultiAgentEnvRunner numpy-izes every episode finished so far in a
-        `sample()` call on every env step, so a call's cost grows with the square of its
-        finished episodes: once a policy solves a pair in ~15 steps, one 4000-step call holds
-        ~250 episodes and sampling slows to a crawl. Capped fragments keep that term
-        negligible; RLlib still samples until the train batch is full. An explicit
-        ``rollout_fragment_length`` is used as given.
+        Args:
+            vector_sampling: True: sample through `freeform_reconfig.vector_env` with RLlib's
+                `SingleAgentEnvRunner` (one slot per robot; the default, MFPPO excepted);
+                False: through the ``MultiAgentEnv`` with RLlib's `MultiAgentEnvRunner`. On
+                both, ``num_envs_per_env_runner`` counts worlds (see the module docstring).
+
+        Returns:
+            This config.
         """
-        length = super().get_rollout_fragment_length(worker_index)
-        if self.rollout_fragment_length == "auto":
-            return min(length, MAX_AUTO_ROLLOUT_FRAGMENT_LENGTH)
-        return length
+        super().env_runners(**kwargs)
+        self._set_provided(vector_sampling=vector_sampling)
+        return self
+
+    @property
+    def vector_sampling(self) -> bool:
+        """Whether the config samples through the vector env (see `env_runners`)."""
+        return self._vector_sampling
+
+    @vector_sampling.setter
+    def vector_sampling(self, value: bool) -> None:
+        # A property so that every way of setting it (builder, config dict, YAML) also
+        # switches what goes with the path: the policy set (single- or multi-agent), the
+        # runner and the vectorize mode.
+        self._vector_sampling = value
+        if value is True:
+            self.multi_agent(policies={DEFAULT_MODULE_ID}, policy_mapping_fn=_map_to_default_module)
+            self.env_runner_cls = SlotEnvRunner
+            self.gym_env_vectorize_mode = VECTOR_ENTRY_POINT
+        elif value is False:
+            self.multi_agent(policies={SHARED_POLICY_ID}, policy_mapping_fn=map_to_shared_policy)
+            if self.env_runner_cls is SlotEnvRunner:
+                self.env_runner_cls = None  # RLlib picks its MultiAgentEnvRunner
+            if self.gym_env_vectorize_mode == VECTOR_ENTRY_POINT:
+                self.gym_env_vectorize_mode = _DEFAULT_VECTORIZE_MODE
+
+    @property
+    def module_id(self) -> str:
+        """The id of the shared policy's RLModule on this config's sampling path."""
+        return DEFAULT_MODULE_ID if self.vector_sampling else SHARED_POLICY_ID
+
+    @property
+    def slots_per_env_step(self) -> int:
+        """RLlib env steps per world step: N on the vector path (a slot each), else 1."""
+        return self.num_robots if self.vector_sampling else 1
+
+    @property
+    @override(PPOConfig)
+    def total_train_batch_size(self) -> int:
+        """The train batch in RLlib's env steps (slot steps on the vector path).
+
+        ``train_batch_size_per_learner`` counts world steps on both paths; RLlib's sampling
+        loop reads this property and counts a vector slot's step as an env step.
+        """
+        return super().total_train_batch_size * self.slots_per_env_step
+
+    @override(PPOConfig)
+    def get_rollout_fragment_length(self, worker_index: int = 0) -> int:
+        """World steps per world and `sample()` call: RLlib's "auto", capped.
+
+        "auto" is RLlib's: the train batch shared out over all worlds of all EnvRunners (in
+        world steps on both paths), capped at `MAX_AUTO_ROLLOUT_FRAGMENT_LENGTH`: RLlib 2.60's
+        MultiAgentEnvRunner numpy-izes every episode finished so far in a `sample()` call on
+        every env step, so a call's cost grows with the square of its finished episodes (once
+        a policy solves a pair in ~15 steps, one 4000-step call holds ~250 episodes). Capped
+        fragments keep that term negligible; RLlib still samples until the train batch is
+        full. An explicit ``rollout_fragment_length`` is used as given.
+        """
+        if self.rollout_fragment_length != "auto":
+            return self.rollout_fragment_length
+        if self.vector_sampling:
+            worlds = self.num_envs_per_env_runner * (self.num_env_runners or 1)
+            length = max(1, -(-self.world_steps_per_iteration // worlds))
+        else:
+            length = super().get_rollout_fragment_length(worker_index)
+        return min(length, MAX_AUTO_ROLLOUT_FRAGMENT_LENGTH)
+
+    @property
+    def world_steps_per_iteration(self) -> int:
+        """The train batch in world steps (``train_batch_size_per_learner * num_learners``)."""
+        return super().total_train_batch_size
+
+    @override(PPOConfig)
+    def validate_train_batch_size_vs_rollout_fragment_length(self) -> None:
+        if not self.vector_sampling:
+            super().validate_train_batch_size_vs_rollout_fragment_length()
+            return
+        # RLlib's check, in world steps: an explicit fragment must fill the batch within 10%.
+        if self.rollout_fragment_length == "auto" or self.in_evaluation:
+            return
+        worlds = self.num_envs_per_env_runner * max(self.num_env_runners, 1)
+        per_round = worlds * self.rollout_fragment_length
+        target = self.world_steps_per_iteration
+        batch = -(-target // per_round) * per_round
+        if batch - target > 0.1 * target:
+            raise ValueError(
+                f"train_batch_size {target} world steps cannot be sampled within 10% by "
+                f"{worlds} worlds x rollout_fragment_length {self.rollout_fragment_length}; "
+                f"set rollout_fragment_length to 'auto' or {max(1, target // worlds)}"
+            )
 
     @override(PPOConfig)
     def training(
@@ -224,6 +370,13 @@ class NeighbourPPOConfig(PPOConfig):
             raise ValueError(
                 f"meta_step=True supports one Learner, got num_learners={self.num_learners}"
             )
+        if not isinstance(self.vector_sampling, bool):
+            raise ValueError(f"vector_sampling must be True or False, got {self.vector_sampling!r}")
+        if self.vector_sampling and self.critic_sees_neighbours:
+            raise ValueError(
+                f"{type(self).__name__}'s critic reads each robot's neighbours, which the vector "
+                "env does not report: use env_runners(vector_sampling=False)"
+            )
         if self.critic_sees_neighbours and self.model_config.get("vf_share_layers"):
             raise ValueError("a neighbour-aware critic needs vf_share_layers=False, got True")
 
@@ -260,9 +413,31 @@ class NeighbourPPOConfig(PPOConfig):
 
 
 class NeighbourPPO(PPO):
-    """PPO's training step; the differences live in the learner, connectors and RLModule."""
+    """PPO's training step; the differences live in the learner, connectors and RLModule.
+
+    `restore_from_path` also takes a checkpoint of the other sampling path (its RLModule has
+    the other id, see `NeighbourPPOConfig.module_id`): then it restores the shared policy's
+    RLModule (weights, alpha, LCF) into this algorithm's and syncs it to the EnvRunners; the
+    optimiser and sampling state stay this algorithm's.
+    """
 
     @classmethod
     @override(PPO)
     def get_default_config(cls) -> AlgorithmConfig:
         return NeighbourPPOConfig()
+
+    @override(PPO)
+    def restore_from_path(self, path, *args, component=None, **kwargs) -> None:
+        ours = self.config.module_id
+        modules = Path(path) / COMPONENT_LEARNER_GROUP / COMPONENT_LEARNER / COMPONENT_RL_MODULE
+        theirs = {p.name for p in modules.iterdir() if p.is_dir()} if modules.is_dir() else set()
+        other = {SHARED_POLICY_ID, DEFAULT_MODULE_ID} - {ours}
+        if component is not None or ours in theirs or theirs != other:
+            super().restore_from_path(path, *args, component=component, **kwargs)
+            return
+        (their_id,) = theirs
+        target = f"{COMPONENT_LEARNER_GROUP}/{COMPONENT_LEARNER}/{COMPONENT_RL_MODULE}/{ours}"
+        super().restore_from_path(modules / their_id, *args, component=target, **kwargs)
+        for group in (self.env_runner_group, getattr(self, "eval_env_runner_group", None)):
+            if group is not None:
+                group.sync_weights(from_worker_or_learner_group=self.learner_group)

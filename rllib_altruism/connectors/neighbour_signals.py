@@ -9,7 +9,10 @@ with ``Columns.REWARDS``:
 * row ``t`` of a SingleAgentEpisode chunk pairs with the info returned by the step that
   produced reward ``t``, i.e. ``episode.get_infos(t + 1)``;
 * the artificial bootstrap row that `AddOneTsToEpisodesAndTruncate` appends gets 0.0 like its
-  reward (it is masked out of the loss; only its value prediction is used).
+  reward (it is masked out of the loss; only its value prediction is used);
+* the robot id (`ROBOT_INDEX`, which indexes alpha) comes from the agent id
+  (``"module_7"`` -> 7) on the multi-agent path, and from the slot's ``module_index`` info on
+  the vector path (`freeform_reconfig.vector_env`; single-agent episodes have no agent id).
 
 It is a learner piece (not an env-to-module piece) because only the learner needs these
 numbers; the EnvRunners stay plain PPO samplers. `NeighbourPPOLearner.build` inserts it right
@@ -34,6 +37,7 @@ from rllib_altruism.connectors.columns import (
     GLOBAL_REWARDS,
     INFO_GLOBAL_REWARD,
     INFO_MEAN_FIELD_REWARD,
+    INFO_MODULE_INDEX,
     INFO_NEIGHBOURS,
     MEAN_FIELD_REWARDS,
     NEIGHBOUR_MEAN_OBS_ACTIONS,
@@ -51,6 +55,20 @@ def robot_index(agent_id: Any) -> int:
     except ValueError as err:
         raise ValueError(
             f"agent id {agent_id!r} does not end in an integer robot id ('module_<k>')"
+        ) from err
+
+
+def episode_robot_index(sa_episode) -> int:
+    """The robot a SingleAgentEpisode (chunk) belongs to: from its agent id, or on the vector
+    path (no agent id) from the slot's ``module_index`` info (constant along a slot)."""
+    if sa_episode.agent_id is not None:
+        return robot_index(sa_episode.agent_id)
+    try:
+        return int(sa_episode.get_infos(0)[INFO_MODULE_INDEX])
+    except KeyError as err:
+        raise KeyError(
+            f"a single-agent episode's info lacks {INFO_MODULE_INDEX!r}: on the vector path the "
+            "NeighbourPPO learners read the robot id from freeform_reconfig.vector_env's infos"
         ) from err
 
 
@@ -115,7 +133,7 @@ class AddNeighbourSignalsToBatch(ConnectorV2):
             for t, info in enumerate(step_infos):
                 mean_field[t] = _info_value(info, INFO_MEAN_FIELD_REWARD, agent_id, t)
                 global_[t] = _info_value(info, INFO_GLOBAL_REWARD, agent_id, t)
-            index = np.full(num_rows, robot_index(agent_id), dtype=np.int64)
+            index = np.full(num_rows, episode_robot_index(sa_episode), dtype=np.int64)
 
             self.add_n_batch_items(batch, MEAN_FIELD_REWARDS, mean_field, num_rows, sa_episode)
             self.add_n_batch_items(batch, GLOBAL_REWARDS, global_, num_rows, sa_episode)

@@ -1,7 +1,9 @@
 """The four algorithms on FreeformReconfig-v0: build, train, validate, checkpoint, sync alpha.
 
 One Ray session for the file (conftest's `ray_session`); every run is tiny (4 robots, 20-step
-episodes, 200 env steps per iteration, one epoch).
+episodes, 200 env steps per iteration, one epoch). Each algorithm trains on each sampling path
+it supports (the vector env through RLlib's SingleAgentEnvRunner, the MultiAgentEnv through
+its MultiAgentEnvRunner).
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ from rllib_altruism import (
     NeighbourPPO,
     NeighbourPPOConfig,
 )
-from rllib_altruism.altruism_ppo import SHARED_POLICY_ID
 from rllib_altruism.callbacks import ALPHA_METRICS_KEY, CONFLICT_RATE, CONGRUENCE, LCF_METRICS_KEY
 from rllib_altruism.connectors.columns import (
     GLOBAL_ADVANTAGES,
@@ -35,19 +36,23 @@ from rllib_altruism.connectors.columns import (
     OWN_ADVANTAGES,
     ROBOT_INDEX,
 )
+from rllib_altruism.env import SlotEnvRunner
 from rllib_altruism.learner import (
     GLOBAL_VF_LOSS_KEY,
     MEAN_FIELD_VF_LOSS_KEY,
     META_GRADIENT_NORM_KEY,
 )
 from rllib_altruism.mixing import MIX_ALTRUISM
+from rllib_altruism.neighbour_ppo import SHARED_POLICY_ID, shared_module
 from rllib_altruism.torch.learner import NeighbourPPOTorchLearner
 
 NUM_ROBOTS = 4
 ENV_CONFIG = {"num_modules": NUM_ROBOTS, "max_steps": 20}
 
 
-def tiny(config, num_env_runners=0, **training):
+def tiny(config, num_env_runners=0, vector_sampling=None, **training):
+    if vector_sampling is not None:
+        config.env_runners(vector_sampling=vector_sampling)
     return (
         config.environment("FreeformReconfig-v0", env_config=ENV_CONFIG)
         .env_runners(num_env_runners=num_env_runners)
@@ -62,15 +67,14 @@ def on_learners(algo, func) -> list:
 
 
 def learner_alpha(algo) -> np.ndarray:
-    return on_learners(
-        algo, lambda learner: learner.module[SHARED_POLICY_ID].unwrapped().get_alpha()
-    )[0]
+    module_id = algo.config.module_id
+    return on_learners(algo, lambda learner: learner.module[module_id].unwrapped().get_alpha())[0]
 
 
 def remote_alpha_of(algo) -> np.ndarray:
     """alpha as the (single) remote EnvRunner's RLModule holds it."""
     (alpha,) = algo.env_runner_group.foreach_env_runner(
-        lambda runner: runner.module[SHARED_POLICY_ID].get_alpha(), local_env_runner=False
+        lambda runner: shared_module(runner).get_alpha(), local_env_runner=False
     )
     return alpha
 
@@ -83,14 +87,24 @@ def train(algo, iterations=2):
 
 
 @pytest.mark.parametrize(
-    "config_class, has_neighbour_heads",
-    [(AltruismPPOConfig, True), (IPPOConfig, False), (MFPPOConfig, False), (CoPOConfig, True)],
+    "config_class, has_neighbour_heads, vector_sampling",
+    [
+        (AltruismPPOConfig, True, True),
+        (AltruismPPOConfig, True, False),
+        (IPPOConfig, False, True),
+        (IPPOConfig, False, False),
+        (MFPPOConfig, False, False),
+        (CoPOConfig, True, True),
+        (CoPOConfig, True, False),
+    ],
 )
-def test_each_algorithm_trains_two_iterations(ray_session, config_class, has_neighbour_heads):
-    algo = tiny(config_class()).build_algo()
+def test_each_algorithm_trains_two_iterations(
+    ray_session, config_class, has_neighbour_heads, vector_sampling
+):
+    algo = tiny(config_class(), vector_sampling=vector_sampling).build_algo()
     try:
         result = train(algo)
-        learner = result["learners"][SHARED_POLICY_ID]
+        learner = result["learners"][algo.config.module_id]
         assert np.isfinite(learner["total_loss"])
         assert (MEAN_FIELD_VF_LOSS_KEY in learner) == has_neighbour_heads
         assert (GLOBAL_VF_LOSS_KEY in learner) == has_neighbour_heads
@@ -99,8 +113,38 @@ def test_each_algorithm_trains_two_iterations(ray_session, config_class, has_nei
         assert 0.0 <= env_runners[CONFLICT_RATE] <= 1.0
         assert (ALPHA_METRICS_KEY in env_runners) == (config_class is AltruismPPOConfig)
         assert (LCF_METRICS_KEY in env_runners) == (config_class is CoPOConfig)
+        # an env step is a world step on both paths: 200 per iteration, 4 robot rows each
+        assert env_runners["num_env_steps_sampled"] == 200 * (NUM_ROBOTS if vector_sampling else 1)
+        assert sum(env_runners["num_agent_steps_sampled"].values()) == 200 * NUM_ROBOTS
     finally:
         algo.stop()
+
+
+def test_the_vector_path_is_the_default_but_for_mfppo():
+    for config_class in (AltruismPPOConfig, IPPOConfig, CoPOConfig):
+        config = config_class()
+        assert config.vector_sampling and not config.is_multi_agent
+        assert config.env_runner_cls is SlotEnvRunner
+        assert config.gym_env_vectorize_mode == "vector_entry_point"
+        config.env_runners(vector_sampling=False)
+        assert config.is_multi_agent and config.env_runner_cls is None
+        assert config.module_id == SHARED_POLICY_ID
+    assert not MFPPOConfig().vector_sampling
+    with pytest.raises(ValueError, match="vector_sampling=False"):
+        validated(MFPPOConfig().env_runners(vector_sampling=True))
+
+
+@pytest.mark.parametrize("worlds", [1, 3])
+def test_num_envs_per_env_runner_counts_worlds(worlds):
+    config = tiny(IPPOConfig()).env_runners(num_envs_per_env_runner=worlds)
+    # 200 world steps per iteration = 800 slot steps, shared out over the worlds
+    assert config.total_train_batch_size == 200 * NUM_ROBOTS
+    assert config.get_rollout_fragment_length() == -(-200 // worlds)
+    multi_agent = tiny(IPPOConfig(), vector_sampling=False).env_runners(
+        num_envs_per_env_runner=worlds
+    )
+    assert multi_agent.total_train_batch_size == 200
+    assert multi_agent.get_rollout_fragment_length() == config.get_rollout_fragment_length()
 
 
 def test_alpha_fixed_stays_put_and_meta_step_moves_it_within_bounds(ray_session):
@@ -120,9 +164,9 @@ def test_alpha_fixed_stays_put_and_meta_step_moves_it_within_bounds(ray_session)
         alpha = learner_alpha(learning)
         assert not np.allclose(alpha, 0.5)
         assert np.all((alpha >= bounds[0] - 1e-6) & (alpha <= bounds[1] + 1e-6))
-        assert np.isfinite(result["learners"][SHARED_POLICY_ID][META_GRADIENT_NORM_KEY])
+        assert np.isfinite(result["learners"][learning.config.module_id][META_GRADIENT_NORM_KEY])
         # What the EnvRunner holds is what the learner learned (synced with the weights).
-        env_runner_alpha = learning.env_runner.module[SHARED_POLICY_ID].get_alpha()
+        env_runner_alpha = shared_module(learning.env_runner).get_alpha()
         np.testing.assert_allclose(env_runner_alpha, alpha)
     finally:
         learning.stop()
@@ -132,7 +176,7 @@ def test_copo_meta_step_moves_the_lcf(ray_session):
     algo = tiny(CoPOConfig(), initial_lcf_mean=0.2, meta_lr=0.05).build_algo()
     try:
         train(algo)
-        mean, std = (float(x) for x in algo.env_runner.module[SHARED_POLICY_ID].lcf_mean_std())
+        mean, std = (float(x) for x in shared_module(algo.env_runner).lcf_mean_std())
         assert mean != pytest.approx(0.2, abs=1e-4)
         assert std > 0
     finally:
@@ -142,11 +186,10 @@ def test_copo_meta_step_moves_the_lcf(ray_session):
 def test_alpha_reaches_remote_env_runners_and_survives_a_checkpoint(ray_session, tmp_path):
     algo = tiny(AltruismPPOConfig(), num_env_runners=1).build_algo()
     restored = None
+    module_id = algo.config.module_id
     try:
         chosen = np.array([0.9, -0.9, 0.0, 0.3], dtype=np.float32)
-        on_learners(
-            algo, lambda learner: learner.module[SHARED_POLICY_ID].unwrapped().set_alpha(chosen)
-        )
+        on_learners(algo, lambda learner: learner.module[module_id].unwrapped().set_alpha(chosen))
         algo.train()  # ends with PPO's weight sync to the EnvRunners
         np.testing.assert_allclose(remote_alpha_of(algo), chosen)
 
@@ -168,6 +211,37 @@ def test_alpha_reaches_remote_env_runners_and_survives_a_checkpoint(ray_session,
         algo.stop()
         if restored is not None:
             restored.stop()
+
+
+@pytest.mark.parametrize("trained_on_vector", [True, False])
+def test_a_checkpoint_of_one_path_evaluates_on_the_other(ray_session, tmp_path, trained_on_vector):
+    chosen = np.array([0.9, -0.9, 0.0, 0.3], dtype=np.float32)
+    trained = tiny(AltruismPPOConfig(), vector_sampling=trained_on_vector).build_algo()
+    evaluating = None
+    try:
+        trained.train()
+        trained.set_alpha(chosen)
+        weights = trained.get_module(trained.config.module_id).get_state()
+        trained.save_to_path(tmp_path / "checkpoint")
+        evaluation = {"evaluation_interval": 1, "evaluation_duration": 1}
+        evaluating = (
+            tiny(AltruismPPOConfig(), vector_sampling=not trained_on_vector)
+            .evaluation(evaluation_duration_unit="episodes", **evaluation)
+            .build_algo()
+        )
+        assert evaluating.config.module_id != trained.config.module_id
+        evaluating.restore_from_path(tmp_path / "checkpoint")
+        np.testing.assert_allclose(learner_alpha(evaluating), chosen)
+        np.testing.assert_allclose(shared_module(evaluating.env_runner).get_alpha(), chosen)
+        restored = evaluating.get_module(evaluating.config.module_id).get_state()
+        for key, value in weights.items():
+            np.testing.assert_allclose(restored[key], value, err_msg=key)
+        result = evaluating.evaluate()
+        assert 0.0 <= result["env_runners"][CONGRUENCE] <= 1.0
+    finally:
+        trained.stop()
+        if evaluating is not None:
+            evaluating.stop()
 
 
 @pytest.mark.parametrize(

@@ -1,6 +1,7 @@
 """Another project's view: plain RLlib PPO on the env registered by ``import rllib_altruism``."""
 
 import numpy as np
+import pytest
 from ray.rllib.algorithms.ppo import PPOConfig
 
 import rllib_altruism
@@ -23,3 +24,39 @@ def test_plain_ppo_trains_on_the_registered_env_by_name(ray_session):
     total = sum(sampled.values()) if isinstance(sampled, dict) else sampled
     assert total >= 240
     assert np.isfinite(result["env_runners"]["episode_return_mean"])
+
+
+def test_the_registered_creator_gives_the_vector_env_for_a_number_of_slots():
+    from gymnasium.vector import VectorEnv
+
+    env_config = {"num_modules": 4, "max_steps": 20}
+    assert isinstance(
+        rllib_altruism.make_env(env_config), rllib_altruism.FreeformReconfigMultiAgentEnv
+    )
+    # what RLlib's SingleAgentEnvRunner asks a vector entry point for: num_envs slots
+    vector = rllib_altruism.make_env(env_config | {"num_envs": 12})
+    assert isinstance(vector, VectorEnv)
+    assert (vector.num_worlds, vector.num_envs) == (3, 12)
+    with pytest.raises(ValueError, match="multiple of num_modules"):
+        rllib_altruism.make_env(env_config | {"num_envs": 6})
+
+
+def test_plain_ppo_samples_the_vector_env_with_rllibs_own_runner(ray_session):
+    # RLlib's stock SingleAgentEnvRunner: there num_envs_per_env_runner counts slots
+    config = (
+        PPOConfig()
+        .environment(rllib_altruism.ENV_NAME, env_config={"num_modules": 4, "max_steps": 20})
+        .env_runners(
+            num_env_runners=0,
+            num_envs_per_env_runner=8,
+            gym_env_vectorize_mode="vector_entry_point",
+        )
+        .training(train_batch_size=160, minibatch_size=80, num_epochs=1)
+    )
+    algorithm = config.build_algo()
+    try:
+        result = algorithm.train()
+        assert algorithm.env_runner.env.unwrapped.num_worlds == 2
+    finally:
+        algorithm.stop()
+    assert result["env_runners"]["num_env_steps_sampled"] >= 160

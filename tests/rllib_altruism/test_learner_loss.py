@@ -22,7 +22,6 @@ from rllib_altruism.connectors.columns import (
     OWN_ADVANTAGES,
     ROBOT_INDEX,
 )
-from rllib_altruism.neighbour_ppo import SHARED_POLICY_ID
 from rllib_altruism.torch.learner import _standardised, _valid_rows
 
 OBS = gym.spaces.Box(-1, 1, (43,), np.float32)
@@ -39,9 +38,12 @@ def learner():
         )
         .rl_module(model_config={"fcnet_hiddens": [16]})
     )
-    learner = config.build_learner(env=None, spaces={SHARED_POLICY_ID: (OBS, ACTIONS)})
-    learner.build()
+    learner = config.build_learner(env=None, spaces={config.module_id: (OBS, ACTIONS)})
     return learner
+
+
+def module_of(learner):
+    return learner.module[learner.config.module_id].unwrapped()
 
 
 def batch_of(module, rows: int, acted: bool, seed: int) -> dict:
@@ -78,11 +80,11 @@ def concatenated(first: dict, second: dict) -> dict:
 
 
 def gradients(learner, batch: dict) -> dict[str, torch.Tensor]:
-    module = learner.module[SHARED_POLICY_ID].unwrapped()
+    module, module_id = module_of(learner), learner.config.module_id
     module.zero_grad()
     loss = learner.compute_loss_for_module(
-        module_id=SHARED_POLICY_ID,
-        config=learner.config.get_config_for_module(SHARED_POLICY_ID),
+        module_id=module_id,
+        config=learner.config.get_config_for_module(module_id),
         batch=batch,
         fwd_out=module.forward_train(batch),
     )
@@ -99,7 +101,7 @@ def critic(grads: dict) -> dict:
 
 
 def test_done_rows_do_not_change_the_policy_gradient(learner):
-    module = learner.module[SHARED_POLICY_ID].unwrapped()
+    module = module_of(learner)
     acting = batch_of(module, 12, acted=True, seed=0)
     done = batch_of(module, 30, acted=False, seed=1)  # advantages of any size: ignored
     done[Postprocessing.ADVANTAGES] *= 100.0
@@ -114,7 +116,7 @@ def test_done_rows_do_not_change_the_policy_gradient(learner):
 
 
 def test_done_rows_still_train_the_value_heads(learner):
-    module = learner.module[SHARED_POLICY_ID].unwrapped()
+    module = module_of(learner)
     acting = batch_of(module, 12, acted=True, seed=0)
     done = batch_of(module, 30, acted=False, seed=1)
     without, with_done = gradients(learner, acting), gradients(learner, concatenated(acting, done))
