@@ -307,20 +307,30 @@ class BatchedWorld:
         """Settle arriving modules (B, N mask) onto their slots (B, N, 2) where valid.
 
         As :meth:`World.settle` applied to a world's arrivals in module order: round k tries
-        every world's k-th arrival at once. Returns the (B, N) mask of modules that settled.
+        every world's k-th arrival at once. The overlap test comes first (a slot still covered
+        by another module is the common refusal, and it is cheap); only modules that pass it
+        pay for the connectivity test, on their world's bonds with just their row changed.
+        Returns the (B, N) mask of modules that settled.
         """
         settled = np.zeros_like(arrivals)
         order = np.cumsum(arrivals, axis=-1) - 1  # rank of each arrival within its world
         for rank in range(int(arrivals.sum(axis=-1).max(initial=0))):
             worlds, modules = np.nonzero(arrivals & (order == rank))
-            previous = self.positions[worlds, modules].copy()
-            self.positions[worlds, modules] = slots[worlds, modules]
-            self._update_geometry()
-            gaps = self.distances[worlds, modules].min(axis=-1)
-            whole = reachability(self.adjacency[worlds]).all(axis=(1, 2))
-            valid = (gaps >= MIN_CENTRE_DISTANCE) & whole
-            self.positions[worlds[~valid], modules[~valid]] = previous[~valid]
-            settled[worlds[valid], modules[valid]] = True
+            goals = slots[worlds, modules]
+            gaps = np.linalg.norm(self.positions[worlds] - goals[:, None, :], axis=-1)
+            gaps[np.arange(len(worlds)), modules] = np.inf
+            clear = gaps.min(axis=-1) >= MIN_CENTRE_DISTANCE
+            worlds, modules, goals, gaps = worlds[clear], modules[clear], goals[clear], gaps[clear]
+            if not len(worlds):
+                continue
+            adjacency = self.adjacency[worlds]
+            rows = np.arange(len(worlds))
+            adjacency[rows, modules, :] = adjacency[rows, :, modules] = gaps <= BOND_DISTANCE
+            whole = reachability(adjacency).all(axis=(1, 2))
+            worlds, modules = worlds[whole], modules[whole]
+            self.positions[worlds, modules] = goals[whole]
+            self.adjacency[worlds] = adjacency[whole]  # the next round sees these bonds
+            settled[worlds, modules] = True
         if arrivals.any():
             self._update_geometry()
         return settled
