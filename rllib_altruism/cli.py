@@ -21,6 +21,7 @@ the same checks, options and output as a file entry.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -314,36 +315,22 @@ def start_local_ray(num_cpus: int | None = None):
 
     Ray 2.60 has no public switch for a loopback-only node: ``ray.init(_node_ip_address=
     "127.0.0.1")`` is rewritten to the machine's routable address (``resolve_ip_for_localhost``),
-    and its servers then listen on every interface. Ray picks the loopback address, and binds
-    its servers to it, when it takes clusters to be unsupported on the platform
-    (``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0``, read once into ``ray_constants.ENABLE_RAY_CLUSTER``).
-    So both are set for the start only, and the node's address is checked afterwards.
+    and its servers then listen on every interface. So the start happens inside
+    :func:`ray_takes_clusters_for_unsupported`, and the node's address is checked afterwards.
     ``address="local"`` keeps Ray from attaching to a running cluster (or ``RAY_ADDRESS``).
 
     Returns:
         Ray's context of the started instance.
     """
     import ray
-    from ray._private import ray_constants
 
-    previous_switch = os.environ.get(_RAY_CLUSTER_SWITCH)
-    previous_flag = getattr(ray_constants, "ENABLE_RAY_CLUSTER", None)
-    os.environ[_RAY_CLUSTER_SWITCH] = "0"
-    ray_constants.ENABLE_RAY_CLUSTER = False
-    try:
+    with ray_takes_clusters_for_unsupported():
         context = ray.init(
             address="local",
             include_dashboard=False,
             num_cpus=num_cpus,
             _node_ip_address="127.0.0.1",
         )
-    finally:
-        if previous_switch is None:
-            os.environ.pop(_RAY_CLUSTER_SWITCH, None)
-        else:
-            os.environ[_RAY_CLUSTER_SWITCH] = previous_switch
-        if previous_flag is not None:
-            ray_constants.ENABLE_RAY_CLUSTER = previous_flag
     node_address = context.address_info.get("node_ip_address")
     if node_address not in LOOPBACK_ADDRESSES:
         _print_warning(
@@ -351,6 +338,36 @@ def start_local_ray(num_cpus: int | None = None):
             "other machines on this network may reach it"
         )
     return context
+
+
+@contextlib.contextmanager
+def ray_takes_clusters_for_unsupported():
+    """While inside, Ray believes clusters are unsupported on this platform, so a Ray started
+    then takes the loopback address and binds its servers to it; restored on exit.
+
+    The one use of Ray's private API in the CLI. It relies on Ray 2.60: the switch is the env
+    var ``RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER``, read once (at import) into
+    ``ray._private.ray_constants.ENABLE_RAY_CLUSTER``, and while that is False
+    ``ray._private.services.get_node_ip_address()`` answers the loopback address (it is meant
+    to spare macOS and Windows users firewall pop-ups, ray-project/ray#18730). Both are set:
+    the constant for this process, the variable for the processes Ray starts.
+    ``tests/rllib_altruism/test_ray_seams.py`` checks this against the installed Ray.
+    """
+    from ray._private import ray_constants
+
+    previous_switch = os.environ.get(_RAY_CLUSTER_SWITCH)
+    previous_flag = getattr(ray_constants, "ENABLE_RAY_CLUSTER", None)
+    os.environ[_RAY_CLUSTER_SWITCH] = "0"
+    ray_constants.ENABLE_RAY_CLUSTER = False
+    try:
+        yield
+    finally:
+        if previous_switch is None:
+            os.environ.pop(_RAY_CLUSTER_SWITCH, None)
+        else:
+            os.environ[_RAY_CLUSTER_SWITCH] = previous_switch
+        if previous_flag is not None:
+            ray_constants.ENABLE_RAY_CLUSTER = previous_flag
 
 
 # ---------------------------------------------------------------------------------------------

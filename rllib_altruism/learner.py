@@ -12,7 +12,9 @@ so the infos become columns while the batch is still per episode. The last piece
 the rows that acted (`columns.ACTED`) and drops the rows the update does not need (see
 `rllib_altruism.connectors.neighbour_advantages`). With ``meta_step=True`` the learner keeps
 the parameters from before the PPO update and the whole train batch, and after the update runs
-one meta step per RLModule (`_meta_step_for_module`, framework specific).
+one meta step per RLModule (`_meta_step_for_module`, framework specific). RLlib hands the
+whole train batch to no public hook; `report_train_batch` is the one place where this package
+reaches into Ray's private Learner API to see it.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import abc
 from typing import Any
 
+import ray
 from ray.rllib.algorithms.ppo.ppo_learner import PPOLearner
 from ray.rllib.connectors.learner import (
     AddColumnsFromEpisodesToTrainBatch,
@@ -37,7 +40,37 @@ GLOBAL_VF_LOSS_KEY = "global_vf_loss"
 META_GRADIENT_NORM_KEY = "meta_gradient_norm"
 META_OBJECTIVE_KEY = "meta_global_surrogate"
 
+# The private `Learner` method (Ray 2.60) that turns the data of one `update()` call into its
+# train batch. `report_train_batch` is the only code that names it.
+RAY_TRAIN_BATCH_METHOD = "_make_batch_if_necessary"
 
+
+def report_train_batch(learner_class: type) -> type:
+    """Class decorator: ``learner.on_train_batch(batch)`` sees the whole train batch of every
+    ``update()`` call (the meta step needs all of it; RLlib's public hooks never get it).
+
+    Relies on Ray 2.60's ``Learner.update()``: after ``before_gradient_based_update`` and
+    before the first gradient step it calls ``self._make_batch_if_necessary(training_data)``
+    once, which runs the learner connector pipeline and returns the ``MultiAgentBatch`` the
+    minibatches are then cut from; ``after_gradient_based_update`` follows the last step.
+    ``tests/rllib_altruism/test_ray_seams.py`` checks this against the installed Ray.
+    """
+    if not callable(getattr(learner_class, RAY_TRAIN_BATCH_METHOD, None)):
+        raise RuntimeError(
+            f"Ray {ray.__version__}'s Learner has no {RAY_TRAIN_BATCH_METHOD}(): the meta step "
+            "needs another way to see the train batch (rllib_altruism.learner.report_train_batch)"
+        )
+
+    def make_and_report_train_batch(self, training_data):
+        batch = getattr(super(learner_class, self), RAY_TRAIN_BATCH_METHOD)(training_data)
+        self.on_train_batch(batch)
+        return batch
+
+    setattr(learner_class, RAY_TRAIN_BATCH_METHOD, make_and_report_train_batch)
+    return learner_class
+
+
+@report_train_batch
 class NeighbourPPOLearner(PPOLearner):
     """PPOLearner + the neighbour-signal and neighbour-advantage pieces + the meta step."""
 
@@ -83,15 +116,10 @@ class NeighbourPPOLearner(PPOLearner):
         if self.meta_step_enabled:
             self._remember_parameters_before_update()
 
-    @override(PPOLearner)
-    def _make_batch_if_necessary(self, training_data):
-        # The train batch (after the whole learner pipeline) is built inside `update()` and
-        # not handed to the hooks; keep a reference for the meta step. (Private hook of Ray
-        # 2.60's Learner, which this package pins.)
-        batch = super()._make_batch_if_necessary(training_data)
+    def on_train_batch(self, batch: Any) -> None:
+        """Keeps the update's whole train batch for the meta step (see `report_train_batch`)."""
         if self.meta_step_enabled:
             self._meta_batch = batch
-        return batch
 
     @override(PPOLearner)
     def after_gradient_based_update(self, *, timesteps: dict[str, Any]) -> None:

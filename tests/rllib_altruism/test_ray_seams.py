@@ -1,0 +1,146 @@
+"""The two places where this package relies on Ray's private API, checked against the installed
+Ray: if Ray changes underneath, these fail and say which seam needs a new way in."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import ray
+import torch
+from ray.rllib.algorithms.ppo import PPOConfig
+from ray.rllib.algorithms.ppo.torch.ppo_torch_learner import PPOTorchLearner
+from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.core.columns import Columns
+from ray.rllib.evaluation.postprocessing import Postprocessing
+from ray.rllib.policy.sample_batch import MultiAgentBatch, SampleBatch
+from ray.rllib.utils.metrics import NUM_ENV_STEPS_SAMPLED_LIFETIME
+
+from rllib_altruism import cli
+from rllib_altruism.learner import RAY_TRAIN_BATCH_METHOD, report_train_batch
+
+OBS = gym.spaces.Box(-1, 1, (5,), np.float32)
+ACTIONS = gym.spaces.Box(-1, 1, (2,), np.float32)
+ROWS = 16
+
+
+@report_train_batch
+class RecordingLearner(PPOTorchLearner):
+    """PPO's learner that writes down the order in which `update()` calls it."""
+
+    events: list
+
+    def before_gradient_based_update(self, *, timesteps):
+        self.events.append("before")
+        super().before_gradient_based_update(timesteps=timesteps)
+
+    def on_train_batch(self, batch):
+        self.events.append(("train batch", batch))
+
+    def compute_loss_for_module(self, *, module_id, config, batch, fwd_out):
+        self.events.append(("loss", len(batch[Columns.OBS])))
+        return super().compute_loss_for_module(
+            module_id=module_id, config=config, batch=batch, fwd_out=fwd_out
+        )
+
+    def after_gradient_based_update(self, *, timesteps):
+        self.events.append("after")
+        super().after_gradient_based_update(timesteps=timesteps)
+
+
+def ppo_rows(learner) -> dict:
+    rng = np.random.default_rng(0)
+    module = learner.module[DEFAULT_MODULE_ID]
+    observations = rng.uniform(-1, 1, (ROWS, 5)).astype(np.float32)
+    actions = rng.uniform(-1, 1, (ROWS, 2)).astype(np.float32)
+    with torch.no_grad():
+        logits = module.forward_train({Columns.OBS: torch.from_numpy(observations)})[
+            Columns.ACTION_DIST_INPUTS
+        ]
+        logp = (
+            module.get_train_action_dist_cls().from_logits(logits).logp(torch.from_numpy(actions))
+        )
+    return {
+        Columns.OBS: observations,
+        Columns.ACTIONS: actions,
+        Columns.ACTION_DIST_INPUTS: logits.numpy(),
+        Columns.ACTION_LOGP: logp.numpy(),
+        Postprocessing.ADVANTAGES: rng.normal(size=ROWS).astype(np.float32),
+        Postprocessing.VALUE_TARGETS: rng.normal(size=ROWS).astype(np.float32),
+    }
+
+
+def test_learner_update_hands_report_train_batch_the_whole_batch_before_the_first_step():
+    config = (
+        PPOConfig()
+        .environment(observation_space=OBS, action_space=ACTIONS)
+        .training(learner_class=RecordingLearner, train_batch_size_per_learner=ROWS)
+        .rl_module(model_config={"fcnet_hiddens": [8]})
+    )
+    learner = config.build_learner(env=None, spaces={DEFAULT_MODULE_ID: (OBS, ACTIONS)})
+    learner.build()
+    learner.events = []
+    batch = MultiAgentBatch({DEFAULT_MODULE_ID: SampleBatch(ppo_rows(learner))}, env_steps=ROWS)
+    learner.update(
+        batch=batch,
+        timesteps={NUM_ENV_STEPS_SAMPLED_LIFETIME: ROWS},
+        minibatch_size=ROWS // 2,
+        num_epochs=1,
+    )
+
+    events = learner.events
+    kinds = [event if isinstance(event, str) else event[0] for event in events]
+    broken = (
+        f"Ray {ray.__version__}'s Learner.update() no longer builds its train batch with "
+        f"{RAY_TRAIN_BATCH_METHOD}() once, after before_gradient_based_update and before the "
+        f"first loss (calls: {kinds}); the meta step's seam, "
+        "rllib_altruism.learner.report_train_batch, needs another way in"
+    )
+    assert kinds[:2] == ["before", "train batch"] and kinds[-1] == "after", broken
+    assert kinds.count("train batch") == 1 and set(kinds[2:-1]) == {"loss"}, broken
+    train_batch = events[1][1]
+    assert isinstance(train_batch, MultiAgentBatch), broken
+    assert len(train_batch.policy_batches[DEFAULT_MODULE_ID]) == ROWS, broken
+    assert sum(event[1] for event in events[2:-1]) == ROWS, broken  # its rows are the steps'
+
+
+def test_report_train_batch_refuses_a_learner_without_the_hook():
+    with pytest.raises(RuntimeError, match=f"no {RAY_TRAIN_BATCH_METHOD}"):
+        report_train_batch(type("NotALearner", (), {}))
+
+
+LOOPBACK_SEAM = """
+import json, os
+from ray._private import ray_constants, services
+from rllib_altruism.cli import ray_takes_clusters_for_unsupported
+
+switch = ray_constants.ENABLE_RAY_CLUSTERS_ENV_VAR
+state = lambda: (os.environ.get(switch), ray_constants.ENABLE_RAY_CLUSTER)
+before = state()
+with ray_takes_clusters_for_unsupported():
+    inside = services.get_node_ip_address()
+print(json.dumps({"switch": switch, "inside": inside, "restored": before == state()}))
+"""
+
+
+def test_ray_takes_the_loopback_address_while_it_believes_clusters_unsupported():
+    """In a fresh interpreter (no Ray node yet, so Ray must choose an address)."""
+    env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
+    done = subprocess.run(
+        [sys.executable, "-c", LOOPBACK_SEAM], capture_output=True, text=True, timeout=120, env=env
+    )
+    broken = (
+        f"Ray {ray.__version__} no longer behaves as rllib_altruism.cli."
+        "ray_takes_clusters_for_unsupported relies on, so start_local_ray may bind a local Ray "
+        "to every interface"
+    )
+    assert done.returncode == 0, f"{broken}: {done.stderr.strip().splitlines()[-1:]}"
+    outcome = json.loads(done.stdout.strip().splitlines()[-1])
+    assert outcome["switch"] == cli._RAY_CLUSTER_SWITCH, f"{broken}: the switch is now {outcome}"
+    assert outcome["inside"] in cli.LOOPBACK_ADDRESSES, f"{broken}: the node took {outcome}"
+    assert outcome["restored"], "the switch and the constant must be restored on exit"
