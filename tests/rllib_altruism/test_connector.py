@@ -307,13 +307,16 @@ def test_chunk_cut_mid_episode_bootstraps_from_the_appended_value(episodes):
     mf_reward = cut.get_infos(-1)["mean_field_reward"]
     obs = np.asarray(cut.get_observations(-2))
     # One-step GAE at a chunk end: r + gamma * V(final obs), not r alone.
-    np.testing.assert_allclose(
-        batch[Postprocessing.VALUE_TARGETS][last_row], reward + GAMMA * final_obs[0], atol=1e-5
-    )
-    np.testing.assert_allclose(
-        batch[MEAN_FIELD_VALUE_TARGETS][last_row], mf_reward + GAMMA * final_obs[1], atol=1e-5
-    )
-    assert obs.shape == final_obs.shape
+    own_target = batch[Postprocessing.VALUE_TARGETS][last_row]
+    mf_target = batch[MEAN_FIELD_VALUE_TARGETS][last_row]
+    np.testing.assert_allclose(own_target, reward + GAMMA * final_obs[0], atol=1e-5)
+    np.testing.assert_allclose(mf_target, mf_reward + GAMMA * final_obs[1], atol=1e-5)
+    # The test tells the appended value from the wrong bootstraps: none (as if terminated),
+    # or the value of the chunk's last real observation.
+    for wrong in (reward, reward + GAMMA * obs[0]):
+        assert abs(own_target - wrong) > 1e-3
+    for wrong in (mf_reward, mf_reward + GAMMA * obs[1]):
+        assert abs(mf_target - wrong) > 1e-3
 
 
 def test_mix_then_standardise_not_standardise_then_mix(episodes):
@@ -391,9 +394,22 @@ def test_neighbour_mean_obs_actions(episodes):
 
 def test_neighbour_features_reach_the_batch(episodes):
     batch = run_learner_pipeline(episodes, neighbour_features=True)
-    assert batch[NEIGHBOUR_MEAN_OBS_ACTIONS].shape == (len(batch[Columns.OBS]), 4 + 2)
+    features = batch[NEIGHBOUR_MEAN_OBS_ACTIONS]
+    assert features.shape == (len(batch[Columns.OBS]), 4 + 2)
+    # Row by row in the batch's order: the mean [obs, action] of the row's neighbours at its
+    # step, read straight from the episodes (module_0 and module_1 see each other).
+    expected = []
+    for sa in ConnectorV2.single_agent_episode_iterator(episodes, agents_that_stepped_only=False):
+        (episode,) = [e for e in episodes if e.id_ == sa.multi_agent_episode_id]
+        for t in range(len(sa)):
+            neighbours = [episode.agent_episodes[f"module_{j}"] for j in NEIGHBOURS[sa.agent_id]]
+            rows = [np.concatenate([n.get_observations(t), n.get_actions(t)]) for n in neighbours]
+            expected.append(np.mean(rows, axis=0) if rows else np.zeros(4 + 2))
+    valid = real_rows(batch)
+    np.testing.assert_allclose(features[valid], np.asarray(expected), atol=1e-6)
     lonely = batch[ROBOT_INDEX] == 2
-    np.testing.assert_array_equal(batch[NEIGHBOUR_MEAN_OBS_ACTIONS][lonely], 0.0)
+    np.testing.assert_array_equal(features[lonely], 0.0)
+    assert np.all(np.abs(features[valid & ~lonely]).sum(axis=1) > 0), "robots 0 and 1 see none"
 
 
 def test_missing_info_key_names_the_agent_and_key():
