@@ -238,25 +238,22 @@ class BatchedWorld:
     def _stop(self, worlds, movers, blocked, rolling, current, goal, collisions) -> None:
         """Put blocked movers back and stop them; then any rolling mover of the same world that
         landed on a stopped one, until none does (as :meth:`World._stop`)."""
-        shape = (self.num_worlds, self.num_modules)
-        positions = np.zeros((*shape, 2))
-        is_stopped = np.zeros(shape, dtype=bool)
-        positions[worlds, movers] = np.where(rolling[:, None], goal, current)
+        positions = np.where(rolling[:, None], goal, current)
         while blocked.any():
             rolling &= ~blocked
             np.add.at(collisions, (worlds[blocked], movers[blocked]), 1)
-            positions[worlds[blocked], movers[blocked]] = current[blocked]
-            is_stopped[worlds, movers] = ~rolling
-            # only worlds with a new stop are checked (World's loop runs on only those), on
-            # world-local pairs: A * N^2 distances, not (all movers)^2
+            positions[blocked] = current[blocked]
+            # only the movers of worlds with a new stop are checked (World's loop runs on only
+            # those worlds), pairwise within each world
             concerned = np.zeros(self.num_worlds, dtype=bool)
             concerned[worlds[blocked]] = True
-            local = positions[concerned]
-            gaps = local[:, :, None, :] - local[:, None, :, :]
-            near = np.einsum("bijk,bijk->bij", gaps, gaps) < PENETRATION_DISTANCE**2
-            landed = np.zeros(shape, dtype=bool)
-            landed[concerned] = (near & is_stopped[concerned][:, None, :]).any(axis=-1)
-            blocked = rolling & landed[worlds, movers]
+            (checked,) = np.nonzero(concerned[worlds])
+            gaps = positions[checked][:, None, :] - positions[checked][None, :, :]
+            near = np.einsum("ijk,ijk->ij", gaps, gaps) < PENETRATION_DISTANCE**2
+            near &= worlds[checked][:, None] == worlds[checked][None, :]
+            landed = (near & ~rolling[checked][None, :]).any(axis=1)
+            blocked = np.zeros_like(blocked)
+            blocked[checked] = rolling[checked] & landed
 
     def _undo_breaks(self, worlds, movers, start_positions, old_adjacency, breaks) -> None:
         """Put back the movers that split their structure, until every world is whole and
