@@ -1,14 +1,46 @@
-"""Congruence between two configurations, invariant to rigid motion, and robust to outliers.
+"""Congruence between two configurations, invariant to rigid motion and to labels.
 
-Congruence is the share of modules that lie within ``CONGRUENCE_TOLERANCE`` of their slot after
-the best rotation + translation (no reflection) and the best one-to-one assignment of modules
-to slots. "Best" is robust, RANSAC-like: every rigid motion that lays one pair of modules
-exactly onto a pair of slots as far apart is scored by how many modules it puts near a slot;
-the best few are refined by trimmed ICP with capped assignment costs. So one misplaced module
-of twelve costs 1/12 and does not spoil the alignment of the other eleven, as a least-squares
-fit to all would.
+Congruence is the largest share of modules that lie within ``tolerance`` of a slot, over all
+rotations + translations (no reflection) of the target and all one-to-one assignments of
+modules to slots. Topological congruence is the Jaccard index of the bond sets under the same
+assignment.
 
-Topological congruence is the Jaccard index of the bond sets under the same assignment.
+How the optimum is found
+------------------------
+Modules (and slots) are at least ``MIN_CENTRE_DISTANCE`` apart and ``tolerance`` is below half
+of it, so a module is within tolerance of at most one slot and a slot of at most one module:
+for a fixed motion the best assignment simply takes every module that has a slot within
+tolerance, and the count of such modules is the score of the motion.
+
+Let T* be an optimal motion with k >= 2 modules in place (k = 1 is always possible: any module
+onto any slot), and let (a, b) be the two of them farthest apart, on slots (s, t). Then
+
+* the gaps agree: |gap(a, b) - gap(s, t)| <= 2 tolerance;
+* every module in place lies in the lens of (a, b), within gap(a, b) of both;
+* the *pair hypothesis* h(a, b, s, t), the motion that lays the midpoint of (s, t) on the
+  midpoint of (a, b) and the direction s -> t along a -> b, differs from T* by a rotation of at
+  most asin(2 tol / gap) and a shift of at most tol at that midpoint. So under h every module in
+  place is within ``_pair_radius`` of some slot.
+
+The search enumerates every pair hypothesis (every module pair against every slot pair of
+matching gap) plus the identity (so the env's own placement is a lower bound), and skips a
+hypothesis only when an upper bound on the count of *every* motion that has its pair in place
+cannot beat the best count found so far. The bounds, cheapest first: the modules in the lens
+of (a, b) (module pairs are taken big lenses first, so the whole search stops once a lens is
+too small); the slots within gap(a, b) + 2 tol of both s and t; the lens modules within
+``_pair_radius`` of a slot under h. The hypotheses left are refined, best bound first, from h:
+trimmed ICP (nearest slots within a shrinking cap, closed-form 2D Kabsch), then minimax
+passes (a least-squares fit can leave one of the modules in place just beyond tolerance where
+the fit that minimises the largest residual holds them all). Every motion visited is counted
+and the best is kept. Nothing is sampled away: what is skipped provably cannot do better than
+the best, so the result is the optimum as soon as refining the optimum's own farthest pair
+reaches it, and it does not depend on the labels. The tests compare it with a plain
+exhaustive search (every pair hypothesis and a grid of rotations, each refined).
+
+Cost: cheap when most modules are in place (a high best count prunes nearly everything; a few
+ms at N = 12, tens of ms at N = 96), dear when few are (end states of random policies: the
+bounds prune little and every hypothesis of a big lens is refined). See
+``benchmarks/env_throughput.py`` for the measured figures.
 """
 
 from __future__ import annotations
@@ -20,26 +52,37 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
-from .configuration import Configuration
+from .configuration import MIN_CENTRE_DISTANCE, Configuration
 
 # A module counts as in place within a quarter diameter of its slot: well above the numerical
 # noise of rolling, well below the one-diameter spacing of neighbouring slots.
 CONGRUENCE_TOLERANCE = 0.25
-# Hypotheses come from anchor pairs: each of the first ANCHORS modules with each of the
-# PARTNERS modules farthest from it (far apart, so the rotation is well determined; several,
-# because a misplaced module is often the farthest). Some pair of two well-placed modules is
-# then almost surely among them.
-ANCHORS = 6
-PARTNERS = 3
-# Grid of start rotations always tried as well.
-FALLBACK_ROTATIONS = 12
-# At most this many hypotheses are scored (only large configurations have more).
-MAX_HYPOTHESES = 4096
-# Hypotheses refined by ICP, best-scored first.
-REFINED_HYPOTHESES = 3
-FIT_ITERATIONS = 4
-# Assignment costs are capped at this many tolerances (see _inlier_first_assignment).
-INLIER_CAP = 2.0
+# Slots are looked up in a raster of this cell size (diameters): each cell stores its nearest
+# slot. Fine enough that for any point within tolerance of a slot, that slot is its cell's
+# nearest (see MAX_TOLERANCE), coarse enough that the raster of a 96-module shape stays small.
+RASTER_CELL = 0.1
+# Tolerances must stay below half the smallest centre distance, so that a module is within
+# tolerance of one slot at most (the search relies on it; see the module docstring), less half
+# a raster cell's diagonal, so that a cell's nearest slot is the one in reach of all its points.
+MAX_TOLERANCE = MIN_CENTRE_DISTANCE / 2 - RASTER_CELL / np.sqrt(2)
+# Trimmed ICP caps, in tolerances: the first pass catches the modules a pair hypothesis leaves
+# up to ~3 tolerances off (see _pair_radius), later passes fit only the modules in place.
+REFINE_CAPS = (3.0, 2.0)
+# Minimax passes after ICP, on the modules within MINIMAX_CAP tolerances of a slot: enough
+# to pull a module that ICP left just beyond tolerance back in (see _Search._refine).
+MINIMAX_CAP = 1.5
+MINIMAX_PASSES = 6
+# Module pairs taken together, big lenses first: a small first chunk finds a good best count
+# early (so later bounds prune), then chunks double up to the largest.
+FIRST_PAIR_CHUNK = 4
+MAX_PAIR_CHUNK = 256
+# Hypotheses bounded together in one batch (memory: some 100 bytes x N each).
+HYPOTHESIS_BATCH = 4096
+# Hypotheses refined together in one batched ICP.
+REFINE_BATCH = 128
+
+# Lengths equal up to float noise compare as equal (lens membership, gap windows).
+EPSILON = 1e-9
 
 
 @dataclass(frozen=True)
@@ -61,89 +104,13 @@ def kabsch(source: np.ndarray, destination: np.ndarray) -> tuple[np.ndarray, np.
     return rotation, destination_mean - rotation @ source_mean
 
 
-def _inlier_first_assignment(points: np.ndarray, placed: np.ndarray, cap: float) -> np.ndarray:
-    """Optimal assignment on distances capped at ``cap``.
-
-    Capping is what makes it robust: with plain (let alone squared) distances, bringing one
-    far module to its own slot costs more than shifting a whole chain of well-placed modules
-    one slot along, so the solver shifts the chain and half the good modules look misplaced.
-    With the cap, every module beyond it costs the same wherever it goes, and the modules that
-    agree keep their slots.
-    """
-    _, assignment = linear_sum_assignment(np.minimum(cdist(points, placed), cap))
-    return assignment
-
-
-def _hypotheses(points: np.ndarray, slots: np.ndarray, tolerance: float):
-    """Rigid motions (R, t) that lay an anchor pair of modules exactly on a pair of slots."""
-    point_gaps, slot_gaps = cdist(points, points), cdist(slots, slots)
-    rotations, translations = [], []
-    pairs = [
-        (a, int(b))
-        for a in range(min(len(points), ANCHORS))
-        for b in np.argsort(-point_gaps[a])[:PARTNERS]
-        if b != a
-    ]
-    for a, b in pairs:
-        s, t = np.nonzero(np.abs(slot_gaps - point_gaps[a, b]) <= 2 * tolerance)
-        keep = s != t
-        s, t = s[keep], t[keep]
-        along_points = points[b] - points[a]
-        along_slots = slots[t] - slots[s]
-        angles = np.arctan2(along_points[1], along_points[0]) - np.arctan2(
-            along_slots[:, 1], along_slots[:, 0]
-        )
-        c, sn = np.cos(angles), np.sin(angles)
-        rotation = np.stack([np.stack([c, -sn], -1), np.stack([sn, c], -1)], -2)  # (H, 2, 2)
-        rotations.append(rotation)
-        translations.append(points[a] - np.einsum("hij,hj->hi", rotation, slots[s]))
-    # Fallback starts for shapes too unlike for any pair to match (a stretched line against
-    # a blob): a grid of rotations, centred by medians (one far module barely moves them).
-    angles = 2 * np.pi * np.arange(FALLBACK_ROTATIONS) / FALLBACK_ROTATIONS
-    c, sn = np.cos(angles), np.sin(angles)
-    grid = np.stack([np.stack([c, -sn], -1), np.stack([sn, c], -1)], -2)
-    rotations.append(grid)
-    translations.append(np.median(points, axis=0) - np.median(slots @ grid.transpose(0, 2, 1), 1))
-    return np.concatenate(rotations), np.concatenate(translations)
-
-
-def _fit_from(
-    points: np.ndarray,
-    slots: np.ndarray,
-    rotation: np.ndarray,
-    translation: np.ndarray,
-    tolerance: float,
-) -> tuple[int, float, np.ndarray, np.ndarray, np.ndarray]:
-    """Trimmed ICP from a start motion; returns (inliers, residual, assignment, R, t)."""
-    cap = INLIER_CAP * tolerance
-    for _ in range(FIT_ITERATIONS):
-        placed = slots @ rotation.T + translation
-        assignment = _inlier_first_assignment(points, placed, cap)
-        residuals = np.linalg.norm(points - placed[assignment], axis=1)
-        within = np.nonzero(residuals <= tolerance)[0]
-        if len(within) < 2:
-            break
-        rotation, translation = kabsch(slots[assignment[within]], points[within])
-    placed = slots @ rotation.T + translation
-    assignment = _inlier_first_assignment(points, placed, cap)
-    residuals = np.linalg.norm(points - placed[assignment], axis=1)
-    inliers = int(np.count_nonzero(residuals <= tolerance))
-    return (
-        inliers,
-        float(residuals[residuals <= tolerance].sum()),
-        assignment,
-        rotation,
-        translation,
-    )
-
-
 def congruence(
     configuration: Configuration | np.ndarray,
     target: Configuration | np.ndarray,
     *,
     tolerance: float = CONGRUENCE_TOLERANCE,
 ) -> CongruenceResult:
-    """Robust, rigid-motion invariant similarity of ``configuration`` to ``target``.
+    """Best share of modules within ``tolerance`` of a slot over rigid motions and assignments.
 
     Accepts :class:`Configuration` objects or bare (N x 2) position arrays (bonds are then
     inferred from contact). Both must hold the same number of modules.
@@ -155,30 +122,18 @@ def congruence(
             f"congruence: configuration has {configuration.num_modules} modules but target has "
             f"{target.num_modules}"
         )
+    if not 0 < tolerance < MAX_TOLERANCE:
+        raise ValueError(
+            f"congruence: tolerance must lie in (0, {MAX_TOLERANCE}) (half the smallest centre "
+            f"distance), got {tolerance}"
+        )
     points, slots = configuration.positions, target.positions
-    if len(points) == 1:
-        rotations, translations = np.eye(2)[None], (points - slots)
-    else:
-        rotations, translations = _hypotheses(points, slots, tolerance)
-    if len(rotations) > MAX_HYPOTHESES:  # large N: an even, deterministic subsample
-        keep = np.linspace(0, len(rotations) - 1, MAX_HYPOTHESES).astype(int)
-        rotations, translations = rotations[keep], translations[keep]
-    # score: modules within the cap of some slot, each hypothesis's points taken into the
-    # target's frame and looked up in one batched k-d tree query
-    in_target_frame = np.einsum("hji,hnj->hni", rotations, points[None] - translations[:, None])
-    gaps, _ = cKDTree(slots).query(
-        in_target_frame.reshape(-1, 2), distance_upper_bound=INLIER_CAP * tolerance
-    )
-    scores = np.isfinite(gaps).reshape(len(rotations), -1).sum(axis=1)
-    best = None
-    for h in np.argsort(-scores, kind="stable")[:REFINED_HYPOTHESES]:
-        fit = _fit_from(points, slots, rotations[h], translations[h], tolerance)
-        # more inliers first, then the tighter fit
-        if best is None or (fit[0], -fit[1]) > (best[0], -best[1]):
-            best = fit
-    inliers, _, assignment, rotation, translation = best
+    rotation, translation = _Search(points, slots, tolerance).run()
+    placed = slots @ rotation.T + translation
+    assignment = _assignment(points, placed, tolerance)
+    inliers = np.linalg.norm(points - placed[assignment], axis=1) <= tolerance
     return CongruenceResult(
-        congruence=inliers / configuration.num_modules,
+        congruence=int(inliers.sum()) / configuration.num_modules,
         topological_congruence=topological_congruence(configuration, target, assignment),
         assignment=assignment,
         rotation=rotation,
@@ -195,6 +150,286 @@ def topological_congruence(
     }
     union = mapped | target.bonds
     return len(mapped & target.bonds) / len(union) if union else 1.0
+
+
+def _assignment(points: np.ndarray, placed: np.ndarray, tolerance: float) -> np.ndarray:
+    """One-to-one assignment with the most modules within tolerance, then the least distance.
+
+    A module off every slot costs 1 wherever it goes; in place it costs its distance scaled so
+    that all of them together stay below 1: one more module in place always wins. Among equal
+    counts, the modules off their slots go to the nearest free slots (capped at a few
+    tolerances, so one far module does not pull the others along a chain).
+    """
+    distances = cdist(points, placed)
+    cap = REFINE_CAPS[0] * tolerance
+    share = 1.0 / (len(points) + 1)
+    costs = (distances > tolerance) + share * np.minimum(distances, cap) / cap
+    _, assignment = linear_sum_assignment(costs)
+    return assignment
+
+
+def _rotations(angles: np.ndarray) -> np.ndarray:
+    c, s = np.cos(angles), np.sin(angles)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (..., 2, 2)
+
+
+def _inverse_apply(rotations: np.ndarray, translations: np.ndarray, points: np.ndarray):
+    """R_h^T (p - t_h) for every motion h and point p: (H, N, 2), without einsum's overhead."""
+    x = points[None, :, 0] - translations[:, None, 0]
+    y = points[None, :, 1] - translations[:, None, 1]
+    r = rotations[:, None]
+    return np.stack([r[..., 0, 0] * x + r[..., 1, 0] * y, r[..., 0, 1] * x + r[..., 1, 1] * y], -1)
+
+
+def _pair_radius(gap: np.ndarray, from_midpoint: np.ndarray, tolerance: float) -> np.ndarray:
+    """How far from every slot, under a pair hypothesis h, a module can be that is in place
+    under some motion T which also has the pair in place.
+
+    T puts a and b within tol of s and t: a -> s off by u1, b -> t by u2. At the slots'
+    midpoint m, T is off h by (u1 + u2) / 2; its rotation differs by phi, with
+    sin(phi) <= |u2 - u1| / gap. With e = |u2 - u1| / 2, the parallelogram law gives
+    |u1 + u2| / 2 <= sqrt(tol^2 - e^2), and 2 sin(phi / 2) <= kappa 2 e / gap (kappa: the
+    ratio at the largest e, >= 1), so a slot x at r = |x - m| moves by at most
+    sqrt(tol^2 - e^2) + kappa (2 r / gap) e <= tol sqrt(1 + (2 kappa r / gap)^2) (Cauchy-Schwarz
+    over e). r is at most the module's distance from the modules' midpoint plus 2 tol. Plus the
+    tolerance itself. A pair shorter than 2 tol fixes no rotation: then only |x - m| bounds it.
+    """
+    largest = np.minimum(1.0, 2 * tolerance / np.maximum(gap, EPSILON))
+    kappa = np.sqrt(2 - 2 * np.sqrt(1 - largest**2)) / largest
+    reach = from_midpoint + 2 * tolerance
+    spread = tolerance * np.sqrt(1 + (2 * kappa * reach / np.maximum(gap, EPSILON)) ** 2)
+    spread = np.where(gap > 2 * tolerance, spread, tolerance + 2 * reach)
+    return tolerance + spread + EPSILON
+
+
+class _SlotRaster:
+    """The nearest slot of every cell of a grid over the target (plus a margin)."""
+
+    def __init__(self, slots: np.ndarray, margin: float):
+        self.slots, self.margin = slots, margin
+        self.origin = slots.min(axis=0) - margin
+        self.shape = np.ceil((slots.max(axis=0) + margin - self.origin) / RASTER_CELL).astype(int)
+        cells = np.indices(self.shape).reshape(2, -1).T
+        distances, nearest = cKDTree(slots).query(self.origin + (cells + 0.5) * RASTER_CELL)
+        self.cell_nearest = nearest.astype(np.intp)
+        # no point of a cell is nearer to any slot than its centre less half the diagonal
+        self.cell_lower = np.maximum(distances - RASTER_CELL / np.sqrt(2), 0.0)
+
+    def _cells(self, local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        cell = np.floor((local - self.origin) / RASTER_CELL).astype(np.intp)
+        inside = ((cell >= 0) & (cell < self.shape)).all(axis=-1)
+        flat = np.where(inside, cell[..., 0] * self.shape[1] + cell[..., 1], 0)
+        return inside, flat
+
+    def nearest(self, local: np.ndarray, cap: float) -> tuple[np.ndarray, np.ndarray]:
+        """(distance, slot) per point of ``local`` (..., 2); inf distance beyond ``cap``."""
+        inside, flat = self._cells(local)
+        slot = self.cell_nearest[flat]
+        distance = np.linalg.norm(local - self.slots[slot], axis=-1)
+        return np.where(inside & (distance <= cap), distance, np.inf), slot
+
+    def lower_distance(self, local: np.ndarray) -> np.ndarray:
+        """A lower bound of each point's distance to the nearest slot (the margin outside)."""
+        inside, flat = self._cells(local)
+        return np.where(inside, self.cell_lower[flat], self.margin)
+
+
+class _Search:
+    """Best-first search over pair hypotheses, pruned by upper bounds (module docstring)."""
+
+    def __init__(self, points: np.ndarray, slots: np.ndarray, tolerance: float):
+        self.points, self.slots, self.tolerance = points, slots, tolerance
+        self.n = len(points)
+        self.raster = _SlotRaster(slots, margin=REFINE_CAPS[0] * tolerance + 1.0)
+        self.best_count = 0
+        self.best_motion = (np.eye(2), np.zeros(2))
+
+    def run(self) -> tuple[np.ndarray, np.ndarray]:
+        # one module onto one slot: at least one in place
+        self._offer(np.eye(2), self.points[0] - self.slots[0], 1)
+        # the identity: the env's own placement is a lower bound
+        self._refine(np.eye(2)[None], np.zeros((1, 2)))
+        if self.n >= 2:
+            self._pairs()
+        self._polish()
+        return self.best_motion
+
+    def _offer(self, rotation: np.ndarray, translation: np.ndarray, count: int) -> None:
+        if count > self.best_count:
+            self.best_count, self.best_motion = int(count), (rotation, translation)
+
+    def _count(self, rotations: np.ndarray, translations: np.ndarray) -> np.ndarray:
+        """Modules within tolerance of a slot under each motion, (H,)."""
+        gaps, _ = self._nearest(rotations, translations, self.tolerance)
+        return np.isfinite(gaps).sum(axis=1)
+
+    def _nearest(self, rotations, translations, cap):
+        """Distance (inf beyond ``cap``) and index of each module's nearest slot, (H, N).
+
+        Exact within tolerance, the raster cell's nearest slot beyond (ICP needs no more).
+        """
+        # the modules taken into the target's frame, R^T (p - t), batched over hypotheses
+        return self.raster.nearest(_inverse_apply(rotations, translations, self.points), cap)
+
+    def _pairs(self) -> None:
+        """Every module pair (a, b) against every slot pair (s, t) of matching gap."""
+        points, slots, tol, n = self.points, self.slots, self.tolerance, self.n
+        module_gaps, slot_gaps = cdist(points, points), cdist(slots, slots)
+        first, second = np.triu_indices(n, k=1)
+        gaps = module_gaps[first, second]
+        # bound 1: the modules in the lens of (a, b), a and b included; big lenses first
+        lens = (module_gaps[first] <= gaps[:, None] + EPSILON) & (
+            module_gaps[second] <= gaps[:, None] + EPSILON
+        )
+        lens_counts = lens.sum(axis=1)
+        order = np.argsort(-lens_counts, kind="stable")
+        # ordered slot pairs sorted by gap, for the windows |gap(a, b) - gap(s, t)| <= 2 tol
+        slot_from, slot_to = np.nonzero(~np.eye(n, dtype=bool))
+        by_gap = np.argsort(slot_gaps[slot_from, slot_to], kind="stable")
+        slot_from, slot_to = slot_from[by_gap], slot_to[by_gap]
+        sorted_slot_gaps = slot_gaps[slot_from, slot_to]
+        # bound 2, the slots' lens: the slot of a module in place lies within gap(a, b) + 2 tol
+        # of both s and t; per slot pair, the sorted larger of its slots' two distances
+        # flattened with a row offset larger than any query, so one searchsorted serves all
+        reach = np.sort(np.maximum(slot_gaps[slot_from], slot_gaps[slot_to]), axis=1)
+        self._reach_stride = 2 * (float(reach.max()) + 1.0)
+        self._reach = (reach + self._reach_stride * np.arange(len(reach))[:, None]).ravel()
+        start, size = 0, FIRST_PAIR_CHUNK
+        while start < len(order):
+            chunk = order[start : start + size]
+            start, size = start + size, min(2 * size, MAX_PAIR_CHUNK)
+            chunk = chunk[lens_counts[chunk] > self.best_count]
+            if len(chunk) == 0:
+                break  # sorted: no later pair can beat the best either
+            low = np.searchsorted(sorted_slot_gaps, gaps[chunk] - 2 * tol - EPSILON, "left")
+            high = np.searchsorted(sorted_slot_gaps, gaps[chunk] + 2 * tol + EPSILON, "right")
+            sizes = high - low
+            pair = np.repeat(chunk, sizes)
+            slot_pair = np.repeat(low - np.cumsum(sizes) + sizes, sizes) + np.arange(sizes.sum())
+            for part in range(0, len(pair), HYPOTHESIS_BATCH):
+                rows = slice(part, part + HYPOTHESIS_BATCH)
+                self._hypotheses(
+                    first[pair[rows]],
+                    second[pair[rows]],
+                    slot_pair[rows],
+                    gaps[pair[rows]],
+                    lens[pair[rows]],
+                    slot_from,
+                    slot_to,
+                )
+
+    def _hypotheses(self, a, b, slot_pair, gap, lens, slot_from, slot_to) -> None:
+        """Bound every hypothesis h(a, b, s, t) of a batch; refine those that can win."""
+        points, slots, tol = self.points, self.slots, self.tolerance
+        queries = slot_pair * self._reach_stride + gap + 2 * tol + EPSILON
+        slot_lens = np.searchsorted(self._reach, queries, "right") - slot_pair * self.n
+        keep = np.nonzero(slot_lens > self.best_count)[0]
+        if len(keep) == 0:
+            return
+        a, b, gap, lens = a[keep], b[keep], gap[keep], lens[keep]
+        s, t = slot_from[slot_pair[keep]], slot_to[slot_pair[keep]]
+        along_points, along_slots = points[b] - points[a], slots[t] - slots[s]
+        angles = np.arctan2(along_points[:, 1], along_points[:, 0]) - np.arctan2(
+            along_slots[:, 1], along_slots[:, 0]
+        )
+        rotations = _rotations(angles)
+        module_mid, slot_mid = (points[a] + points[b]) / 2, (slots[s] + slots[t]) / 2
+        translations = module_mid - np.einsum("hij,hj->hi", rotations, slot_mid)
+        # bound 3: lens modules within their radius of a slot under h (a and b count anyway)
+        radius = _pair_radius(
+            gap[:, None], np.linalg.norm(points[None] - module_mid[:, None], axis=2), tol
+        )
+        local = _inverse_apply(rotations, translations, points)
+        near = lens & (self.raster.lower_distance(local) <= radius)
+        rows = np.arange(len(a))
+        near[rows, a] = near[rows, b] = True
+        bounds = np.minimum(near.sum(axis=1), slot_lens[keep])
+        candidates = np.nonzero(bounds > self.best_count)[0]
+        candidates = candidates[np.argsort(-bounds[candidates], kind="stable")]
+        for start in range(0, len(candidates), REFINE_BATCH):
+            batch = candidates[start : start + REFINE_BATCH]
+            batch = batch[bounds[batch] > self.best_count]
+            if len(batch) == 0:
+                break  # sorted by bound
+            self._refine(rotations[batch], translations[batch])
+
+    def _refine(self, rotations: np.ndarray, translations: np.ndarray) -> None:
+        """Trimmed ICP from each start motion, then minimax passes; every motion is counted.
+
+        ICP (least squares on the modules within a shrinking cap) settles on the modules that
+        agree; it can leave one of them just beyond tolerance where a fit that minimises the
+        largest residual instead would hold them all. So the last passes reweight the
+        modules near a slot toward that minimax fit (Lawson's iteration: weights times
+        residuals).
+        """
+        tol = self.tolerance
+        for cap in REFINE_CAPS:
+            gaps, nearest = self._nearest(rotations, translations, tol * cap)
+            self._offer_best(rotations, translations, gaps)
+            weights = np.isfinite(gaps).astype(float)
+            rotations, translations = self._fit(weights, nearest, rotations, translations)
+        # two ways on: least squares on the modules within tolerance, and minimax on the
+        # modules within MINIMAX_CAP, followed by the same least-squares pass
+        gaps, nearest = self._nearest(rotations, translations, tol * MINIMAX_CAP)
+        self._offer_best(rotations, translations, gaps)
+        weights = np.isfinite(gaps).astype(float)
+        source = self.slots[np.minimum(nearest, self.n - 1)]
+        trimmed = (rotations, translations)
+        for _ in range(MINIMAX_PASSES):
+            rotations, translations = self._fit(weights, nearest, rotations, translations)
+            self._offer_best(rotations, translations)
+            placed = np.einsum("hij,hnj->hni", rotations, source) + translations[:, None]
+            weights = weights * np.linalg.norm(self.points - placed, axis=2)
+            weights /= np.maximum(weights.sum(axis=1, keepdims=True), EPSILON)
+        rotations = np.concatenate([trimmed[0], rotations])
+        translations = np.concatenate([trimmed[1], translations])
+        gaps, nearest = self._nearest(rotations, translations, tol)
+        rotations, translations = self._fit(
+            np.isfinite(gaps).astype(float), nearest, rotations, translations
+        )
+        self._offer_best(rotations, translations)
+
+    def _offer_best(self, rotations, translations, gaps=None) -> None:
+        """Offer the motion of the batch with the most modules within tolerance."""
+        if gaps is None:
+            gaps, _ = self._nearest(rotations, translations, self.tolerance)
+        counts = (gaps <= self.tolerance).sum(axis=1)
+        winner = int(np.argmax(counts))
+        self._offer(rotations[winner], translations[winner], counts[winner])
+
+    def _fit(self, weights, nearest, rotations, translations):
+        """Weighted least-squares rigid fit of slots[nearest] onto the modules, per motion
+        (closed-form 2D Kabsch); motions with fewer than two weighted pairs stay."""
+        points = self.points
+        enough = (weights > 0).sum(axis=1) >= 2
+        total = np.maximum(weights.sum(axis=1, keepdims=True), EPSILON)
+        source = self.slots[np.minimum(nearest, self.n - 1)]
+        source_mean = (weights[..., None] * source).sum(axis=1) / total
+        destination_mean = (weights[..., None] * points[None]).sum(axis=1) / total
+        src = source - source_mean[:, None]
+        dst = points[None] - destination_mean[:, None]
+        dot = (weights * (src * dst).sum(axis=2)).sum(axis=1)
+        cross = (weights * (src[..., 0] * dst[..., 1] - src[..., 1] * dst[..., 0])).sum(axis=1)
+        fitted = _rotations(np.arctan2(cross, dot))
+        fitted_t = destination_mean - np.einsum("hij,hj->hi", fitted, source_mean)
+        return (
+            np.where(enough[:, None, None], fitted, rotations),
+            np.where(enough[:, None], fitted_t, translations),
+        )
+
+    def _polish(self) -> None:
+        """Least-squares fit of the best motion's modules in place, kept if none is lost.
+
+        Does not change the count; it centres the reported motion in its tolerance window.
+        """
+        rotation, translation = self.best_motion
+        gaps, nearest = self._nearest(rotation[None], translation[None], self.tolerance)
+        inside = np.isfinite(gaps[0])
+        if inside.sum() < 2:
+            return
+        fitted = kabsch(self.slots[nearest[0, inside]], self.points[inside])
+        if self._count(fitted[0][None], fitted[1][None])[0] >= self.best_count:
+            self.best_motion = fitted
 
 
 def _as_configuration(value, name: str) -> Configuration:

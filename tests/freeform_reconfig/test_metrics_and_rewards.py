@@ -1,13 +1,10 @@
-"""Congruence, topological congruence and reward eq. (1) on hand-computed cases."""
+"""Reward eq. (1) and the episode metrics on hand-computed cases (congruence itself:
+test_congruence.py)."""
 
 import numpy as np
 import pytest
-from scipy.spatial.distance import pdist
 
 import freeform_reconfig
-from freeform_reconfig.configuration import MIN_CENTRE_DISTANCE
-from freeform_reconfig.library import shape
-from freeform_reconfig.metrics import congruence, kabsch
 from freeform_reconfig.rewards import (
     RewardCoefficients,
     mean_field_rewards,
@@ -15,60 +12,6 @@ from freeform_reconfig.rewards import (
     target_bond_share,
 )
 from freeform_reconfig.world import MAX_STEP_DISTANCE
-
-
-def _rigid(points, angle, shift):
-    c, s = np.cos(angle), np.sin(angle)
-    return points @ np.array([[c, -s], [s, c]]).T + shift
-
-
-@pytest.mark.parametrize("name", ["L", "T", "ring", "blob", "zigzag"])
-@pytest.mark.parametrize("angle", [0.0, 0.7, 2.5, -1.9])
-def test_rotated_translated_relabelled_copy_is_fully_congruent(name, angle):
-    target = shape(name)
-    order = np.random.default_rng(0).permutation(target.num_modules)
-    moved = _rigid(target.positions, angle, [4.2, -7.5])[order]
-    result = congruence(moved, target)
-    assert result.congruence == 1.0
-    assert result.topological_congruence == 1.0
-    if name in ("L", "T"):  # no rotational symmetry: the assignment is unique
-        assert np.array_equal(result.assignment, order), "module i must map to its own slot"
-
-
-@pytest.mark.parametrize("displaced", [0, 4, 11])
-def test_one_displaced_module_costs_one_twelfth(displaced):
-    target = shape("L")
-    positions = target.positions.copy()
-    positions[displaced] += [0.3, 3.0]  # lifted off the L, clear of every slot
-    result = congruence(_rigid(positions, 1.1, [3.3, -2.0]), target)
-    assert result.congruence == pytest.approx(11 / 12)
-
-
-def test_mirror_image_is_not_a_rigid_motion():
-    target = shape("L")
-    mirrored = target.positions * [-1, 1]
-    assert congruence(mirrored, target).congruence < 1.0
-
-
-def test_topological_congruence_is_the_jaccard_of_bond_sets():
-    # a line of three against a triangle: bonds {01, 12} vs {01, 12, 02}
-    line = np.array([[0, 0], [1, 0], [2, 0]], dtype=float)
-    triangle = np.array([[0, 0], [1, 0], [0.5, np.sqrt(3) / 2]])
-    result = congruence(line, triangle)
-    assert result.topological_congruence == pytest.approx(2 / 3)
-
-
-def test_congruence_rejects_size_mismatch():
-    with pytest.raises(ValueError, match="12 modules but target has 11"):
-        congruence(shape("L"), shape("L").positions[:11])
-
-
-def test_kabsch_recovers_a_known_motion():
-    rng = np.random.default_rng(3)
-    points = rng.normal(size=(6, 2))
-    rotation, translation = kabsch(points, _rigid(points, 0.4, [1.0, 2.0]))
-    assert np.allclose(rotation, [[np.cos(0.4), -np.sin(0.4)], [np.sin(0.4), np.cos(0.4)]])
-    assert np.allclose(translation, [1.0, 2.0])
 
 
 def test_reward_eq_1_by_hand():
@@ -146,29 +89,3 @@ def test_congruence_termination_stops_at_the_threshold():
         _, _, terminations, truncations, infos = env.step(actions)
     assert all(terminations.values()) and not any(truncations.values())
     assert np.mean(env.done_mask) == pytest.approx(11 / 12)
-
-
-@pytest.mark.parametrize("name", ["L", "T", "U", "ring", "blob", "zigzag", "stairs"])
-def test_any_single_misplaced_module_costs_exactly_one_twelfth(name):
-    target = shape(name)
-    rng = np.random.default_rng(7)
-    checked = 0
-    while checked < 12:
-        positions = target.positions.copy()
-        module = rng.integers(12)
-        positions[module] += rng.uniform(-5, 5, 2)
-        clear_of_slots = np.linalg.norm(target.positions - positions[module], axis=1).min() > 0.6
-        if not clear_of_slots or pdist(positions).min() < MIN_CENTRE_DISTANCE:
-            continue
-        moved = _rigid(positions, rng.uniform(0, 2 * np.pi), rng.uniform(-9, 9, 2))
-        assert congruence(moved, target).congruence == pytest.approx(11 / 12), (module, positions)
-        checked += 1
-
-
-def test_a_misplaced_module_beside_the_chain_does_not_shift_the_others():
-    # module 11 of the L rests at (7, 1), touching the base: a squared-distance assignment
-    # would rather slide the column's modules one slot along than leave slot (8, 3) empty
-    target = shape("L")
-    positions = target.positions.copy()
-    positions[11] = [7.0, 1.0]
-    assert congruence(positions, target).congruence == pytest.approx(11 / 12)
