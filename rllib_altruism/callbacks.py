@@ -7,6 +7,11 @@ episode: the mean over robots of the episode return (the sum of the robots' retu
 number of robots on the multi-agent path; a slot's return on the vector path, where an episode
 is one robot's). It is the population-based outer loop's metric (`rllib_altruism.meta`).
 
+Per iteration (`on_train_result`), `NUM_WORLD_STEPS_SAMPLED_LIFETIME` at the top of the
+result: the world steps sampled so far, which mean the same on both sampling paths (RLlib's
+``num_env_steps_sampled_lifetime`` counts a vector slot's step, one robot's, as an env step).
+``train file``'s progress table and ``compare``'s budget read it.
+
 Per sample call, i.e. per iteration (`on_sample_end`), the altruism factors the EnvRunner's
 RLModule holds (AltruismPPO only): mean, std, min, max and one value per robot, under
 ``result["env_runners"][ALPHA_METRICS_KEY]`` (``robot_<i>``; also under the key of 0.1,
@@ -24,6 +29,7 @@ import numpy as np
 from ray.rllib.callbacks.callbacks import RLlibCallback
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
 from ray.rllib.utils.annotations import override
+from ray.rllib.utils.metrics import NUM_ENV_STEPS_SAMPLED_LIFETIME
 
 from rllib_altruism.mixing import MIX_ALTRUISM, MIX_COORDINATED
 
@@ -49,6 +55,8 @@ EPISODE_METRIC_KEYS = (
 INFO_EPISODE_METRICS = "episode_metrics"
 # Eq. (4) per episode: the mean over robots of the episode return.
 GLOBAL_RETURN = "global_return"
+# World steps sampled so far (top-level result key): one step of all N robots of one world.
+NUM_WORLD_STEPS_SAMPLED_LIFETIME = "num_world_steps_sampled_lifetime"
 
 # ---- alpha metric keys ----
 ALPHA_METRICS_KEY = "altruism_alpha"
@@ -119,6 +127,15 @@ class NeighbourPPOMetricsCallback(RLlibCallback):
                 metrics_logger.log_value((LCF_METRICS_KEY, LCF_MEAN), mean, window=1)
                 metrics_logger.log_value((LCF_METRICS_KEY, LCF_STD), std, window=1)
             return  # one shared policy: its parameters are the population's
+
+    @override(RLlibCallback)
+    def on_train_result(self, *, algorithm=None, result=None, **kwargs) -> None:
+        if algorithm is None or result is None:
+            return
+        slot_steps = result.get(NUM_ENV_STEPS_SAMPLED_LIFETIME)
+        if slot_steps is not None:
+            per_world_step = getattr(algorithm.config, "slots_per_env_step", 1)
+            result[NUM_WORLD_STEPS_SAMPLED_LIFETIME] = float(slot_steps) / per_world_step
 
 
 def global_return(episode: Any, prev_episode_chunks: Any = ()) -> float:

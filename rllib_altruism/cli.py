@@ -30,6 +30,7 @@ from typing import Any
 
 import yaml
 
+from rllib_altruism.commands import register as register_study_commands
 from rllib_altruism.experiment import (
     Experiment,
     ExperimentFileError,
@@ -82,6 +83,7 @@ def build_parser() -> argparse.ArgumentParser:
     train_file.add_argument("experiment_file", metavar="EXPERIMENT_FILE", help="a YAML file")
     _add_run_options(train_file)
     train_file.set_defaults(handler=_train_file)
+    register_study_commands(commands)  # evaluate, render, compare
     return parser
 
 
@@ -243,8 +245,11 @@ def run_experiments(
 
 
 def run_experiment(experiment: Experiment):
-    """Runs one validated experiment through ``ray.tune.Tuner``; returns Tune's ResultGrid."""
+    """Runs one validated experiment through ``ray.tune.Tuner``; returns Tune's ResultGrid.
+    The progress table shows the task's metrics (`rllib_altruism.progress`)."""
     from ray import tune
+
+    from rllib_altruism.progress import TUNE_VERBOSITY, progress_reporter, tune_reporter_output
 
     tuner = tune.Tuner(
         experiment.run,
@@ -258,9 +263,12 @@ def run_experiment(experiment: Experiment):
             stop=experiment.stop or None,
             checkpoint_config=tune.CheckpointConfig(**experiment.checkpoint_config),
             failure_config=tune.FailureConfig(max_failures=experiment.max_failures),
+            progress_reporter=progress_reporter(experiment.run),
+            verbose=TUNE_VERBOSITY,
         ),
     )
-    return tuner.fit()
+    with tune_reporter_output():
+        return tuner.fit()
 
 
 def _unschedulable_fault(experiment: Experiment, cluster: dict[str, float]) -> str | None:

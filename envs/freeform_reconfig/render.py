@@ -1,4 +1,9 @@
-"""Frames and movies: modules coloured by state, target slots as outlines, bonds as lines."""
+"""Frames and movies: modules coloured by state, target slots as outlines, bonds as lines.
+
+A `Renderer` fits its view to each frame's modules and slots unless it is given fixed
+``bounds``; `fixed_bounds` computes them once, from an episode's start and target, so that a
+movie keeps one camera for the whole episode (`record_episode(fixed_camera=True)`).
+"""
 
 from __future__ import annotations
 
@@ -20,12 +25,40 @@ FRAME_INCHES = 5.0
 FRAME_DPI = 96  # 480 x 480 pixel frames
 # World margin around the modules and slots, in module diameters.
 VIEW_MARGIN = 1.0
+# A fixed camera sees the start and the target only: modules on their way may stray beyond
+# both, so it keeps a wider margin.
+FIXED_VIEW_MARGIN = 2.0
+
+Bounds = tuple[tuple[float, float], tuple[float, float]]  # ((x_low, y_low), (x_high, y_high))
+
+
+def view_bounds(points: np.ndarray, margin: float) -> Bounds:
+    """The square view that holds ``points`` (M x 2) with ``margin`` diameters around them."""
+    low, high = points.min(axis=0) - margin, points.max(axis=0) + margin
+    centre, half = (low + high) / 2, (high - low).max() / 2
+    return (
+        (float(centre[0] - half), float(centre[1] - half)),
+        (float(centre[0] + half), float(centre[1] + half)),
+    )
+
+
+def fixed_bounds(env, margin: float = FIXED_VIEW_MARGIN) -> Bounds:
+    """One view for a whole episode of a freshly reset ``env``: its start configuration and
+    target slots, with ``margin`` diameters around them."""
+    return view_bounds(
+        np.vstack([env.world.positions, env.target_configuration().positions]), margin
+    )
 
 
 class Renderer:
-    """Draws an env's current state into an RGB array (matplotlib's Agg canvas, no screen)."""
+    """Draws an env's current state into an RGB array (matplotlib's Agg canvas, no screen).
 
-    def __init__(self):
+    Args:
+        bounds: A fixed view ((x_low, y_low), (x_high, y_high)) for every frame; None fits the
+            view to each frame's modules and slots.
+    """
+
+    def __init__(self, bounds: Bounds | None = None):
         from matplotlib.backends.backend_agg import FigureCanvasAgg
         from matplotlib.figure import Figure
 
@@ -33,8 +66,10 @@ class Renderer:
         self.canvas = FigureCanvasAgg(self.figure)
         self.axes = self.figure.add_axes([0, 0, 1, 1])
         self._window = None
+        self.bounds = bounds
 
-    def draw(self, env) -> np.ndarray:
+    def draw(self, env, caption: str | None = None) -> np.ndarray:
+        """The frame of ``env``'s current state; ``caption`` is an extra line under the title."""
         from matplotlib.collections import LineCollection
         from matplotlib.patches import Circle
 
@@ -44,11 +79,9 @@ class Renderer:
         axes.clear()
         axes.set_aspect("equal")
         axes.axis("off")
-        everything = np.vstack([positions, slots])
-        low, high = everything.min(axis=0) - VIEW_MARGIN, everything.max(axis=0) + VIEW_MARGIN
-        centre, half = (low + high) / 2, (high - low).max() / 2
-        axes.set_xlim(centre[0] - half, centre[0] + half)
-        axes.set_ylim(centre[1] - half, centre[1] + half)
+        low, high = self.bounds or view_bounds(np.vstack([positions, slots]), VIEW_MARGIN)
+        axes.set_xlim(low[0], high[0])
+        axes.set_ylim(low[1], high[1])
         for x, y in slots:
             axes.add_patch(
                 Circle((x, y), MODULE_RADIUS, fill=False, linestyle="--", edgecolor="0.6")
@@ -63,7 +96,7 @@ class Renderer:
         axes.text(
             0.02,
             0.97,
-            f"{env.pair_name}  step {env.steps}",
+            f"{env.pair_name}  step {env.steps}" + (f"\n{caption}" if caption else ""),
             transform=axes.transAxes,
             va="top",
             fontsize=10,
@@ -109,20 +142,33 @@ def record_episode(
     policy: Callable[[dict], dict] = scripted_policy,
     seed: int | None = None,
     fps: int | None = None,
+    fixed_camera: bool = False,
+    caption: Callable | None = None,
 ) -> dict[str, float]:
     """Run one episode of a ``render_mode="rgb_array"`` env and write it as GIF or MP4.
 
+    Args:
+        fixed_camera: One view for the whole episode (`fixed_bounds` of the start and
+            target); else each frame is fitted to its modules and slots.
+        caption: ``caption(env) -> str``, a line drawn on each frame under the step.
+
     Returns the episode's metrics. The format follows the suffix of ``path`` (``.gif`` needs
-    only Pillow; ``.mp4`` needs imageio's ffmpeg plugin).
+    only Pillow; ``.mp4`` needs imageio's ffmpeg plugin). One frame for the start and one
+    per step.
     """
     if env.render_mode != "rgb_array":
         raise ValueError(f"record_episode needs render_mode='rgb_array', got {env.render_mode!r}")
     observations, _ = env.reset(seed=seed)
-    frames = [env.render()]
+    renderer = Renderer(fixed_bounds(env) if fixed_camera else None)
+
+    def frame():
+        return renderer.draw(env, caption(env) if caption is not None else None)
+
+    frames = [frame()]
     metrics = {}
     while env.agents:
         observations, _, _, _, infos = env.step(policy(observations))
-        frames.append(env.render())
+        frames.append(frame())
         metrics = next(iter(infos.values())).get("episode_metrics", metrics)
     write_movie(frames, path, fps=fps or env.metadata["render_fps"])
     return metrics

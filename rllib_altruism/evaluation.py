@@ -1,0 +1,484 @@
+"""Watch and score a trained policy: decentralised execution of a checkpoint's RLModule.
+
+``rllib-altruism evaluate CHECKPOINT`` and ``rllib-altruism render CHECKPOINT`` (and the
+comparison, `rllib_altruism.comparison`) run a policy trained by ``train file`` (or ``meta
+file``) on :func:`freeform_reconfig.parallel_env` in this process: no Ray, no EnvRunners.
+Each robot acts on its own observation only, through the one shared RLModule (the paper's
+decentralised execution); by default an action is the mode of the policy's action distribution
+(``stochastic=True`` samples it, as training did).
+
+Checkpoints: `locate_checkpoint` is the one place that knows RLlib's layout. It takes a
+trial's folder (its latest ``checkpoint_*``) or an algorithm checkpoint folder; the RLModule is
+read with RLlib's ``RLModule.from_checkpoint`` from ``learner_group/learner/rl_module/<id>``,
+the env settings from the algorithm's pickled config. Every fault (no such path, not a
+checkpoint of ours, an unknown pair, a pairs file or module count the env refuses, an
+observation layout the policy was not trained on) raises `EvaluationError`, one line.
+
+Per episode (`EpisodeRecord`): pair, num_modules, seed, the env's episode metrics (congruence,
+topological congruence, conflict rate and per-kind rates and counts, reconfiguration time,
+success) and the final configuration as one pair of the pairs-file schema
+(:func:`freeform_reconfig.write_pairs_file`): ``{"start": final positions, "target": target
+slots}``, from which :func:`freeform_reconfig.congruence` recomputes the episode's score.
+Summaries are means with 95% confidence intervals (`mean_and_ci`, t distribution).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+import re
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import freeform_reconfig
+from freeform_reconfig.env import CONFLICT_KINDS
+
+# ---- what the JSON records per episode ----
+EPISODE_METRICS = (
+    "congruence",
+    "topological_congruence",
+    "success",
+    "conflict_rate",
+    *(f"{kind}_rate" for kind in CONFLICT_KINDS),
+    *(f"{kind}_count" for kind in CONFLICT_KINDS),
+    "reconfiguration_time",
+)
+# Summarised in the printed table (the rest are in the JSON).
+TABLE_METRICS = (
+    "congruence",
+    "topological_congruence",
+    "success",
+    "conflict_rate",
+    *(f"{kind}_count" for kind in CONFLICT_KINDS),
+    "reconfiguration_time",
+)
+CONFIDENCE = 0.95
+
+# RLlib's RLModule ids of our shared policy: the vector path's and the multi-agent path's
+# (`NeighbourPPOConfig.module_id`); kept here as text so that reading a checkpoint imports no
+# algorithm code.
+POLICY_MODULE_IDS = ("default_policy", "shared_policy")
+_CHECKPOINT_FOLDER = re.compile(r"^checkpoint_(\d+)$")
+
+
+class EvaluationError(ValueError):
+    """A fault in what evaluate, render or compare was asked to do; its text is one line."""
+
+
+def mean_and_ci(values: Iterable[float], confidence: float = CONFIDENCE) -> tuple[float, float]:
+    """Mean and half-width of its confidence interval (Student's t; 0 for one value or none
+    spread). NaN for no values."""
+    from scipy import stats
+
+    values = np.asarray(list(values), dtype=float)
+    if not len(values):
+        return float("nan"), float("nan")
+    mean = float(values.mean())
+    if len(values) < 2 or np.all(values == values[0]):
+        return mean, 0.0
+    t = stats.t.ppf(0.5 + confidence / 2, len(values) - 1)
+    return mean, float(t * stats.sem(values))
+
+
+# ---------------------------------------------------------------------------------------------
+# Checkpoints
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class CheckpointLayout:
+    """Where the parts of one algorithm checkpoint are.
+
+    Attributes:
+        algorithm_dir: The algorithm checkpoint folder (``checkpoint_000009``).
+        module_dir: The shared policy's RLModule checkpoint inside it.
+        module_id: Its RLModule id (one of `POLICY_MODULE_IDS`).
+    """
+
+    algorithm_dir: Path
+    module_dir: Path
+    module_id: str
+
+
+def locate_checkpoint(path: str | Path) -> CheckpointLayout:
+    """Finds the RLModule of our shared policy in a checkpoint of ``train file``.
+
+    RLlib 2.60's layout (``Algorithm.save_to_path``): an algorithm checkpoint folder holds
+    ``rllib_checkpoint.json``, ``class_and_ctor_args.pkl`` (the algorithm class and its config
+    state) and ``learner_group/learner/rl_module/<module_id>/`` (the RLModule's own
+    checkpoint, readable by ``RLModule.from_checkpoint``; the EnvRunner part of the checkpoint
+    holds no RLModule). A Tune trial folder holds ``checkpoint_<n>`` folders; the one with the
+    highest ``n`` (the latest) is taken.
+
+    Args:
+        path: A trial folder or an algorithm checkpoint folder.
+
+    Raises:
+        EvaluationError: If ``path`` is missing or is not such a folder.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise EvaluationError(f"{path}: no such file or directory")
+    if not path.is_dir():
+        raise EvaluationError(f"{path}: not a folder (give a trial or a checkpoint folder)")
+    algorithm_dir = path
+    if not (path / "rllib_checkpoint.json").is_file():
+        numbered = [
+            (int(match.group(1)), child)
+            for child in path.iterdir()
+            if child.is_dir() and (match := _CHECKPOINT_FOLDER.match(child.name))
+        ]
+        if not numbered:
+            raise EvaluationError(
+                f"{path}: not a checkpoint of rllib-altruism train file: neither an algorithm "
+                "checkpoint (rllib_checkpoint.json) nor a trial folder with checkpoint_* folders"
+            )
+        algorithm_dir = max(numbered)[1]
+    modules = algorithm_dir / "learner_group" / "learner" / "rl_module"
+    found = [module_id for module_id in POLICY_MODULE_IDS if (modules / module_id).is_dir()]
+    if not found:
+        present = (
+            sorted(p.name for p in modules.iterdir() if p.is_dir()) if modules.is_dir() else []
+        )
+        raise EvaluationError(
+            f"{algorithm_dir}: not a checkpoint of an rllib-altruism algorithm: no RLModule "
+            f"{' or '.join(POLICY_MODULE_IDS)} under learner_group/learner/rl_module "
+            f"(found {sorted(present) or 'none'})"
+        )
+    return CheckpointLayout(algorithm_dir, modules / found[0], found[0])
+
+
+# ---------------------------------------------------------------------------------------------
+# The policy
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class TrainedPolicy:
+    """The shared RLModule of a checkpoint, acting for every robot on its own observation.
+
+    Build one with `load_policy`. Calling it maps a parallel env's observation dict to an
+    action dict (one batched forward pass over the robots; no robot sees another's input).
+
+    Attributes:
+        module: The RLModule (torch, eval mode).
+        algorithm: The algorithm's registered name (``"IPPO"``...).
+        env_config: The ``env_config`` it was trained with.
+        layout: Where it was read from.
+        stochastic: Sample actions instead of taking the distribution's mode.
+    """
+
+    module: Any
+    algorithm: str
+    env_config: dict[str, Any]
+    layout: CheckpointLayout
+    stochastic: bool = False
+
+    @property
+    def observation_size(self) -> int:
+        return int(np.prod(self.module.observation_space.shape))
+
+    def __call__(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        import torch
+
+        agents = list(observations)
+        batch = {"obs": torch.as_tensor(np.stack([observations[a] for a in agents]))}
+        with torch.no_grad():
+            if self.stochastic:
+                outputs = self.module.forward_exploration(batch)
+                dist_class = self.module.get_exploration_action_dist_cls()
+                actions = dist_class.from_logits(outputs["action_dist_inputs"]).sample()
+            else:
+                outputs = self.module.forward_inference(batch)
+                dist_class = self.module.get_inference_action_dist_cls()
+                dist = dist_class.from_logits(outputs["action_dist_inputs"])
+                actions = dist.to_deterministic().sample()
+        # RLlib's module-to-env pipeline unsquashes into the action space (here [-1, 1], where
+        # that is the identity) and clips what still lies outside.
+        space = self.module.action_space
+        actions = np.clip(actions.numpy(), space.low, space.high).astype(np.float32)
+        return dict(zip(agents, actions, strict=True))
+
+    def check_env(self, env, where: str) -> None:
+        """Refuses an env whose observations the policy was not trained on (one line)."""
+        env_size = int(np.prod(env.observation_space(env.possible_agents[0]).shape))
+        if env_size != self.observation_size:
+            raise EvaluationError(
+                f"{where}: the policy expects observations of {self.observation_size} entries "
+                f"but the env gives {env_size} (max_neighbours={env.max_neighbours}): it was "
+                "trained on another observation layout (e.g. alpha or the LCF appended by a "
+                "connector), which evaluate does not rebuild"
+            )
+
+
+def load_policy(checkpoint: str | Path, *, stochastic: bool = False) -> TrainedPolicy:
+    """Loads the shared policy of a ``train file`` checkpoint into this process.
+
+    Raises:
+        EvaluationError: If the checkpoint cannot serve (see `locate_checkpoint`), or it is
+            not of one of our algorithms, or it was trained on another env.
+    """
+    import rllib_altruism  # registers our classes, which the checkpoint's pickles name
+
+    layout = locate_checkpoint(checkpoint)
+    algorithm_class, config = _algorithm_class_and_config(layout)
+    ours = {cls: name for name, cls in rllib_altruism.ALGORITHMS.items()}
+    name = next((ours[c] for c in algorithm_class.__mro__ if c in ours), None)
+    if name is None:
+        raise EvaluationError(
+            f"{layout.algorithm_dir}: a checkpoint of {algorithm_class.__name__}, not of an "
+            f"rllib-altruism algorithm ({', '.join(rllib_altruism.ALGORITHMS)})"
+        )
+    env = config.get("env")
+    if env != freeform_reconfig.ENV_NAME:
+        raise EvaluationError(
+            f"{layout.algorithm_dir}: trained on env {env!r}, not {freeform_reconfig.ENV_NAME}"
+        )
+    if config.get("_env_to_module_connector") is not None:
+        raise EvaluationError(
+            f"{layout.algorithm_dir}: its config adds env-to-module connector pieces; evaluate "
+            "feeds the env's observations unchanged and cannot rebuild them"
+        )
+    from ray.rllib.core.rl_module.rl_module import RLModule
+
+    try:
+        module = RLModule.from_checkpoint(layout.module_dir)
+    except Exception as error:  # noqa: BLE001 -- a broken checkpoint, in one line
+        raise EvaluationError(
+            f"{layout.module_dir}: RLlib cannot load the RLModule: {type(error).__name__}: "
+            f"{_first_line(error)}"
+        ) from None
+    module.eval()
+    env_config = dict(config.get("env_config") or {})
+    return TrainedPolicy(module, name, env_config, layout, stochastic=stochastic)
+
+
+def _algorithm_class_and_config(layout: CheckpointLayout) -> tuple[type, dict[str, Any]]:
+    """The algorithm class and its config state, from the checkpoint's constructor pickle
+    (``Algorithm.get_ctor_args_and_kwargs``: ``((config.get_state(),), {})``)."""
+    source = layout.algorithm_dir / "class_and_ctor_args.pkl"
+    try:
+        with open(source, "rb") as stream:
+            ctor = pickle.load(stream)
+        algorithm_class = ctor["class"]
+        (config,) = ctor["ctor_args_and_kwargs"][0]
+        if not isinstance(algorithm_class, type) or not isinstance(config, dict):
+            raise TypeError("unexpected contents")
+    except FileNotFoundError:
+        raise EvaluationError(f"{layout.algorithm_dir}: no class_and_ctor_args.pkl") from None
+    except Exception as error:  # noqa: BLE001 -- any unreadable pickle is one fault
+        raise EvaluationError(
+            f"{source}: cannot read the algorithm and its config: {_first_line(error)}"
+        ) from None
+    return algorithm_class, config
+
+
+# ---------------------------------------------------------------------------------------------
+# Episodes
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class EpisodeRecord:
+    """One evaluation episode: what it ran and what it reached."""
+
+    pair: str
+    num_modules: int
+    seed: int
+    metrics: dict[str, float]
+    # The final configuration as one pair of the pairs-file schema: start = final positions,
+    # target = the target slots as placed in the world (row i: module i's slot).
+    final_configuration: dict[str, list[list[float]]]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "pair": self.pair,
+            "num_modules": self.num_modules,
+            "seed": self.seed,
+            **{key: self.metrics[key] for key in EPISODE_METRICS if key in self.metrics},
+            "final_configuration": self.final_configuration,
+        }
+
+
+@dataclasses.dataclass(frozen=True)
+class Task:
+    """What to evaluate on: env keyword arguments (pair, pairs_file, num_modules, ...)."""
+
+    pair: str
+    env_kwargs: dict[str, Any]
+
+
+def evaluation_tasks(
+    env_config: dict[str, Any],
+    *,
+    pairs: Sequence[str] | None = None,
+    pairs_file: str | None = None,
+    num_modules: int | None = None,
+    max_steps: int | None = None,
+) -> list[Task]:
+    """The pairs to run, each with its env's keyword arguments: the training env's settings
+    (``env_config``) with the pair, pairs file, module count and episode length replaced.
+
+    Without ``pairs``: every pair of ``pairs_file``; else the training pairs at the training
+    module count, or random pairs at another one.
+
+    Raises:
+        EvaluationError: If the env refuses the settings (an unknown pair, an invalid pairs
+            file, a module count the pairs do not have).
+    """
+    base = {k: v for k, v in env_config.items() if k not in ("render_mode", "num_envs")}
+    trained_modules = int(base.get("num_modules", 12))
+    if num_modules is not None:
+        base["num_modules"] = num_modules
+    if max_steps is not None:
+        base["max_steps"] = max_steps
+    if pairs_file is not None:
+        base["pairs_file"] = str(pairs_file)
+        if not pairs:
+            try:
+                pairs = list(freeform_reconfig.load_pairs_file(pairs_file))
+            except ValueError as error:
+                raise EvaluationError(_first_line(error)) from None
+    elif not pairs:
+        trained = base.get("pair")
+        if num_modules is not None and num_modules != trained_modules:
+            pairs = [freeform_reconfig.RANDOM_PAIR]
+        elif trained is None:
+            pairs = [freeform_reconfig.DEFAULT_PAIR if trained_modules == 12 else "random"]
+        else:
+            pairs = [trained] if isinstance(trained, str) else list(trained)
+    tasks = [Task(name, base | {"pair": name}) for name in pairs]
+    for task in tasks:  # the env's own checks, before any episode runs
+        make_env(task).close()
+    return tasks
+
+
+def make_env(task: Task, **extra):
+    """The parallel env of a task; the env's refusal is an `EvaluationError`."""
+    try:
+        return freeform_reconfig.parallel_env(**task.env_kwargs, **extra)
+    except (ValueError, TypeError) as error:
+        raise EvaluationError(_first_line(error)) from None
+
+
+def run_episode(env, policy: Callable, seed: int, *, on_step: Callable | None = None) -> dict:
+    """One episode from ``reset(seed=seed)``; returns the last step's ``episode_metrics``.
+    ``on_step(env)`` is called after the reset and after every step."""
+    observations, _ = env.reset(seed=seed)
+    if on_step is not None:
+        on_step(env)
+    metrics: dict = {}
+    while env.agents:
+        observations, _, _, _, infos = env.step(policy(observations))
+        if on_step is not None:
+            on_step(env)
+        metrics = next(iter(infos.values())).get("episode_metrics", metrics)
+    return metrics
+
+
+def final_configuration(env) -> dict[str, list[list[float]]]:
+    """The env's configuration and target as one pair of the pairs-file schema."""
+    return {
+        "start": env.configuration().to_list(),
+        "target": env.target_configuration().to_list(),
+    }
+
+
+def evaluate(
+    policy: Callable,
+    tasks: Sequence[Task],
+    *,
+    episodes: int,
+    seed: int = 0,
+    progress: bool | None = None,
+    check: Callable | None = None,
+) -> list[EpisodeRecord]:
+    """Runs ``episodes`` episodes of each task, seeds ``seed``, ``seed + 1``, ...
+
+    Args:
+        policy: Observation dict -> action dict (a `TrainedPolicy` or a floor policy).
+        tasks: From `evaluation_tasks`.
+        episodes: Episodes per task.
+        seed: The first episode's seed.
+        progress: Show a progress bar over episodes on stderr (None: when it is a terminal).
+        check: ``check(env, where)`` before a task's first episode (`TrainedPolicy.check_env`).
+    """
+    from tqdm import tqdm
+
+    records = []
+    with tqdm(
+        total=episodes * len(tasks), desc="evaluate", unit="episode", disable=_no_bar(progress)
+    ) as bar:
+        for task in tasks:
+            env = make_env(task)
+            if check is not None:
+                check(env, f"pair {task.pair!r} with {env.num_modules} modules")
+            for k in range(episodes):
+                metrics = run_episode(env, policy, seed + k)
+                records.append(
+                    EpisodeRecord(
+                        task.pair, env.num_modules, seed + k, metrics, final_configuration(env)
+                    )
+                )
+                bar.set_postfix_str(task.pair, refresh=False)
+                bar.update()
+            env.close()
+    return records
+
+
+def summarise(records: Sequence[EpisodeRecord], metrics=EPISODE_METRICS) -> dict[str, dict]:
+    """Per (pair, N) and over all episodes (``"all"``): each metric's mean and 95% CI
+    half-width, and the number of episodes."""
+    groups: dict[str, list[EpisodeRecord]] = {}
+    for record in records:
+        groups.setdefault(f"{record.pair}@{record.num_modules}", []).append(record)
+    if len(groups) > 1:
+        groups["all"] = list(records)
+    summary = {}
+    for name, group in groups.items():
+        entry: dict[str, Any] = {"episodes": len(group)}
+        for key in metrics:
+            mean, half_width = mean_and_ci(r.metrics[key] for r in group if key in r.metrics)
+            entry[key] = {"mean": mean, "ci95": half_width}
+        summary[name] = entry
+    return summary
+
+
+def format_table(summary: dict[str, dict], metrics=TABLE_METRICS) -> str:
+    """The summary as an aligned text table: mean ± 95% CI half-width per metric."""
+    headers = ["pair@N", "episodes", *(_SHORT_NAMES.get(m, m) for m in metrics)]
+    rows = [
+        [name, str(entry["episodes"])]
+        + [_mean_pm(entry[m]["mean"], entry[m]["ci95"], m) for m in metrics]
+        for name, entry in summary.items()
+    ]
+    widths = [max(len(row[i]) for row in [headers, *rows]) for i in range(len(headers))]
+    lines = ["  ".join(cell.rjust(width) for cell, width in zip(row, widths, strict=True))
+             for row in [headers, *rows]]  # fmt: skip
+    return "\n".join(lines)
+
+
+_SHORT_NAMES = {
+    "topological_congruence": "topo_congruence",
+    "reconfiguration_time": "time",
+    "collision_count": "collisions",
+    "loop_count": "loops",
+    "break_count": "breaks",
+}
+
+
+def _mean_pm(mean: float, half_width: float, metric: str) -> str:
+    digits = 1 if metric.endswith(("_count", "_time")) else 3
+    return f"{mean:.{digits}f}±{half_width:.{digits}f}"
+
+
+def _no_bar(progress: bool | None) -> bool | None:
+    return None if progress is None else not progress  # tqdm: None disables off a terminal
+
+
+def _first_line(error: BaseException) -> str:
+    lines = [line.strip() for line in str(error).splitlines() if line.strip()]
+    return lines[0] if lines else type(error).__name__
