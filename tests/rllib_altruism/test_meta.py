@@ -1,0 +1,211 @@
+"""The meta-optimisation of alpha: the meta step's checkpointed optimiser, the direction of its
+gradient through a real PPO update, alpha in the observation, and Tune's population loop.
+
+Every Ray run is tiny (4 robots, 20-step episodes, one epoch); conftest's `ray_session` starts
+Ray once for the test session.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+
+import numpy as np
+import pytest
+
+import rllib_altruism  # noqa: F401  (registers the env and the algorithms)
+from rllib_altruism import AltruismPPOConfig
+from rllib_altruism.callbacks import ALPHA_METRICS_KEY, global_return
+from rllib_altruism.meta import (
+    ALPHA_PERTURBATION_KEY,
+    GLOBAL_RETURN_METRIC,
+    OP_RESAMPLE,
+    OP_SCALE,
+    AlphaPerturbation,
+    MetaSettings,
+    perturbed_alpha,
+    run_population,
+)
+from rllib_altruism.rl_module import ALPHA_BUFFER
+
+NUM_ROBOTS = 4
+ENV_CONFIG = {"num_modules": NUM_ROBOTS, "max_steps": 20}
+BATCH = 100  # world steps per iteration
+
+
+def tiny_config(**training) -> AltruismPPOConfig:
+    return (
+        AltruismPPOConfig()
+        .environment("FreeformReconfig-v0", env_config=ENV_CONFIG)
+        .env_runners(num_env_runners=0)
+        .training(train_batch_size=BATCH, minibatch_size=BATCH, num_epochs=1, **training)
+        .debugging(seed=0)
+    )
+
+
+def learner_of(algo):
+    return algo.learner_group._learner
+
+
+def alpha_after_one_update(algo, episodes) -> np.ndarray:
+    """alpha after one learner update (PPO step + meta step) on a copy of `episodes`."""
+    algo.learner_group.update(
+        episodes=copy.deepcopy(episodes),
+        timesteps={},
+        num_epochs=1,
+        minibatch_size=BATCH * NUM_ROBOTS * 10,
+        shuffle_batch_per_epoch=False,
+    )
+    return algo.get_alpha()
+
+
+# ---- eq. (4) per episode ----
+
+
+class _Chunk:
+    def __init__(self, total, agent_ids=None):
+        self.total = total
+        if agent_ids is not None:
+            self.agent_ids = set(agent_ids)
+
+    def get_return(self):
+        return self.total
+
+
+def test_global_return_is_the_episode_return_per_robot_over_all_chunks():
+    robots = {"module_0", "module_1", "module_2", "module_3"}
+    assert global_return(_Chunk(6.0, robots), [_Chunk(2.0, robots)]) == pytest.approx(2.0)
+    # a vector slot's episode is one robot's: its return as it is
+    assert global_return(_Chunk(1.5), [_Chunk(0.5)]) == pytest.approx(2.0)
+
+
+# ---- item 3: the meta step's optimiser state travels with the learner's ----
+
+
+def test_restored_meta_step_continues_as_the_uninterrupted_run(ray_session, tmp_path):
+    config = tiny_config(meta_step=True, meta_lr=0.05, learn_from_done_rows=True)
+    algo = config.build_algo()
+    try:
+        algo.train()  # one meta step: Adam now has moments
+        algo.save_to_path(tmp_path / "checkpoint")
+        episodes = algo.env_runner.sample(num_timesteps=BATCH * NUM_ROBOTS, random_actions=False)
+        before = algo.get_alpha()
+        uninterrupted = alpha_after_one_update(algo, episodes)
+    finally:
+        algo.stop()
+    assert not np.allclose(uninterrupted, before, atol=1e-4), "the meta step did not move alpha"
+
+    restored = config.build_algo()
+    try:
+        restored.restore_from_path(tmp_path / "checkpoint")
+        np.testing.assert_allclose(restored.get_alpha(), before, atol=1e-7)
+        np.testing.assert_allclose(
+            alpha_after_one_update(restored, episodes), uninterrupted, atol=1e-6
+        )
+        # The moments matter: the same step from a fresh optimiser lands elsewhere.
+        restored.restore_from_path(tmp_path / "checkpoint")
+        learner_of(restored)._meta_optimisers.clear()
+        fresh = alpha_after_one_update(restored, episodes)
+    finally:
+        restored.stop()
+    assert np.abs(fresh - uninterrupted).max() > 1e-4
+
+
+# ---- the population: one exploit through Tune's PBT ----
+
+
+def checkpoint_weights(checkpoint_path, module_id) -> dict:
+    from ray.rllib.core.rl_module.rl_module import RLModule
+
+    path = os.path.join(checkpoint_path, "learner_group", "learner", "rl_module", module_id)
+    return {k: v.detach().clone() for k, v in RLModule.from_checkpoint(path).state_dict().items()}
+
+
+def test_perturbed_alpha_scales_or_resamples_each_robot_and_clips():
+    ops = [[OP_SCALE, 2.0], [OP_RESAMPLE, 0.3], [OP_SCALE, 0.5], [OP_SCALE, 3.0]]
+    new = perturbed_alpha([0.2, 0.9, -0.4, -0.5], ops, (-0.6, 0.6))
+    np.testing.assert_allclose(new, [0.4, 0.3, -0.2, -0.6], atol=1e-7)
+    with pytest.raises(ValueError, match="3 perturbation ops for 4 robots"):
+        perturbed_alpha([0.0] * 4, ops[:3], (-0.6, 0.6))
+
+
+def test_explore_draws_one_op_per_robot_inside_the_bounds():
+    explore = AlphaPerturbation(resample_probability=0.5, perturbation_factors=[1.5], seed=3)
+    config = explore({"env_config": {"num_modules": 50}, "alpha_bounds": [-0.2, 0.4]})
+    ops = config[ALPHA_PERTURBATION_KEY]["ops"]
+    assert len(ops) == 50
+    assert {op for op, _ in ops} == {OP_SCALE, OP_RESAMPLE}
+    assert all(value == 1.5 for op, value in ops if op == OP_SCALE)
+    assert all(-0.2 <= value <= 0.4 for op, value in ops if op == OP_RESAMPLE)
+    again = explore({"env_config": {"num_modules": 50}, "alpha_bounds": [-0.2, 0.4]})
+    assert again[ALPHA_PERTURBATION_KEY]["id"] != config[ALPHA_PERTURBATION_KEY]["id"]
+
+
+def alpha_column(frame, iteration):
+    row = frame[frame["training_iteration"] == iteration]
+    columns = [f"env_runners/{ALPHA_METRICS_KEY}/robot_{i}" for i in range(NUM_ROBOTS)]
+    return row[columns].to_numpy(dtype=np.float64)[0]
+
+
+def test_two_trials_through_one_perturbation(ray_session, tmp_path):
+    bounds = (-0.5, 0.5)
+    config = tiny_config(lr=1e-9, alpha_bounds=bounds, initial_alpha=0.0)
+    settings = MetaSettings(
+        population_size=2,
+        perturbation_interval=1,
+        quantile_fraction=0.5,
+        resample_probability=0.5,
+        perturbation_factors=[4.0],  # most scaled alphas leave the bounds: clipped
+        initial_alphas="uniform",
+        seed=7,
+    )
+    results = run_population(
+        config,
+        settings,
+        name="pbt",
+        stop={"training_iteration": 2},
+        storage_path=str(tmp_path),
+        checkpoint_config={"checkpoint_frequency": 1, "checkpoint_at_end": True},
+    )
+    assert not results.errors, results.errors
+    by_role = {}
+    for result in results:
+        role = "exploiter" if result.config[ALPHA_PERTURBATION_KEY] else "exploited"
+        by_role[role] = result
+    assert set(by_role) == {"exploiter", "exploited"}, "PBT exploited no trial"
+    exploiter, exploited = by_role["exploiter"], by_role["exploited"]
+    frames = {role: result.metrics_dataframe for role, result in by_role.items()}
+    assert GLOBAL_RETURN_METRIC in frames["exploited"].columns
+
+    # The exploiter continued from the better trial's alphas, perturbed once and clipped.
+    ops = exploiter.config[ALPHA_PERTURBATION_KEY]["ops"]
+    expected = perturbed_alpha(alpha_column(frames["exploited"], 1), ops, bounds)
+    np.testing.assert_allclose(alpha_column(frames["exploiter"], 2), expected, atol=1e-6)
+    assert not np.allclose(alpha_column(frames["exploiter"], 1), expected, atol=1e-3)
+    for frame in frames.values():
+        alphas = np.stack([alpha_column(frame, i) for i in frame["training_iteration"]])
+        assert np.all((alphas >= bounds[0] - 1e-7) & (alphas <= bounds[1] + 1e-7))
+
+    # ... and from its weights (lr ~ 0: one more iteration leaves them where they were).
+    module_id = config.module_id
+    ours = checkpoint_weights(exploiter.checkpoint.path, module_id)
+    theirs_path = [c.path for c, m in exploited.best_checkpoints if m["training_iteration"] == 1][0]
+    theirs = checkpoint_weights(theirs_path, module_id)
+    # the perturbed alphas are in the module state of the exploiter's checkpoint
+    np.testing.assert_allclose(ours[ALPHA_BUFFER].numpy(), expected, atol=1e-6)
+    for key, value in theirs.items():
+        if key == ALPHA_BUFFER:
+            continue
+        np.testing.assert_allclose(ours[key].numpy(), value.numpy(), atol=1e-5, err_msg=key)
+    # The test can tell the members apart: the exploiter's own start (its seed) differs.
+    (own_seed,) = {0, 1} - {exploited.config["seed"]}
+    own_start = config.copy().debugging(seed=own_seed).build_algo()
+    try:
+        own_weights = learner_of(own_start).module[module_id].state_dict()
+    finally:
+        own_start.stop()
+    assert any(
+        not np.allclose(own_weights[key].numpy(), value.numpy(), atol=1e-3)
+        for key, value in theirs.items()
+        if key != ALPHA_BUFFER
+    ), "the two members started from the same weights"
