@@ -12,10 +12,12 @@ import os
 
 import numpy as np
 import pytest
+import torch
 
 import rllib_altruism  # noqa: F401  (registers the env and the algorithms)
 from rllib_altruism import AltruismPPOConfig
 from rllib_altruism.callbacks import ALPHA_METRICS_KEY, global_return
+from rllib_altruism.connectors.columns import GLOBAL_ADVANTAGES, ROBOT_INDEX
 from rllib_altruism.meta import (
     ALPHA_PERTURBATION_KEY,
     GLOBAL_RETURN_METRIC,
@@ -27,6 +29,7 @@ from rllib_altruism.meta import (
     run_population,
 )
 from rllib_altruism.rl_module import ALPHA_BUFFER
+from rllib_altruism.torch.learner import NeighbourPPOTorchLearner
 
 NUM_ROBOTS = 4
 ENV_CONFIG = {"num_modules": NUM_ROBOTS, "max_steps": 20}
@@ -209,3 +212,115 @@ def test_two_trials_through_one_perturbation(ray_session, tmp_path):
         for key, value in theirs.items()
         if key != ALPHA_BUFFER
     ), "the two members started from the same weights"
+
+
+# ---- the meta step's direction: finite differences through one real PPO step ----
+
+
+def captured_meta_inputs(algo):
+    """One real train iteration; returns (module_id, module, batch, parameters before the PPO
+    update) as the learner's meta step received them (the meta step itself is not run)."""
+    learner = learner_of(algo)
+    captured = {}
+
+    def capture(module_id, module, batch):
+        captured.update(
+            module_id=module_id,
+            batch={k: v for k, v in batch.items() if isinstance(v, torch.Tensor)},
+            before=[p.detach().clone() for p in learner._parameters_before_update[module_id]],
+        )
+
+    learner._meta_step_for_module = capture
+    algo.train()
+    del learner._meta_step_for_module
+    return captured
+
+
+def test_meta_gradient_matches_finite_differences_through_a_ppo_step(ray_session):
+    """J_G(theta'(alpha)), theta' one gradient step of the real PPO loss on the real batch:
+    its finite-difference derivative in each alpha_i is eta times the meta step's gradient,
+    and the meta step moves each alpha_i the way J_G rises (a flipped `maximize` fails)."""
+    from ray.rllib.core.columns import Columns
+    from ray.rllib.evaluation.postprocessing import Postprocessing
+
+    from rllib_altruism.mixing import MIX_ALTRUISM
+    from rllib_altruism.torch.learner import _standardised, _valid_rows
+
+    algo = tiny_config(meta_step=True, initial_alpha=0.3).build_algo()
+    try:
+        learner = learner_of(algo)
+        captured = captured_meta_inputs(algo)
+        module_id, before = captured["module_id"], captured["before"]
+        module = learner.module[module_id].unwrapped().double()
+        batch = {
+            k: v.double() if v.is_floating_point() else v for k, v in captured["batch"].items()
+        }
+        before = [p.double() for p in before]
+        module_config = learner.config.get_config_for_module(module_id)
+        valid = _valid_rows(batch)
+        parameters = list(module.parameters())
+        eta, clip = 0.05, module_config.clip_param
+
+        def set_parameters(values):
+            with torch.no_grad():
+                for parameter, value in zip(parameters, values, strict=True):
+                    parameter.copy_(value)
+
+        def ppo_step(alpha):
+            """theta' = theta - eta * grad(PPO loss) with the advantages of `alpha`."""
+            set_parameters(before)
+            alpha = torch.as_tensor(alpha, dtype=torch.float64)
+            mixed = NeighbourPPOTorchLearner._mixed_advantage(MIX_ALTRUISM, alpha, batch)
+            step_batch = dict(batch)
+            step_batch[Postprocessing.ADVANTAGES] = _standardised(mixed, valid)
+            loss = learner.compute_loss_for_module(
+                module_id=module_id,
+                config=module_config,
+                batch=step_batch,
+                fwd_out=module.forward_train(step_batch),
+            )
+            grads = torch.autograd.grad(loss, parameters, allow_unused=True)
+            return [
+                p.detach() - eta * (torch.zeros_like(p) if g is None else g)
+                for p, g in zip(parameters, grads, strict=True)
+            ]
+
+        def global_surrogate(theta):
+            set_parameters(theta)
+            with torch.no_grad():
+                ratio = torch.exp(module.action_log_probs(batch) - batch[Columns.ACTION_LOGP])
+                adv = batch[GLOBAL_ADVANTAGES]
+                surrogate = torch.min(ratio * adv, torch.clamp(ratio, 1 - clip, 1 + clip) * adv)
+                return float(surrogate[valid].mean())
+
+        alpha = module.get_alpha().astype(np.float64)
+        robots = np.unique(batch[ROBOT_INDEX][valid].numpy())
+        step = 1e-4
+        finite_differences = np.zeros_like(alpha)
+        for robot in robots:
+            up, down = alpha.copy(), alpha.copy()
+            up[robot] += step
+            down[robot] -= step
+            finite_differences[robot] = (
+                global_surrogate(ppo_step(up)) - global_surrogate(ppo_step(down))
+            ) / (2 * step)
+
+        # The learner's meta step from theta' (alpha as it was).
+        set_parameters(ppo_step(alpha))
+        learner._parameters_before_update = {module_id: before}
+        learner._meta_optimisers.clear()
+        learner._meta_step_for_module(module_id, module, batch)
+        meta_parameter, _ = learner._meta_optimisers[module_id]
+        gradient = meta_parameter.grad.detach().numpy()
+        moved = module.get_alpha() - alpha
+    finally:
+        algo.stop()
+
+    assert np.abs(finite_differences).max() > 1e-6, "alpha does not change J_G: no test"
+    np.testing.assert_allclose(gradient * eta, finite_differences, rtol=0.02, atol=1e-7)
+    clear = np.abs(finite_differences) > 0.05 * np.abs(finite_differences).max()
+    assert clear.any()
+    assert np.all(np.sign(moved[clear]) == np.sign(finite_differences[clear])), (
+        moved,
+        finite_differences,
+    )
