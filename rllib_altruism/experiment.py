@@ -387,7 +387,7 @@ class _Checker:
         if not isinstance(raw, dict):
             fault = f"an experiment must be a mapping with a 'run' key, got {_describe(raw)}"
             raise self.fail((name,), fault)
-        for key in set(raw) & set(RENAMED_ENTRY_KEYS):
+        for key in filter(RENAMED_ENTRY_KEYS.__contains__, raw):  # the first in file order
             fault = f"is no longer an experiment key; use {RENAMED_ENTRY_KEYS[key]}"
             raise self.fail((name, key), fault)
         given = {"stop": self.overrides.stop, "num_samples": self.overrides.num_samples,
@@ -395,7 +395,10 @@ class _Checker:
         raw = raw | {key: value for key, value in given.items() if value is not None}
         entry = self.validate((name,), ExperimentEntry, raw, grid=False)
         checkpoint = self.validate(
-            (name, "checkpoint_config"), CheckpointSettings, entry.checkpoint_config or {}, False
+            (name, "checkpoint_config"),
+            CheckpointSettings,
+            entry.checkpoint_config or {},
+            grid=False,
         )
         default_config = self.algorithm(name, entry.run).get_default_config()
         config = deep_merge(raw.get("config") or {}, self.overrides.config or {})
@@ -557,6 +560,10 @@ class _Checker:
                 try:
                     algorithm_config.validate()
                 except Exception as error:  # noqa: BLE001 -- any refusal by RLlib is a fault
+                    # validate() judges the whole config; a message that names one of the
+                    # file's keys (RLlib quotes them: "Invalid `lr`") is about that key.
+                    named = [key for key in point if f"`{key}`" in str(error)]
+                    where = where or (tuple(named) if len(named) == 1 else ())
                     raise self.fail(
                         path + where, f"RLlib refuses it: {_first_line(error)}"
                     ) from None

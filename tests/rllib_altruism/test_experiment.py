@@ -284,11 +284,10 @@ def test_config_value_rllib_or_the_file_format_refuses_names_the_key(
     assert_one_line_fault(capsys, path, f"{path}:9:", expected)
 
 
-def test_config_value_rllib_validate_refuses_is_passed_on(tmp_path, capsys):
-    # validate() judges the whole config; its message names the setting.
+def test_config_value_rllib_validate_refuses_is_passed_on_at_the_key_it_names(tmp_path, capsys):
     path = write(tmp_path, TINY_PPO + "    lr: fast\n")
     assert_one_line_fault(
-        capsys, path, f"{path}:5:", "tiny.config: RLlib refuses it: Invalid `lr` (fast)"
+        capsys, path, f"{path}:9:", "tiny.config.lr: RLlib refuses it: Invalid `lr` (fast)"
     )
 
 
