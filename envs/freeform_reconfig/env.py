@@ -33,8 +33,9 @@ Actions
     lets others move. The separate ``go`` gate makes holding still as easy to choose (and to
     explore) as moving. Done modules hold still whatever their action; an agent missing from
     the action dict holds still. Values outside [-1, 1] are clipped, as Box users expect;
-    NaN, inf or a wrong shape raise a ``ValueError`` naming the agent, and the world is left
-    unchanged.
+    NaN, inf (an int beyond float range too), a wrong shape or a value that is no real number
+    (a string, even ``"1"``; a complex number) raise a ``ValueError`` naming the agent, and
+    the world is left unchanged.
 
 Rewards
     Eq. (1): ``R_i = c_p R_top + c_q R_geo - c_t`` (``topology_coef``, ``geometry_coef``,
@@ -83,11 +84,13 @@ Termination
     end) is the rigid-motion invariant :func:`freeform_reconfig.congruence`.
 
 Arguments
-    ``num_modules`` (12), ``pair`` (a library name, a list of names sampled per episode, or
-    ``"random"``; default ``"line_to_L"`` for 12 modules, ``"random"`` otherwise),
+    ``num_modules`` (12, at most ``MAX_MODULES`` = 1024), ``pair`` (a library name, a list of
+    names sampled per episode, or ``"random"``; default ``"line_to_L"`` for 12 modules,
+    ``"random"`` otherwise),
     ``pairs_file`` (JSON/YAML pairs, see ``PAIR_FILE_SCHEMA``; ``pair`` then names pairs of
     that file, default all), ``max_steps`` (200), ``topology_coef`` (1.0), ``geometry_coef``
-    (1.0), ``time_penalty`` (0.01), ``sensing_radius`` (3.0), ``max_neighbours`` (6),
+    (1.0), ``time_penalty`` (0.01) (each at most ``MAX_REWARD_COEFFICIENT`` = 1e6),
+    ``sensing_radius`` (3.0), ``max_neighbours`` (6),
     ``neighbour_radius`` (0.0: bonded only), ``termination`` ("distributed"),
     ``congruence_threshold`` (1.0), ``slot_tolerance`` (0.25), ``reassign_slots`` (True),
     ``render_mode`` (None, "human",
@@ -154,6 +157,8 @@ class FreeformReconfigEnv(ParallelEnv):
         render_mode: str | None = None,
     ):
         _require_int("num_modules", num_modules, minimum=2)
+        if num_modules > MAX_MODULES:
+            raise ValueError(f"num_modules must be at most {MAX_MODULES}, got {num_modules!r}")
         _require_int("max_steps", max_steps, minimum=1)
         _require_int("max_neighbours", max_neighbours, minimum=1, maximum=MAX_NEIGHBOURS)
         for name, value in [
@@ -163,6 +168,15 @@ class FreeformReconfigEnv(ParallelEnv):
             ("neighbour_radius", neighbour_radius),
         ]:
             _require_number(name, value, positive=False)
+        for name, value in [
+            ("topology_coef", topology_coef),
+            ("geometry_coef", geometry_coef),
+            ("time_penalty", time_penalty),
+        ]:
+            if value > MAX_REWARD_COEFFICIENT:
+                raise ValueError(
+                    f"{name} must be at most {MAX_REWARD_COEFFICIENT:g}, got {value!r}"
+                )
         _require_number("sensing_radius", sensing_radius, positive=True)
         _require_number("slot_tolerance", slot_tolerance, positive=True)
         _require_number("congruence_threshold", congruence_threshold, positive=True)
@@ -357,8 +371,12 @@ class FreeformReconfigEnv(ParallelEnv):
         commands = np.zeros((self.num_modules, ACTION_SIZE))
         try:
             indices = [self._index[agent] for agent in actions]
-            values = np.array(list(actions.values()), dtype=np.float64)
-            well_formed = values.shape == (len(indices), ACTION_SIZE) and np.isfinite(values).all()
+            values = np.array(list(actions.values()))  # no dtype: it would parse "1" as 1.0
+            well_formed = (
+                values.dtype.kind in REAL_KINDS
+                and values.shape == (len(indices), ACTION_SIZE)
+                and np.isfinite(values).all()
+            )
         except (KeyError, TypeError, ValueError):
             well_formed = False
         if well_formed:  # the hot path: one array, one check
@@ -525,11 +543,44 @@ def reassign_free_slots(positions: np.ndarray, slots: np.ndarray, assignment: np
     return new
 
 
-def _checked_action(agent, action) -> np.ndarray:
+# numpy dtype kinds of real numbers: bool, signed and unsigned int, float (as a Box contains)
+REAL_KINDS = "biuf"
+
+
+def real_array(value) -> np.ndarray | None:
+    """``value`` as a float64 array when it holds real numbers only, else None.
+
+    Real: bool, int and float (numpy or Python). ``np.asarray(value, dtype=float)`` alone
+    would parse the string "1" as 1.0, drop an imaginary part with a warning, and raise
+    ``OverflowError`` for a Python int beyond float range: such an int becomes +-inf here
+    (not finite, as the env's number arguments read it), strings and complex numbers are no
+    numbers.
+    """
     try:
-        value = np.asarray(action, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise ValueError(f"action of {agent!r} is not numeric: {action!r}") from None
+        raw = np.asarray(value)
+    except (TypeError, ValueError, OverflowError):  # ragged nesting, odd objects
+        return None
+    if raw.dtype.kind in REAL_KINDS:
+        return raw.astype(np.float64)
+    # an object array: Python ints beyond int64 (or None, str, ... beside numbers)
+    if raw.dtype.kind != "O" or not all(
+        isinstance(x, (int, float, np.integer, np.floating)) for x in raw.flat
+    ):
+        return None
+    return np.array([_float_or_infinity(x) for x in raw.flat]).reshape(raw.shape)
+
+
+def _float_or_infinity(number) -> float:
+    try:
+        return float(number)
+    except OverflowError:
+        return float("inf") if number > 0 else float("-inf")
+
+
+def _checked_action(agent, action) -> np.ndarray:
+    value = real_array(action)
+    if value is None:
+        raise ValueError(f"action of {agent!r} is not numeric: {action!r}")
     if value.shape != (ACTION_SIZE,):
         raise ValueError(
             f"action of {agent!r} must have shape ({ACTION_SIZE},), got shape {value.shape}: "
@@ -646,6 +697,13 @@ def _resolve_pairs(num_modules, pair, pairs_file):
 # no more than ~1000 modules fit within even a 15-diameter sensing radius (by area), so a
 # larger value can only be padding or a typo (1e9 would ask for tens of gigabytes).
 MAX_NEIGHBOURS = 1024
+# Largest num_modules: reset places the target among N^2 candidate offsets (and a random pair
+# of 1024 modules already takes a minute to set up on the project's 2-core machine), so 10**9,
+# a typo, would exhaust memory instead of failing.
+MAX_MODULES = 1024
+# Largest reward coefficient: each term of eq. (1) is of order 1 per step, so a larger weight
+# is a slip, and near float's limit (1e308) the rewards and their means overflow to inf.
+MAX_REWARD_COEFFICIENT = 1e6
 
 
 def _require_int(name: str, value, *, minimum: int, maximum: int | None = None) -> None:

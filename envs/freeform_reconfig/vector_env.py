@@ -50,6 +50,7 @@ from .env import (
     _require_int,
     episode_metrics,
     holds_nearest_free_slots,
+    real_array,
 )
 from .observations import observe
 from .rewards import mean_field_rewards, module_rewards, target_bond_share
@@ -201,12 +202,12 @@ class FreeformReconfigVectorEnv(VectorEnv):
 
     def _validated_actions(self, actions) -> np.ndarray:
         """(B, N, 3) clipped actions with the velocity's norm capped at 1, as the parallel env."""
-        try:
-            commands = np.array(actions, dtype=np.float64)
-        except (TypeError, ValueError):
+        commands = real_array(actions)  # a float64 copy: clipped in place below
+        if commands is None:
             raise ValueError(
-                f"actions must be a numeric array of shape ({self.num_envs}, {ACTION_SIZE})"
-            ) from None
+                f"actions must be a numeric array of shape ({self.num_envs}, {ACTION_SIZE}), "
+                f"got {type(actions).__name__} {_short_repr(actions)}"
+            )
         if commands.shape != (self.num_envs, ACTION_SIZE):
             raise ValueError(
                 f"actions must have shape ({self.num_envs}, {ACTION_SIZE}) (slots x action), "
@@ -348,6 +349,11 @@ class FreeformReconfigVectorEnv(VectorEnv):
 
     def close(self, **kwargs):
         pass
+
+
+def _short_repr(value, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def vector_env(num_worlds: int = 1, **env_kwargs) -> FreeformReconfigVectorEnv:
