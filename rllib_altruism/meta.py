@@ -50,16 +50,15 @@ example ``tuned_examples/altruism_ppo/line_to_L_meta.yaml``.
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import os
 import uuid
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field
 from ray.rllib.utils.annotations import override
 
 from rllib_altruism.altruism_ppo import (
@@ -67,14 +66,7 @@ from rllib_altruism.altruism_ppo import (
     AltruismPPO,
     AltruismPPOConfig,
 )
-from rllib_altruism.callbacks import (
-    ALPHA_MEAN,
-    ALPHA_METRICS_KEY,
-    ALPHA_STD,
-    CONFLICT_RATE,
-    CONGRUENCE,
-    GLOBAL_RETURN,
-)
+from rllib_altruism.callbacks import ALPHA_MEAN, ALPHA_METRICS_KEY, ALPHA_STD, GLOBAL_RETURN
 from rllib_altruism.rl_module import DEFAULT_NUM_ROBOTS
 
 # ---- metric keys (Tune's flattened result keys) ----
@@ -82,17 +74,6 @@ ENV_RUNNER_RESULTS = "env_runners"
 GLOBAL_RETURN_METRIC = f"{ENV_RUNNER_RESULTS}/{GLOBAL_RETURN}"
 ALPHA_MEAN_METRIC = f"{ENV_RUNNER_RESULTS}/{ALPHA_METRICS_KEY}/{ALPHA_MEAN}"
 ALPHA_STD_METRIC = f"{ENV_RUNNER_RESULTS}/{ALPHA_METRICS_KEY}/{ALPHA_STD}"
-# What the progress table shows per trial (result key -> column title).
-PROGRESS_COLUMNS = {
-    "training_iteration": "iter",
-    f"{ENV_RUNNER_RESULTS}/num_env_steps_sampled_lifetime": "env steps",
-    f"{ENV_RUNNER_RESULTS}/{CONGRUENCE}": "congruence",
-    f"{ENV_RUNNER_RESULTS}/{CONFLICT_RATE}": "conflict rate",
-    GLOBAL_RETURN_METRIC: "global return",
-    ALPHA_MEAN_METRIC: "alpha mean",
-    ALPHA_STD_METRIC: "alpha std",
-}
-
 # ---- the perturbation instruction (a config key of PopulationAltruismPPOConfig) ----
 ALPHA_PERTURBATION_KEY = "alpha_perturbation"
 OP_SCALE = "scale"
@@ -144,20 +125,15 @@ class MetaSettings(BaseModel):
     burn_in_period: int = Field(0, ge=0)
     quantile_fraction: float = Field(DEFAULT_QUANTILE_FRACTION, gt=0, le=0.5)
     resample_probability: float = Field(DEFAULT_RESAMPLE_PROBABILITY, ge=0, le=1)
-    perturbation_factors: list[float] = Field(list(DEFAULT_PERTURBATION_FACTORS), min_length=1)
+    perturbation_factors: list[Annotated[float, Field(gt=0)]] = Field(
+        list(DEFAULT_PERTURBATION_FACTORS), min_length=1
+    )
     metric: str = GLOBAL_RETURN_METRIC
     mode: Literal["max", "min"] = "max"
     meta_step: bool = False
     initial_alphas: Literal["config", "uniform"] = "config"
     synch: bool = True
     seed: int = 0
-
-    @field_validator("perturbation_factors")
-    @classmethod
-    def _positive_factors(cls, factors: list[float]) -> list[float]:
-        if any(not factor > 0 for factor in factors):
-            raise ValueError(f"every perturbation factor must be > 0, got {factors}")
-        return factors
 
 
 # ---------------------------------------------------------------------------------------------
@@ -349,6 +325,8 @@ def build_tuner(
     """
     from ray import tune
 
+    from rllib_altruism.progress import TUNE_VERBOSITY
+
     if isinstance(config, AltruismPPOConfig):
         config = config.to_dict()
     return tune.Tuner(
@@ -367,21 +345,26 @@ def build_tuner(
             checkpoint_config=tune.CheckpointConfig(**dict(checkpoint_config or {})),
             failure_config=tune.FailureConfig(max_failures=max_failures),
             progress_reporter=progress_reporter(settings.metric),
+            verbose=TUNE_VERBOSITY,
         ),
     )
 
 
 def progress_reporter(metric: str = GLOBAL_RETURN_METRIC):
-    """Tune's table with what a user of the population watches (`PROGRESS_COLUMNS`)."""
+    """``train file``'s progress table (`rllib_altruism.progress`) plus what a population
+    is watched for: global return (the ranking metric), alpha std, and each member's seed."""
     from ray.tune import CLIReporter
 
-    columns = dict(PROGRESS_COLUMNS)
+    from rllib_altruism.progress import REPORT_EVERY_S, progress_columns
+
+    columns = progress_columns("AltruismPPO")
+    columns[GLOBAL_RETURN_METRIC] = "global return"
+    columns[ALPHA_STD_METRIC] = "alpha std"
     columns.setdefault(metric, metric)
     return CLIReporter(
         metric_columns=columns,
         parameter_columns={"seed": "seed"},
-        max_report_frequency=30,
-        sort_by_metric=False,
+        max_report_frequency=REPORT_EVERY_S,
     )
 
 
@@ -391,23 +374,11 @@ def run_population(config, settings: MetaSettings, **kwargs):
     Returns:
         Tune's ResultGrid.
     """
+    from rllib_altruism.progress import tune_reporter_output
+
     tuner = build_tuner(config, settings, **kwargs)
-    with _tune_progress_table():
+    with tune_reporter_output():
         return tuner.fit()
-
-
-@contextlib.contextmanager
-def _tune_progress_table():
-    # Tune 2.60's default output ignores a ProgressReporter; its classic table shows the
-    # `PROGRESS_COLUMNS`. A user's own RAY_AIR_NEW_OUTPUT wins.
-    key, previous = "RAY_AIR_NEW_OUTPUT", os.environ.get("RAY_AIR_NEW_OUTPUT")
-    if previous is None:
-        os.environ[key] = "0"
-    try:
-        yield
-    finally:
-        if previous is None:
-            os.environ.pop(key, None)
 
 
 @dataclass
@@ -430,3 +401,73 @@ class MetaExperiment:
             max_failures=experiment.max_failures,
             time_budget_s=experiment.time_budget_s,
         )
+
+    def to_file_entry(self) -> dict[str, Any]:
+        """This entry as it would be written in a meta file (what ``--dry-run`` prints)."""
+        return self.experiment.to_file_entry() | {META_KEY: self.settings.model_dump(mode="json")}
+
+
+# ---------------------------------------------------------------------------------------------
+# The meta file: `train file`'s format plus a meta: block per entry
+# ---------------------------------------------------------------------------------------------
+
+META_KEY = "meta"
+# The algorithm whose per-robot alphas the population perturbs.
+META_ALGORITHM = "AltruismPPO"
+
+
+def load_meta_file(path: str | os.PathLike, overrides=None) -> list[MetaExperiment]:
+    """Reads and checks every entry of a meta file; starts no Ray.
+
+    A meta file is an experiment file (`rllib_altruism.experiment`) whose entries run
+    AltruismPPO and may hold a ``meta:`` block (`MetaSettings`; absent: the defaults). The
+    block replaces ``num_samples`` (the population is ``meta.population_size``). Faults are
+    the checker's: one line naming the file, the line and the key path.
+
+    Args:
+        path: The YAML file.
+        overrides: `rllib_altruism.experiment.Overrides` from the command line.
+
+    Raises:
+        ExperimentFileError: On the first fault found.
+    """
+    from rllib_altruism import experiment as checks
+
+    source = os.fspath(path)
+    try:
+        with open(source, encoding="utf-8") as stream:
+            text = stream.read()
+    except FileNotFoundError:
+        raise checks.ExperimentFileError(source, None, "no such file") from None
+    except IsADirectoryError:
+        raise checks.ExperimentFileError(source, None, "is a directory, not a meta file") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise checks.ExperimentFileError(source, None, f"cannot be read: {error}") from None
+    # The checker's own reading (duplicate keys refused, lines of every key) and its checks,
+    # so a meta file's faults read exactly like a train file's.
+    document, lines = checks._parse_yaml(source, text)
+    if not document or not isinstance(document, dict):
+        fault = "holds no experiment" if not document else "must map experiment names to entries"
+        raise checks.ExperimentFileError(source, None, fault, line=1)
+    checker = checks._Checker(source, lines, overrides or checks.Overrides())
+    entries = []
+    for name, raw in document.items():
+        raw_meta = raw.get(META_KEY) if isinstance(raw, dict) else None
+        if isinstance(raw, dict):
+            raw = {key: value for key, value in raw.items() if key != META_KEY}
+            if raw.get("run") not in (None, META_ALGORITHM):
+                fault = (
+                    f"a meta experiment perturbs AltruismPPO's per-robot alphas: run must be "
+                    f"{META_ALGORITHM!r}, got {raw['run']!r}"
+                )
+                raise checker.fail((name, "run"), fault)
+            if "num_samples" in raw:
+                raise checker.fail(
+                    (name, "num_samples"),
+                    "a meta experiment's population is meta.population_size; remove num_samples",
+                )
+        if raw_meta is not None and not isinstance(raw_meta, dict):
+            raise checker.fail((name, META_KEY), f"expected a mapping, got {raw_meta!r}")
+        settings = checker.validate((name, META_KEY), MetaSettings, raw_meta or {}, grid=False)
+        entries.append(MetaExperiment(checker.experiment(name, raw), settings))
+    return entries
