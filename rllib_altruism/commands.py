@@ -26,6 +26,7 @@ def register(commands) -> None:
     """Adds ``evaluate``, ``render`` and ``compare`` to the CLI's subparsers action."""
     _add_evaluate(commands)
     _add_render(commands)
+    _add_compare(commands)
 
 
 # ---------------------------------------------------------------------------------------------
