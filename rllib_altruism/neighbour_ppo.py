@@ -154,6 +154,10 @@ class NeighbourPPOConfig(PPOConfig):
         self.done_row_keep_share = DEFAULT_DONE_ROW_KEEP_SHARE
 
         self.vector_sampling = self.default_vector_sampling
+        # The env clips out-of-range actions itself (freeform_reconfig's action space is
+        # Box(-1, 1), where RLlib's unsquash would be a clip): RLlib's per-slot unsquash
+        # cost a quarter of a vector sample() call and changes nothing the env does.
+        self.normalize_actions = False
         # The env's episode metrics and alpha / LCF in every result (replace to log other
         # things; chain `NeighbourPPOMetricsCallback` in a list to keep them).
         self.callbacks(NeighbourPPOMetricsCallback)

@@ -93,6 +93,9 @@ class NeighbourPPOTorchLearner(NeighbourPPOLearner, PPOTorchLearner):
     @override(PPOTorchLearner)
     def build(self) -> None:
         super().build()
+        # Torch's default is a thread per core; a learner of small matrices that takes both
+        # cores of a small machine spins against its EnvRunners (and the other trials).
+        torch.set_num_threads(learner_threads(self.config))
         self._parameters_before_update: dict[str, list] = {}
         self._meta_optimisers: dict[str, tuple[Any, Any]] = {}
 
@@ -318,6 +321,12 @@ class NeighbourPPOTorchLearner(NeighbourPPOLearner, PPOTorchLearner):
         noise = (batch[LCF_RADIANS] / _HALF_PI - mean.detach()) / std.detach()
         lcf_rad = (mean + std * noise) * _HALF_PI
         return mix_advantages(mix, own, neighbour, lcf_rad=lcf_rad)
+
+
+def learner_threads(config: Any) -> int:
+    """Torch threads for a learner: the CPUs it was given (RLlib's "auto" means 1)."""
+    cpus = config.num_cpus_per_learner
+    return max(1, int(cpus)) if isinstance(cpus, (int, float)) else 1
 
 
 def _standardised(advantages: Any, valid: Any) -> Any:

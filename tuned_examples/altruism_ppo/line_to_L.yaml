@@ -19,6 +19,7 @@ altruism_ppo_line_to_L:
       pair: line_to_L
       max_steps: 120                  # the farthest module arrives well within 120 steps
     num_env_runners: 1                # one CPU samples, the other learns
+    num_envs_per_env_runner: 20       # worlds stepped together (vector env): one 200-step call
     train_batch_size_per_learner: 4000  # env steps per iteration (x 12 modules = rows)
     minibatch_size: 2000
     num_epochs: 6

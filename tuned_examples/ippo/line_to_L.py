@@ -19,7 +19,7 @@ config = (
         "FreeformReconfig-v0",
         env_config={"num_modules": 12, "pair": "line_to_L", "max_steps": 120},
     )
-    .env_runners(num_env_runners=1)
+    .env_runners(num_env_runners=1, num_envs_per_env_runner=20)
     .training(
         train_batch_size_per_learner=4000,
         minibatch_size=2000,
