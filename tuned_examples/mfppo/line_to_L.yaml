@@ -18,6 +18,8 @@ mfppo_line_to_L:
       pair: line_to_L
       max_steps: 120                  # the farthest module arrives well within 120 steps
     num_env_runners: 1                # one CPU samples, the other learns
+    # MFPPO samples through the MultiAgentEnv (its critic reads the neighbours): one world per
+    # EnvRunner keeps RLlib's MultiAgentEnvRunner calls short
     train_batch_size_per_learner: 4000  # env steps per iteration (x 12 modules = rows)
     minibatch_size: 2000
     num_epochs: 6
