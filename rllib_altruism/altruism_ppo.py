@@ -53,6 +53,7 @@ class AltruismPPOConfig(NeighbourPPOConfig):
         # AltruismPPO's settings (documented in `training()`).
         self.initial_alpha = DEFAULT_INITIAL_ALPHA
         self.alpha_bounds = DEFAULT_ALPHA_BOUNDS
+        self.alpha_in_observation = False
 
     @override(NeighbourPPOConfig)
     def training(
@@ -60,6 +61,7 @@ class AltruismPPOConfig(NeighbourPPOConfig):
         *,
         initial_alpha: float | Mapping[int | str, float] | None = NotProvided,
         alpha_bounds: tuple[float, float] | None = NotProvided,
+        alpha_in_observation: bool | None = NotProvided,
         **kwargs,
     ) -> AltruismPPOConfig:
         """Sets the training settings; NeighbourPPO's and PPO's arguments pass through.
@@ -70,12 +72,20 @@ class AltruismPPOConfig(NeighbourPPOConfig):
                 robots left out taking `DEFAULT_INITIAL_ALPHA`. Each in `alpha_bounds`.
             alpha_bounds: ``(low, high)`` with ``-1 < low <= high < 1``: the meta step keeps
                 every alpha inside.
+            alpha_in_observation: If True, each robot's observation gets its alpha_i appended
+                (`rllib_altruism.connectors.alpha_observation`, an env-to-module piece; the
+                env's spaces stay as they are), so the shared policy can act on it. Off by
+                default.
 
         Returns:
             This config.
         """
         super().training(**kwargs)
-        self._set_provided(initial_alpha=initial_alpha, alpha_bounds=alpha_bounds)
+        self._set_provided(
+            initial_alpha=initial_alpha,
+            alpha_bounds=alpha_bounds,
+            alpha_in_observation=alpha_in_observation,
+        )
         return self
 
     def initial_alpha_vector(self) -> list[float]:
@@ -98,6 +108,10 @@ class AltruismPPOConfig(NeighbourPPOConfig):
     def validate(self) -> None:
         super().validate()
         low, high = self._validated_alpha_bounds()
+        if not isinstance(self.alpha_in_observation, bool):
+            raise ValueError(
+                f"alpha_in_observation must be True or False, got {self.alpha_in_observation!r}"
+            )
         for index, alpha in enumerate(self.initial_alpha_vector()):
             if not -1.0 < alpha < 1.0:
                 raise ValueError(f"initial_alpha {alpha!r} of robot {index} is outside (-1, 1)")
@@ -106,6 +120,17 @@ class AltruismPPOConfig(NeighbourPPOConfig):
                     f"initial_alpha {alpha!r} of robot {index} is outside alpha_bounds "
                     f"{self.alpha_bounds!r}"
                 )
+
+    @override(NeighbourPPOConfig)
+    def build_env_to_module_connector(self, env=None, spaces=None, device=None):
+        pipeline = super().build_env_to_module_connector(env=env, spaces=spaces, device=device)
+        if self.alpha_in_observation:
+            from ray.rllib.connectors.env_to_module import AddObservationsFromEpisodesToBatch
+
+            from rllib_altruism.connectors.alpha_observation import AppendAlphaToObservation
+
+            pipeline.insert_before(AddObservationsFromEpisodesToBatch, AppendAlphaToObservation())
+        return pipeline
 
     def _validated_alpha_bounds(self) -> tuple[float, float]:
         bounds = self.alpha_bounds

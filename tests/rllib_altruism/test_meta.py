@@ -324,3 +324,41 @@ def test_meta_gradient_matches_finite_differences_through_a_ppo_step(ray_session
         moved,
         finite_differences,
     )
+
+
+# ---- item 4: alpha_i in robot i's observation ----
+
+
+@pytest.mark.parametrize("vector_sampling", [True, False], ids=["vector", "multi_agent"])
+def test_alpha_in_observation_reaches_the_policy_and_the_learner(ray_session, vector_sampling):
+    from rllib_altruism.connectors.neighbour_signals import episode_robot_index
+
+    config = tiny_config(alpha_in_observation=True).env_runners(vector_sampling=vector_sampling)
+    algo = config.build_algo()
+    try:
+        module = learner_of(algo).module[config.module_id].unwrapped()
+        env = rllib_altruism.make_env(ENV_CONFIG)
+        (env_obs_dim,) = env.observation_space["module_0"].shape
+        assert module.observation_space.shape == (env_obs_dim + 1,)
+        alpha = np.array([-0.3, 0.0, 0.2, 0.7], dtype=np.float32)
+        algo.set_alpha(alpha)
+        episodes = algo.env_runner.sample(num_timesteps=60, random_actions=False)
+        robots_seen = set()
+        for episode in episodes:
+            agents = getattr(episode, "agent_episodes", {None: episode}).values()
+            for sa_episode in agents:
+                observations = np.asarray(sa_episode.get_observations())
+                robot = episode_robot_index(sa_episode)
+                robots_seen.add(robot)
+                assert observations.shape[1] == env_obs_dim + 1
+                np.testing.assert_allclose(observations[:, -1], alpha[robot], atol=1e-7)
+        assert robots_seen == set(range(NUM_ROBOTS))
+        algo.train()  # the learner trains on the widened observations
+    finally:
+        algo.stop()
+
+
+def test_alpha_in_observation_is_off_by_default_and_validated():
+    assert AltruismPPOConfig().alpha_in_observation is False
+    with pytest.raises(ValueError, match="alpha_in_observation must be True or False"):
+        tiny_config(alpha_in_observation="yes").validate()
