@@ -72,6 +72,9 @@ REFINE_CAPS = (3.0, 2.0)
 # to pull a module that ICP left just beyond tolerance back in (see _Search._refine).
 MINIMAX_CAP = 1.5
 MINIMAX_PASSES = 6
+# The motions of every second minimax pass are counted (each count is a slot look-up per
+# module; the iteration moves little between two passes).
+MINIMAX_COUNT_EVERY = 2
 # Module pairs taken together, big lenses first: a small first chunk finds a good best count
 # early (so later bounds prune), then chunks double up to the largest.
 FIRST_PAIR_CHUNK = 4
@@ -375,11 +378,13 @@ class _Search:
         weights = np.isfinite(gaps).astype(float)
         source = self.slots[np.minimum(nearest, self.n - 1)]
         trimmed = (rotations, translations)
-        for _ in range(MINIMAX_PASSES):
+        for step in range(1, MINIMAX_PASSES + 1):
             rotations, translations = self._fit(weights, nearest, rotations, translations)
-            self._offer_best(rotations, translations)
-            placed = np.einsum("hij,hnj->hni", rotations, source) + translations[:, None]
-            weights = weights * np.linalg.norm(self.points - placed, axis=2)
+            if step % MINIMAX_COUNT_EVERY == 0:
+                self._offer_best(rotations, translations)
+            # residual of each module from its slot: |p - (R s + t)| = |R^T (p - t) - s|
+            local = _inverse_apply(rotations, translations, self.points)
+            weights = weights * np.linalg.norm(local - source, axis=2)
             weights /= np.maximum(weights.sum(axis=1, keepdims=True), EPSILON)
         rotations = np.concatenate([trimmed[0], rotations])
         translations = np.concatenate([trimmed[1], translations])
