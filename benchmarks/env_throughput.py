@@ -1,7 +1,10 @@
 """Env throughput: parallel-env steps/s and agent-steps/s with random actions, and beside it the
 time of the bare pymunk ``Space.step`` calls for the same worlds, so our overhead is a ratio.
+A second table times :func:`freeform_reconfig.congruence`, which the env computes once per
+episode, at its end.
 
     python benchmarks/env_throughput.py [--seconds 3] [--sizes 12 24 48 96] [--out FILE]
+        [--congruence-sizes 12 48 96] [--congruence-calls 3]
 
 Runs on one core (affinity pinned where the OS allows). Prints a table and writes JSON
 (default ``benchmarks/results/env_throughput.json``).
@@ -16,10 +19,19 @@ import platform
 import time
 from pathlib import Path
 
+import numpy as np
+
 import freeform_reconfig
+from freeform_reconfig import library
+from freeform_reconfig.policies import RandomPolicy
 from freeform_reconfig.world import SUBSTEP_SECONDS, SUBSTEPS
 
 ACTION_BANK = 256  # pre-drawn random action dicts, cycled, so sampling is not timed
+# Congruence is timed on two kinds of state. "displaced": a random target with this many
+# modules moved off their slots, then rigidly moved and relabelled (most modules in place, as
+# at the end of a good episode). "end state": the last step of a random-policy episode on
+# pair="random" (few in place: the search's costly case, since its bounds prune little).
+CONGRUENCE_DISPLACED = 6
 
 
 def measure_env(num_modules: int, seconds: float, seed: int = 0) -> dict:
@@ -58,12 +70,64 @@ def measure_bare_pymunk(num_modules: int, seconds: float, seed: int = 0) -> dict
     return {"steps": steps, "seconds": time.perf_counter() - start}
 
 
+def _displaced_state(num_modules: int, rng: np.random.Generator):
+    target = library.random_configuration(num_modules, rng).positions
+    points = target.copy()
+    low, high = target.min(axis=0) - 3.0, target.max(axis=0) + 3.0
+    for module in rng.choice(num_modules, size=CONGRUENCE_DISPLACED, replace=False):
+        while True:  # off its own slot, clear of every other module
+            candidate = rng.uniform(low, high)
+            others = np.delete(points, module, axis=0)
+            if np.linalg.norm(others - candidate, axis=1).min() >= 1.0:
+                if np.linalg.norm(candidate - target[module]) > 0.5:
+                    points[module] = candidate
+                    break
+    angle = rng.uniform(0, 2 * np.pi)
+    rotation = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    return (points @ rotation.T + rng.uniform(-5, 5, 2))[rng.permutation(num_modules)], target
+
+
+def _end_state(num_modules: int, seed: int):
+    """Positions and placed target slots one step before a random-policy episode ends (the
+    last step would compute congruence itself)."""
+    env = freeform_reconfig.parallel_env(num_modules=num_modules, pair="random")
+    observations, _ = env.reset(seed=seed)
+    policy = RandomPolicy(seed)
+    while env.steps < env.max_steps - 1:
+        observations, *_ = env.step(policy(observations))
+    return env.configuration().positions, env.target_configuration().positions
+
+
+def measure_congruence(num_modules: int, calls: int, seed: int = 0) -> dict:
+    """Milliseconds per congruence() call, and the congruence found, on both kinds of state."""
+    rng = np.random.default_rng(seed)
+    states = {
+        "displaced": [_displaced_state(num_modules, rng) for _ in range(calls)],
+        "end_state": [_end_state(num_modules, seed + k) for k in range(calls)],
+    }
+    row = {"num_modules": num_modules, "calls": calls}
+    for kind, pairs in states.items():
+        times, values = [], []
+        for points, target in pairs:
+            start = time.perf_counter()
+            values.append(freeform_reconfig.congruence(points, target).congruence)
+            times.append(time.perf_counter() - start)
+        row[f"{kind}_ms_per_call"] = 1e3 * float(np.mean(times))
+        row[f"{kind}_max_ms"] = 1e3 * float(np.max(times))
+        row[f"{kind}_congruence"] = float(np.mean(values))
+    return row
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=3.0, help="timing budget per size")
     parser.add_argument("--sizes", type=int, nargs="+", default=[12, 24, 48, 96])
     parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "env_throughput.json"
+    )
+    parser.add_argument("--congruence-sizes", type=int, nargs="*", default=[12, 48, 96])
+    parser.add_argument(
+        "--congruence-calls", type=int, default=3, help="states of each kind per size"
     )
     args = parser.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
@@ -103,6 +167,19 @@ def main(argv=None) -> dict:
             f"{r['bare_pymunk_us_per_env_step']:>15.1f} {r['overhead_ratio']:>12.1f} "
             f"{r['agent_step_cost_vs_first']:>11.2f}"
         )
+
+    congruence_rows = [measure_congruence(n, args.congruence_calls) for n in args.congruence_sizes]
+    print(
+        f"\n{'N':>4} {'congruence ms/call: displaced':>30} {'(max)':>8} {'share':>6} "
+        f"{'end state':>10} {'(max)':>8} {'share':>6}"
+    )
+    for r in congruence_rows:
+        print(
+            f"{r['num_modules']:>4} {r['displaced_ms_per_call']:>30.1f} "
+            f"{r['displaced_max_ms']:>8.1f} {r['displaced_congruence']:>6.3f} "
+            f"{r['end_state_ms_per_call']:>10.1f} "
+            f"{r['end_state_max_ms']:>8.1f} {r['end_state_congruence']:>6.3f}"
+        )
     result = {
         "benchmark": "env_throughput",
         "python": platform.python_version(),
@@ -110,6 +187,8 @@ def main(argv=None) -> dict:
         "seconds_per_size": args.seconds,
         "substeps_per_env_step": SUBSTEPS,
         "rows": rows,
+        "congruence_displaced_modules": CONGRUENCE_DISPLACED,
+        "congruence_rows": congruence_rows,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
