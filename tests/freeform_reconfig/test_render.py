@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 import freeform_reconfig
-from freeform_reconfig.render import COLOURS, record_episode
+from freeform_reconfig.render import COLOURS, Renderer, fixed_bounds, record_episode
 
 
 def _rgb(hex_colour):
@@ -44,3 +44,35 @@ def test_record_episode_writes_a_gif_of_the_whole_episode(tmp_path):
 def test_record_episode_needs_rgb_array():
     with pytest.raises(ValueError, match="render_mode='rgb_array'"):
         record_episode(freeform_reconfig.parallel_env(), "x.gif")
+
+
+def test_fixed_bounds_keep_one_camera_while_modules_move():
+    env = freeform_reconfig.parallel_env(pair="line_to_hook", render_mode="rgb_array")
+    env.reset(seed=0)
+    bounds = fixed_bounds(env)
+    fixed, fitted = Renderer(bounds), Renderer()
+    for _ in range(8):
+        fixed.draw(env)
+        fitted.draw(env)
+        (x_low, y_low), (x_high, y_high) = bounds
+        assert fixed.axes.get_xlim() == (x_low, x_high)
+        assert fixed.axes.get_ylim() == (y_low, y_high)
+        env.step({"module_11": np.array([-1.0, 1.0, 1.0])})
+    # the fitted view keeps the smaller margin around what it draws
+    assert fitted.axes.get_xlim() != fixed.axes.get_xlim()
+
+
+def test_record_episode_with_a_fixed_camera_and_a_caption(tmp_path):
+    env = freeform_reconfig.parallel_env(pair="line_to_hook", render_mode="rgb_array")
+    captions = []
+
+    def caption(env):
+        captions.append(env.steps)
+        return f"step {env.steps} of the caption"
+
+    metrics = record_episode(
+        env, tmp_path / "fixed.gif", seed=0, fixed_camera=True, caption=caption
+    )
+    frames = iio.imread(tmp_path / "fixed.gif", index=None)
+    assert len(frames) == metrics["reconfiguration_time"] + 1 == len(captions)
+    assert captions == list(range(len(frames)))
