@@ -1,0 +1,196 @@
+"""`rllib-altruism compare` on a tiny comparison: trials saved one by one, an interrupted run
+resumed without retraining the finished trials, the results written; every bad key of a
+comparison file is one line naming file, line and key, exit code 2."""
+
+import json
+import textwrap
+
+import pytest
+
+from rllib_altruism import comparison
+from rllib_altruism.cli import EXIT_OK, EXIT_USAGE, main
+
+HELD_OUT = """\
+pairs:
+  L_to_line:
+    start: [[0, 0], [1, 0], [2, 0], [3, 0], [4, 0], [5, 0], [6, 0], [7, 0], [8, 0], [8, 1],
+            [8, 2], [8, 3]]
+    target: [[0, 0], [1, 0], [2, 0], [3, 0], [4, 0], [5, 0], [6, 0], [7, 0], [8, 0], [9, 0],
+             [10, 0], [11, 0]]
+"""
+
+TINY = """\
+name: tiny
+algorithms:
+  IPPO: {}
+seeds: [0, 1, 2]
+env_steps: 30
+training_pairs: [line_to_L]
+held_out_pairs_file: held_out.yaml
+module_counts: [12, 16]
+evaluation_episodes: 1
+floors: [hold_still]
+env_config: {max_steps: 10}
+config:
+  num_env_runners: 0
+  train_batch_size_per_learner: 30
+  minibatch_size: 30
+  num_epochs: 1
+  model_config: {fcnet_hiddens: [8]}
+"""
+
+
+def write(folder, text=TINY):
+    (folder / "held_out.yaml").write_text(HELD_OUT)
+    path = folder / "tiny.yaml"
+    path.write_text(textwrap.dedent(text))
+    return path
+
+
+def run(capsys, *argv):
+    exit_code = main([str(a) for a in argv])
+    captured = capsys.readouterr()
+    return exit_code, captured.out, captured.err
+
+
+def test_an_interrupted_comparison_resumes_without_the_finished_trials(
+    ray_session, tmp_path, capsys, monkeypatch
+):
+    file, out = write(tmp_path), tmp_path / "results"
+    trained = []
+    real_run_trial = comparison.run_trial
+
+    def interrupted_at_the_third(trial, *args, **kwargs):
+        if len(trained) == 2:
+            raise KeyboardInterrupt
+        trained.append(trial.name)
+        return real_run_trial(trial, *args, **kwargs)
+
+    monkeypatch.setattr(comparison, "run_trial", interrupted_at_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        main(["compare", str(file), "--out-dir", str(out)])
+    assert trained == ["IPPO_seed0", "IPPO_seed1"]
+    saved = out / "trials" / "IPPO"
+    assert sorted(p.name for p in saved.iterdir()) == ["seed_0.json", "seed_1.json"]
+    first_save = (saved / "seed_0.json").stat().st_mtime_ns
+    capsys.readouterr()
+
+    # A rerun must say what to do with the finished trials.
+    exit_code, _, error = run(capsys, "compare", file, "--out-dir", out)
+    assert exit_code == EXIT_USAGE
+    assert "holds 2 finished trial(s) of a comparison; --resume keeps them" in error
+
+    trained.clear()
+    monkeypatch.setattr(comparison, "run_trial", lambda trial, *a, **k: trained.append(
+        trial.name) or real_run_trial(trial, *a, **k))  # fmt: skip
+    exit_code, printed, _ = run(capsys, "compare", file, "--out-dir", out, "--resume")
+    assert exit_code == EXIT_OK
+    assert trained == ["IPPO_seed2"]
+    assert "IPPO_seed0: finished, kept" in printed and "IPPO_seed2: to run" in printed
+    assert (saved / "seed_0.json").stat().st_mtime_ns == first_save
+
+    results = json.loads((out / "comparison.json").read_text())
+    ippo = results["algorithms"]["IPPO"]
+    assert ippo["seeds"] == [0, 1, 2]
+    assert set(ippo["sets"]) == {"training", "held_out", "N=16"}
+    assert len(ippo["sets"]["training"]["congruence"]["per_seed"]) == 3
+    assert set(results["floors"]["hold_still"]) == {"training", "held_out", "N=16"}
+    assert all(curve and curve[-1]["env_steps"] >= 30 for curve in ippo["curves"].values())
+    for name in ("comparison.md", "figure1.png", "conflicts_per_kind.png",
+                 "reconfiguration_time.png", "learning_curves.png"):  # fmt: skip
+        assert (out / name).stat().st_size > 0, name
+    assert "| IPPO |" in (out / "comparison.md").read_text()
+
+    # Everything finished: a resumed run trains nothing.
+    trained.clear()
+    exit_code, _, _ = run(capsys, "compare", file, "--out-dir", out, "--resume")
+    assert exit_code == EXIT_OK and trained == []
+
+    # Other settings: the saved trials no longer answer the file.
+    write(tmp_path, TINY.replace("evaluation_episodes: 1", "evaluation_episodes: 2"))
+    exit_code, _, error = run(capsys, "compare", file, "--out-dir", out, "--resume")
+    assert exit_code == EXIT_USAGE and "made with other settings" in error
+
+
+def test_resume_with_nothing_to_resume_is_refused(tmp_path, capsys):
+    exit_code, _, error = run(capsys, "compare", write(tmp_path), "--out-dir", tmp_path / "r",
+                              "--resume")  # fmt: skip
+    assert exit_code == EXIT_USAGE and "--resume, but it holds no finished trial" in error
+
+
+def test_dry_run_lists_the_trials(tmp_path, capsys):
+    exit_code, printed, _ = run(capsys, "compare", write(tmp_path), "--dry-run")
+    assert exit_code == EXIT_OK
+    assert [line.strip() for line in printed.splitlines()[1:]] == [
+        "IPPO_seed0: to run", "IPPO_seed1: to run", "IPPO_seed2: to run"
+    ]  # fmt: skip
+
+
+BAD_FILES = {
+    "unknown key": (
+        ("env_steps: 30", "env_stepz: 30"),
+        "tiny.yaml:5: env_stepz: unknown key of a comparison file; did you mean 'env_steps'?",
+    ),
+    "too few seeds": (("seeds: [0, 1, 2]", "seeds: [0, 1]"), "tiny.yaml:4: seeds: list should"),
+    "a repeated seed": (("seeds: [0, 1, 2]", "seeds: [0, 1, 1]"), "seeds: value error, lists 1"),
+    "a seed as text": (("seeds: [0, 1, 2]", "seeds: [0, '1', 2]"), "seeds[1]: expected"),
+    "unknown algorithm": (
+        ("  IPPO: {}", "  IPO: {}"),
+        "tiny.yaml:3: algorithms.IPO: unknown algorithm 'IPO'",
+    ),
+    "an algorithm's unknown setting": (
+        ("  IPPO: {}", "  IPPO: {config: {num_epocs: 2}}"),
+        "tiny.yaml:3: algorithms.IPPO.config.num_epocs: unknown setting of IPPOConfig; did you "
+        "mean 'num_epochs'?",
+    ),
+    "a shared setting RLlib refuses": (
+        ("  num_epochs: 1", "  num_epochs: 1\n  lr: ten"),
+        "tiny.yaml:17: config.lr: RLlib refuses it: Invalid `lr` (ten)",
+    ),
+    "unknown training pair": (
+        ("[line_to_L]", "[line_to_M]"),
+        "tiny.yaml:6: training_pairs: pair: unknown pair name 'line_to_M'",
+    ),
+    "a pair in env_config": (
+        ("{max_steps: 10}", "{max_steps: 10, pair: line_to_T}"),
+        "tiny.yaml:11: env_config.pair: is set by the comparison",
+    ),
+    "a bad env setting": (
+        ("{max_steps: 10}", "{max_steps: 0}"),
+        "tiny.yaml:11: env_config.max_steps: max_steps must be an integer >= 1, got 0",
+    ),
+    "missing held-out pairs file": (
+        ("held_out.yaml", "gone.yaml"),
+        "tiny.yaml:7: held_out_pairs_file: pairs_file",
+    ),
+    "a module count below two": (
+        ("module_counts: [12, 16]", "module_counts: [12, 1]"),
+        "module_counts: value error, a module count is at least 2, got 1",
+    ),
+    "an unknown floor": (("floors: [hold_still]", "floors: [hold]"), "tiny.yaml:10: floors[0]"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_FILES))
+def test_a_bad_comparison_file_is_one_line_and_exit_2(case, tmp_path, capsys):
+    (old, new), message = BAD_FILES[case]
+    assert old in TINY
+    file = write(tmp_path, TINY.replace(old, new))
+    exit_code, printed, error = run(capsys, "compare", file, "--dry-run")
+    assert exit_code == EXIT_USAGE
+    assert error.startswith("rllib-altruism: error: ") and error.count("\n") == 1, error
+    assert message in error
+    assert printed == ""
+
+
+def test_a_missing_comparison_file_is_one_line(tmp_path, capsys):
+    exit_code, _, error = run(capsys, "compare", tmp_path / "none.yaml")
+    assert exit_code == EXIT_USAGE and error.endswith("none.yaml: no such file\n")
+
+
+def test_a_held_out_pair_named_as_a_training_pair_is_refused(tmp_path, capsys):
+    file = write(tmp_path)
+    (tmp_path / "held_out.yaml").write_text(HELD_OUT.replace("L_to_line:", "line_to_L:"))
+    exit_code, _, error = run(capsys, "compare", file, "--dry-run")
+    assert exit_code == EXIT_USAGE
+    assert "tiny.yaml:7: held_out_pairs_file: pair 'line_to_L' is a training pair" in error
