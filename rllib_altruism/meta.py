@@ -43,9 +43,19 @@ either the config's ``initial_alpha`` (``initial_alphas="config"``) or drawn uni
 PBT (``synch=True``, the default) ranks all members at the same iteration, so on a machine
 where members take turns no member is judged on a shorter run than another.
 
-Faces: `run_population` (Python), `load_meta_file` + ``rllib-altruism meta file`` (an
-experiment file whose entries may hold a ``meta:`` block, `MetaSettings`), and the tuned
-example ``tuned_examples/altruism_ppo/line_to_L_meta.yaml``.
+Faces
+-----
+
+* Python: `run_population(config, MetaSettings(...), name=..., stop=...)`.
+* ``rllib-altruism meta file EXPERIMENT.yaml`` (`main`, `register`): ``train file``'s format
+  whose AltruismPPO entries may hold a ``meta:`` block (`MetaSettings`; its keys and types
+  are checked before Ray starts, each fault one line ``file:line: name.meta.key: ...`` and exit
+  code 2), with ``train file``'s options ``--stop``, ``--config``, ``--storage-path``,
+  ``--address``, ``--num-cpus`` and ``--dry-run``; ``--population-size`` replaces the
+  block's (there is no ``--num-samples``: the population is the block's). The same command
+  runs as ``python -m rllib_altruism.meta file X.yaml``.
+* The tuned example ``tuned_examples/altruism_ppo/line_to_L_meta.yaml`` and its Python twin,
+  which ends in `run_meta_script`.
 """
 
 from __future__ import annotations
@@ -388,6 +398,10 @@ class MetaExperiment:
     experiment: Any  # rllib_altruism.experiment.Experiment
     settings: MetaSettings = field(default_factory=MetaSettings)
 
+    @property
+    def name(self) -> str:
+        return self.experiment.name
+
     def run(self):
         """Runs the population through Tune; returns Tune's ResultGrid."""
         experiment = self.experiment
@@ -404,7 +418,9 @@ class MetaExperiment:
 
     def to_file_entry(self) -> dict[str, Any]:
         """This entry as it would be written in a meta file (what ``--dry-run`` prints)."""
-        return self.experiment.to_file_entry() | {META_KEY: self.settings.model_dump(mode="json")}
+        entry = self.experiment.to_file_entry()
+        entry.pop("num_samples", None)  # the population is the meta block's
+        return entry | {META_KEY: self.settings.model_dump(mode="json")}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -416,7 +432,9 @@ META_KEY = "meta"
 META_ALGORITHM = "AltruismPPO"
 
 
-def load_meta_file(path: str | os.PathLike, overrides=None) -> list[MetaExperiment]:
+def load_meta_file(
+    path: str | os.PathLike, overrides=None, *, population_size: int | None = None
+) -> list[MetaExperiment]:
     """Reads and checks every entry of a meta file; starts no Ray.
 
     A meta file is an experiment file (`rllib_altruism.experiment`) whose entries run
@@ -427,6 +445,7 @@ def load_meta_file(path: str | os.PathLike, overrides=None) -> list[MetaExperime
     Args:
         path: The YAML file.
         overrides: `rllib_altruism.experiment.Overrides` from the command line.
+        population_size: Replaces every block's ``population_size`` (``--population-size``).
 
     Raises:
         ExperimentFileError: On the first fault found.
@@ -468,6 +487,263 @@ def load_meta_file(path: str | os.PathLike, overrides=None) -> list[MetaExperime
                 )
         if raw_meta is not None and not isinstance(raw_meta, dict):
             raise checker.fail((name, META_KEY), f"expected a mapping, got {raw_meta!r}")
-        settings = checker.validate((name, META_KEY), MetaSettings, raw_meta or {}, grid=False)
+        raw_meta = dict(raw_meta or {})
+        if population_size is not None:
+            raw_meta["population_size"] = population_size
+        settings = checker.validate((name, META_KEY), MetaSettings, raw_meta, grid=False)
         entries.append(MetaExperiment(checker.experiment(name, raw), settings))
     return entries
+
+
+def meta_experiment_from_config(
+    algorithm_config: AltruismPPOConfig,
+    stop: Mapping[str, float],
+    settings: MetaSettings,
+    *,
+    name: str,
+    source: str,
+    checkpoint_config: Mapping[str, Any] | None = None,
+    overrides=None,
+) -> MetaExperiment:
+    """A `MetaExperiment` from a Python config (a tuned-example script), checked as a file's
+    entry (`rllib_altruism.experiment.experiment_from_config`)."""
+    from rllib_altruism.experiment import experiment_from_config
+
+    experiment = experiment_from_config(
+        algorithm_config,
+        stop,
+        name=name,
+        source=source,
+        checkpoint_config=checkpoint_config,
+        overrides=overrides,
+    )
+    return MetaExperiment(experiment, settings)
+
+
+# ---------------------------------------------------------------------------------------------
+# The command: rllib-altruism meta file
+# ---------------------------------------------------------------------------------------------
+
+PROG = "rllib-altruism meta"
+
+
+def register(commands) -> None:
+    """Adds ``meta file`` to the ``rllib-altruism`` subparsers action (`rllib_altruism.cli`)."""
+    from rllib_altruism.cli import _OneLineParser
+
+    meta = commands.add_parser("meta", help="meta-optimise AltruismPPO's alphas with Tune's PBT")
+    sources = meta.add_subparsers(dest="source", required=True, parser_class=_OneLineParser)
+    _add_meta_file_parser(sources)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``rllib-altruism meta ...`` on its own (``python -m rllib_altruism.meta``)."""
+    from rllib_altruism.cli import _OneLineParser
+
+    parser = _OneLineParser(prog=PROG, description="Tune's PBT over AltruismPPO's alphas.")
+    _add_meta_file_parser(
+        parser.add_subparsers(dest="source", required=True, parser_class=_OneLineParser)
+    )
+    args = parser.parse_args(argv)
+    return args.handler(args)
+
+
+def _add_meta_file_parser(sources) -> None:
+    parser = sources.add_parser(
+        "file",
+        help="run the populations of a meta file (train file's format plus a meta: block)",
+        description=(
+            "Run every entry of META_FILE as a population of AltruismPPO trials under Tune's "
+            "PopulationBasedTraining, ranked on eq. (4) (env_runners/global_return). An entry "
+            "is train file's {run, env, stop, config, checkpoint_config, storage_path, ...} "
+            "plus an optional meta: block (" + ", ".join(MetaSettings.model_fields) + ")."
+        ),
+        epilog=(
+            "example: rllib-altruism meta file tuned_examples/altruism_ppo/line_to_L_meta.yaml "
+            "--stop '{\"training_iteration\": 4}'"
+        ),
+    )
+    parser.add_argument("experiment_file", metavar="META_FILE", help="a YAML file")
+    _add_meta_run_options(parser)
+    parser.set_defaults(handler=_meta_file)
+
+
+def _add_meta_run_options(parser) -> None:
+    """``train file``'s options but ``--num-samples`` (the population is the meta block's)."""
+    from rllib_altruism.cli import _json_object
+
+    parser.add_argument(
+        "--stop", type=_json_object("--stop"), metavar="JSON", help="replaces the file's stop"
+    )
+    parser.add_argument(
+        "--config",
+        type=_json_object("--config"),
+        metavar="JSON",
+        help="settings deep-merged into each entry's config, e.g. '{\"lr\": 0.001}'",
+    )
+    parser.add_argument(
+        "--population-size", type=_positive_int, metavar="N", help="replaces meta.population_size"
+    )
+    parser.add_argument("--storage-path", metavar="DIR", help="where results and checkpoints go")
+    parser.add_argument(
+        "--address", metavar="ADDR", help="an existing Ray cluster (else a private local Ray)"
+    )
+    parser.add_argument("--num-cpus", type=_positive_int, metavar="N", help="local Ray's CPUs")
+    parser.add_argument(
+        "--dry-run", action="store_true", help="check the file and print it resolved, no Ray"
+    )
+
+
+def _positive_int(text: str) -> int:
+    from rllib_altruism.cli import _positive_int as cli_positive_int
+
+    return cli_positive_int(text)
+
+
+def _overrides(args):
+    from rllib_altruism.experiment import Overrides
+
+    return Overrides(stop=args.stop, config=args.config, storage_path=args.storage_path)
+
+
+def _meta_file(args) -> int:
+    from rllib_altruism.cli import EXIT_OK, EXIT_USAGE, _print_error
+    from rllib_altruism.experiment import ExperimentFileError
+
+    try:
+        entries = load_meta_file(
+            args.experiment_file, _overrides(args), population_size=args.population_size
+        )
+    except ExperimentFileError as error:
+        _print_error(str(error))
+        return EXIT_USAGE
+    if args.dry_run:
+        _print_entries(entries)
+        return EXIT_OK
+    return run_meta_experiments(entries, address=args.address, num_cpus=args.num_cpus)
+
+
+def _print_entries(entries: Sequence[MetaExperiment]) -> None:
+    import yaml
+
+    resolved = {entry.name: entry.to_file_entry() for entry in entries}
+    print(yaml.safe_dump(resolved, sort_keys=False, default_flow_style=False), end="")
+
+
+def run_meta_script(
+    algorithm_config: AltruismPPOConfig,
+    stop: Mapping[str, float],
+    settings: MetaSettings,
+    *,
+    name: str,
+    checkpoint_config: Mapping[str, Any] | None = None,
+    argv: Sequence[str] | None = None,
+) -> int:
+    """The ``__main__`` of a meta tuned-example script: the population of
+    `algorithm_config` with `settings`, as ``meta file`` runs a file entry (same options).
+
+    Returns:
+        The exit code, as `main` does.
+    """
+    import sys
+
+    from rllib_altruism.cli import EXIT_OK, EXIT_USAGE, _OneLineParser, _print_error
+    from rllib_altruism.experiment import ExperimentFileError
+
+    script = os.path.relpath(sys.argv[0]) if argv is None and sys.argv[0] else name
+    parser = _OneLineParser(prog=os.path.basename(script), description=f"Run {name}.")
+    _add_meta_run_options(parser)
+    args = parser.parse_args(argv)
+    if args.population_size is not None:
+        settings = settings.model_copy(update={"population_size": args.population_size})
+    try:
+        entry = meta_experiment_from_config(
+            algorithm_config,
+            stop,
+            settings,
+            name=name,
+            source=script,
+            checkpoint_config=checkpoint_config,
+            overrides=_overrides(args),
+        )
+    except ExperimentFileError as error:
+        _print_error(str(error))
+        return EXIT_USAGE
+    if args.dry_run:
+        _print_entries([entry])
+        return EXIT_OK
+    return run_meta_experiments([entry], address=args.address, num_cpus=args.num_cpus)
+
+
+def run_meta_experiments(
+    entries: Sequence[MetaExperiment], *, address: str | None = None, num_cpus: int | None = None
+) -> int:
+    """Runs the populations one after the other on a Ray (as ``train file`` runs its
+    experiments: the Ray of this process, else ``address``, else a new local one).
+
+    Returns:
+        The exit code: 0 if every trial finished, 1 if one failed, 2 if none can be scheduled.
+    """
+    import ray
+
+    from rllib_altruism import cli
+
+    started_here = not ray.is_initialized()
+    if started_here:
+        try:
+            if address:
+                ray.init(address=address)
+            else:
+                cli.start_local_ray(num_cpus=num_cpus)
+        except Exception as error:  # noqa: BLE001 -- report Ray's refusal in one line
+            where = f"the Ray cluster at {address!r}" if address else "a local Ray"
+            cli._print_error(f"could not start or reach {where}: {cli._first_line(error)}")
+            return cli.EXIT_RUN_FAILED
+    elif address:
+        cli._print_warning(f"Ray already runs in this process; --address {address} is not used")
+    try:
+        for entry in entries:  # one member must fit, or the population waits forever
+            fault = cli._unschedulable_fault(entry.experiment, ray.cluster_resources())
+            if fault:
+                cli._print_error(fault)
+                return cli.EXIT_USAGE
+        return max(_run_and_report(entry) for entry in entries)
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def _run_and_report(entry: MetaExperiment) -> int:
+    from rllib_altruism import cli
+
+    try:
+        results = entry.run()
+    except Exception as error:  # noqa: BLE001 -- Tune's own failure, in one line
+        cli._print_error(
+            f"{entry.experiment.source}: {entry.name}: Tune failed: "
+            f"{type(error).__name__}: {cli._first_line(error)}"
+        )
+        return cli.EXIT_RUN_FAILED
+    trials = sorted(results, key=lambda r: os.path.basename(r.path))
+    print(f"\n{entry.name}: {len(trials)} member(s), results in {results.experiment_path}")
+    exit_code = cli.EXIT_OK
+    for result in trials:
+        trial = os.path.basename(result.path)
+        if result.error is not None:
+            exit_code = cli.EXIT_RUN_FAILED
+            print(f"  {trial}: FAILED, see {os.path.join(result.path, 'error.txt')}")
+            continue
+        metrics = result.metrics or {}
+        score = metrics.get(entry.settings.metric, float("nan"))
+        print(f"  {trial}: finished, {entry.settings.metric} {score:.4g}, results in {result.path}")
+        if result.checkpoint is not None:
+            print(f"    last checkpoint: {result.checkpoint.path}")
+    return exit_code
+
+
+if __name__ == "__main__":
+    import sys
+
+    import rllib_altruism  # noqa: F401 -- registers the env and the algorithms
+
+    sys.exit(main())

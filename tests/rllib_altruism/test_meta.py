@@ -8,7 +8,11 @@ Ray once for the test session.
 from __future__ import annotations
 
 import copy
+import json
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -362,3 +366,154 @@ def test_alpha_in_observation_is_off_by_default_and_validated():
     assert AltruismPPOConfig().alpha_in_observation is False
     with pytest.raises(ValueError, match="alpha_in_observation must be True or False"):
         tiny_config(alpha_in_observation="yes").validate()
+
+
+# ---- the meta file: its meta: block checked before Ray starts ----
+
+GOOD_ENTRY = """\
+pop:
+  run: AltruismPPO
+  env: FreeformReconfig-v0
+  stop: {training_iteration: 1}
+  config:
+    env_config: {num_modules: 4, max_steps: 20}
+    train_batch_size_per_learner: 100
+    minibatch_size: 100
+    num_epochs: 1
+    num_env_runners: 0
+"""
+
+
+def run_meta_cli(argv, capsys):
+    from rllib_altruism import meta
+
+    exit_code = meta.main(argv)
+    captured = capsys.readouterr()
+    return exit_code, captured.out, captured.err
+
+
+def test_a_meta_file_without_faults_prints_its_resolved_block(tmp_path, capsys):
+    path = tmp_path / "pop.yaml"
+    path.write_text(GOOD_ENTRY + "  meta: {population_size: 3, meta_step: true}\n")
+    exit_code, out, err = run_meta_cli(["file", str(path), "--dry-run"], capsys)
+    assert exit_code == 0, err
+    import yaml
+
+    (entry,) = yaml.safe_load(out).values()
+    assert entry["meta"]["population_size"] == 3
+    assert entry["meta"]["meta_step"] is True
+    assert entry["meta"]["metric"] == GLOBAL_RETURN_METRIC
+    assert "num_samples" not in entry
+
+
+@pytest.mark.parametrize(
+    ("entry", "line", "key", "fault"),
+    [
+        (GOOD_ENTRY + "  meta: {populaton_size: 3}\n", 11, "pop.meta.populaton_size",
+         "unknown key of the meta block; did you mean 'population_size'"),
+        (GOOD_ENTRY + "  meta:\n    population_size: 1\n", 12, "pop.meta.population_size",
+         "greater than or equal to 2"),
+        (GOOD_ENTRY + "  meta:\n    perturbation_interval: 2.5\n", 12,
+         "pop.meta.perturbation_interval", "expected a whole number, got 2.5"),
+        (GOOD_ENTRY + "  meta:\n    perturbation_factors: [1.2, -1]\n", 12,
+         "pop.meta.perturbation_factors[1]", "greater than 0"),
+        (GOOD_ENTRY + "  meta:\n    meta_step: 'yes'\n", 12, "pop.meta.meta_step",
+         "expected true or false, got 'yes'"),
+        (GOOD_ENTRY + "  meta:\n    quantile_fraction: 0.75\n", 12, "pop.meta.quantile_fraction",
+         "less than or equal to 0.5"),
+        (GOOD_ENTRY + "  meta: 4\n", 11, "pop.meta", "expected a mapping, got 4"),
+        (GOOD_ENTRY.replace("run: AltruismPPO", "run: IPPO"), 2, "pop.run",
+         "run must be 'AltruismPPO', got 'IPPO'"),
+        (GOOD_ENTRY + "  num_samples: 2\n", 11, "pop.num_samples",
+         "population is meta.population_size"),
+    ],
+    ids=["unknown key", "population of one", "not whole", "factor <= 0", "not a bool",
+         "quantile > 0.5", "not a mapping", "not AltruismPPO", "num_samples"],
+)  # fmt: skip
+def test_each_bad_meta_block_is_one_line_naming_file_line_and_key(
+    tmp_path, capsys, entry, line, key, fault
+):
+    path = tmp_path / "pop.yaml"
+    path.write_text(entry)
+    exit_code, out, err = run_meta_cli(["file", str(path), "--dry-run"], capsys)
+    assert exit_code == 2
+    assert out == ""
+    assert len(err.strip().splitlines()) == 1, err
+    assert err.startswith(f"rllib-altruism: error: {path}:{line}: {key}: "), err
+    assert fault in err, err
+
+
+def test_num_samples_is_no_option_of_meta_file(tmp_path, capsys):
+    path = tmp_path / "pop.yaml"
+    path.write_text(GOOD_ENTRY)
+    with pytest.raises(SystemExit) as exit_info:
+        run_meta_cli(["file", str(path), "--num-samples", "3"], capsys)
+    assert exit_info.value.code == 2
+
+
+# ---- the tuned example and its twin ----
+
+META_EXAMPLE = (
+    Path(__file__).resolve().parents[2] / "tuned_examples" / "altruism_ppo" / "line_to_L_meta.yaml"
+)
+
+
+def test_the_meta_tuned_example_and_its_script_build_the_same_population():
+    import runpy
+
+    from rllib_altruism.meta import load_meta_file
+
+    (from_file,) = load_meta_file(META_EXAMPLE)
+    script = runpy.run_path(str(META_EXAMPLE.with_suffix(".py")), run_name="line_to_L_meta")
+    yaml_config = AltruismPPOConfig().update_from_dict(from_file.experiment.config).to_dict()
+    script_config = script["config"].to_dict()
+    differing = {
+        key
+        for key in yaml_config.keys() | script_config.keys()
+        if plain(yaml_config.get(key)) != plain(script_config.get(key))
+    }
+    assert not differing, differing
+    assert script["stop"] == from_file.experiment.stop
+    assert {"checkpoint_at_end": True, **script["checkpoint_config"]} == (
+        from_file.experiment.checkpoint_config
+    )
+    assert script["meta"] == from_file.settings
+
+
+def plain(value):
+    if isinstance(value, dict):
+        return {key: plain(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(item) for item in value]
+    return value
+
+
+def test_the_meta_tuned_example_runs_on_a_tiny_budget(ray_session, tmp_path, capsys):
+    budget = {
+        "env_config": {"max_steps": 10},
+        "train_batch_size_per_learner": 40,
+        "minibatch_size": 20,
+        "num_epochs": 1,
+        "num_envs_per_env_runner": 1,
+    }
+    argv = ["file", str(META_EXAMPLE), "--population-size", "2", "--storage-path", str(tmp_path)]
+    argv += ["--stop", '{"training_iteration": 1}', "--config", json.dumps(budget)]
+    exit_code, out, err = run_meta_cli(argv, capsys)
+    assert exit_code == 0, err
+    assert "altruism_ppo_line_to_L_meta: 2 member(s)" in out, out
+    assert out.count(": finished, env_runners/global_return ") == 2, out
+
+
+def test_the_meta_script_checks_its_experiment_without_ray():
+    done = subprocess.run(
+        [sys.executable, str(META_EXAMPLE.with_suffix(".py")), "--dry-run"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    import yaml
+
+    (entry,) = yaml.safe_load(done.stdout).values()
+    assert entry["meta"]["population_size"] == 4
+    assert entry["config"]["env_config"]["pair"] == "line_to_L"

@@ -18,8 +18,10 @@ from rllib_altruism.cli import EXIT_OK, main, run_script
 from rllib_altruism.experiment import load_experiment_file
 
 TUNED_EXAMPLES = Path(__file__).resolve().parents[2] / "tuned_examples"
-YAML_FILES = sorted(TUNED_EXAMPLES.glob("*/*.yaml"))
-SCRIPTS = sorted(TUNED_EXAMPLES.glob("*/*.py"))
+# `*_meta` examples are `meta file`s (a train file plus a meta: block): tests/rllib_altruism/
+# test_meta.py checks and runs them.
+YAML_FILES = sorted(p for p in TUNED_EXAMPLES.glob("*/*.yaml") if not p.stem.endswith("_meta"))
+SCRIPTS = sorted(p for p in TUNED_EXAMPLES.glob("*/*.py") if not p.stem.endswith("_meta"))
 
 # The task stays the example's (12 modules, same pair); only the budget shrinks.
 TINY_BUDGET = [
