@@ -21,7 +21,12 @@ import torch
 import rllib_altruism  # noqa: F401  (registers the env and the algorithms)
 from rllib_altruism import AltruismPPOConfig
 from rllib_altruism.callbacks import ALPHA_METRICS_KEY, global_return
-from rllib_altruism.connectors.columns import GLOBAL_ADVANTAGES, ROBOT_INDEX
+from rllib_altruism.connectors.columns import (
+    GLOBAL_ADVANTAGES,
+    NEIGHBOUR_ADVANTAGES,
+    OWN_ADVANTAGES,
+    ROBOT_INDEX,
+)
 from rllib_altruism.meta import (
     ALPHA_PERTURBATION_KEY,
     GLOBAL_RETURN_METRIC,
@@ -240,94 +245,137 @@ def captured_meta_inputs(algo):
     return captured
 
 
-def test_meta_gradient_matches_finite_differences_through_a_ppo_step(ray_session):
-    """J_G(theta'(alpha)), theta' one gradient step of the real PPO loss on the real batch:
-    its finite-difference derivative in each alpha_i is eta times the meta step's gradient,
-    and the meta step moves each alpha_i the way J_G rises (a flipped `maximize` fails)."""
-    from ray.rllib.core.columns import Columns
-    from ray.rllib.evaluation.postprocessing import Postprocessing
+class OnePPOStep:
+    """One real iteration's train batch and learner, and the maths around one PPO step on it:
+    theta' = theta - eta * grad(PPO loss with the advantages of alpha), in float64."""
 
-    from rllib_altruism.mixing import MIX_ALTRUISM
-    from rllib_altruism.torch.learner import _standardised, _valid_rows
+    ETA = 0.05
 
-    algo = tiny_config(meta_step=True, initial_alpha=0.3).build_algo()
-    try:
-        learner = learner_of(algo)
+    def __init__(self, algo):
+        from rllib_altruism.torch.learner import _valid_rows
+
+        self.learner = learner_of(algo)
         captured = captured_meta_inputs(algo)
-        module_id, before = captured["module_id"], captured["before"]
-        module = learner.module[module_id].unwrapped().double()
-        batch = {
+        self.module_id = captured["module_id"]
+        self.module = self.learner.module[self.module_id].unwrapped().double()
+        self.batch = {
             k: v.double() if v.is_floating_point() else v for k, v in captured["batch"].items()
         }
-        before = [p.double() for p in before]
-        module_config = learner.config.get_config_for_module(module_id)
-        valid = _valid_rows(batch)
-        parameters = list(module.parameters())
-        eta, clip = 0.05, module_config.clip_param
+        self.before = [p.double() for p in captured["before"]]
+        self.config = self.learner.config.get_config_for_module(self.module_id)
+        self.valid = _valid_rows(self.batch)
+        self.parameters = list(self.module.parameters())
+        self.alpha = self.module.get_alpha().astype(np.float64)
 
-        def set_parameters(values):
-            with torch.no_grad():
-                for parameter, value in zip(parameters, values, strict=True):
-                    parameter.copy_(value)
+    def set_parameters(self, values):
+        with torch.no_grad():
+            for parameter, value in zip(self.parameters, values, strict=True):
+                parameter.copy_(value)
 
-        def ppo_step(alpha):
-            """theta' = theta - eta * grad(PPO loss) with the advantages of `alpha`."""
-            set_parameters(before)
-            alpha = torch.as_tensor(alpha, dtype=torch.float64)
-            mixed = NeighbourPPOTorchLearner._mixed_advantage(MIX_ALTRUISM, alpha, batch)
-            step_batch = dict(batch)
-            step_batch[Postprocessing.ADVANTAGES] = _standardised(mixed, valid)
-            loss = learner.compute_loss_for_module(
-                module_id=module_id,
-                config=module_config,
-                batch=step_batch,
-                fwd_out=module.forward_train(step_batch),
+    def ppo_step(self, alpha):
+        from ray.rllib.evaluation.postprocessing import Postprocessing
+
+        from rllib_altruism.mixing import MIX_ALTRUISM
+        from rllib_altruism.torch.learner import _standardised
+
+        self.set_parameters(self.before)
+        alpha = torch.as_tensor(alpha, dtype=torch.float64)
+        mixed = NeighbourPPOTorchLearner._mixed_advantage(MIX_ALTRUISM, alpha, self.batch)
+        step_batch = dict(self.batch)
+        step_batch[Postprocessing.ADVANTAGES] = _standardised(mixed, self.valid)
+        loss = self.learner.compute_loss_for_module(
+            module_id=self.module_id,
+            config=self.config,
+            batch=step_batch,
+            fwd_out=self.module.forward_train(step_batch),
+        )
+        grads = torch.autograd.grad(loss, self.parameters, allow_unused=True)
+        return [
+            p.detach() - self.ETA * (torch.zeros_like(p) if g is None else g)
+            for p, g in zip(self.parameters, grads, strict=True)
+        ]
+
+    def global_surrogate(self, theta) -> float:
+        """J_G's estimate at theta (the clipped surrogate on A_G, as the meta step's)."""
+        from ray.rllib.core.columns import Columns
+
+        self.set_parameters(theta)
+        clip = self.config.clip_param
+        with torch.no_grad():
+            ratio = torch.exp(
+                self.module.action_log_probs(self.batch) - self.batch[Columns.ACTION_LOGP]
             )
-            grads = torch.autograd.grad(loss, parameters, allow_unused=True)
-            return [
-                p.detach() - eta * (torch.zeros_like(p) if g is None else g)
-                for p, g in zip(parameters, grads, strict=True)
-            ]
+            adv = self.batch[GLOBAL_ADVANTAGES]
+            surrogate = torch.min(ratio * adv, torch.clamp(ratio, 1 - clip, 1 + clip) * adv)
+            return float(surrogate[self.valid].mean())
 
-        def global_surrogate(theta):
-            set_parameters(theta)
-            with torch.no_grad():
-                ratio = torch.exp(module.action_log_probs(batch) - batch[Columns.ACTION_LOGP])
-                adv = batch[GLOBAL_ADVANTAGES]
-                surrogate = torch.min(ratio * adv, torch.clamp(ratio, 1 - clip, 1 + clip) * adv)
-                return float(surrogate[valid].mean())
+    def meta_step(self):
+        """The learner's own meta step after the PPO step; (its gradient, alpha's move)."""
+        self.set_parameters(self.ppo_step(self.alpha))
+        self.module.set_alpha(self.alpha)
+        self.learner._parameters_before_update = {self.module_id: self.before}
+        self.learner._meta_optimisers.clear()
+        self.learner._meta_step_for_module(self.module_id, self.module, self.batch)
+        meta_parameter, _ = self.learner._meta_optimisers[self.module_id]
+        return meta_parameter.grad.detach().numpy(), self.module.get_alpha() - self.alpha
 
-        alpha = module.get_alpha().astype(np.float64)
-        robots = np.unique(batch[ROBOT_INDEX][valid].numpy())
-        step = 1e-4
-        finite_differences = np.zeros_like(alpha)
-        for robot in robots:
-            up, down = alpha.copy(), alpha.copy()
-            up[robot] += step
-            down[robot] -= step
-            finite_differences[robot] = (
-                global_surrogate(ppo_step(up)) - global_surrogate(ppo_step(down))
-            ) / (2 * step)
+    def acting_robots(self) -> np.ndarray:
+        return np.unique(self.batch[ROBOT_INDEX][self.valid].numpy())
 
-        # The learner's meta step from theta' (alpha as it was).
-        set_parameters(ppo_step(alpha))
-        learner._parameters_before_update = {module_id: before}
-        learner._meta_optimisers.clear()
-        learner._meta_step_for_module(module_id, module, batch)
-        meta_parameter, _ = learner._meta_optimisers[module_id]
-        gradient = meta_parameter.grad.detach().numpy()
-        moved = module.get_alpha() - alpha
+
+@pytest.fixture(scope="module")
+def one_ppo_step(ray_session):
+    algo = tiny_config(meta_step=True, initial_alpha=0.3).build_algo()
+    try:
+        yield OnePPOStep(algo)
     finally:
         algo.stop()
 
+
+def test_meta_gradient_matches_finite_differences_through_a_ppo_step(one_ppo_step):
+    """J_G(theta'(alpha)), theta' one gradient step of the real PPO loss on a real batch:
+    its finite-difference derivative in each alpha_i is eta times the meta step's gradient,
+    and the meta step moves each alpha_i the way J_G rises (a flipped `maximize` fails)."""
+    step = one_ppo_step
+    h = 1e-4
+    finite_differences = np.zeros_like(step.alpha)
+    for robot in step.acting_robots():
+        up, down = step.alpha.copy(), step.alpha.copy()
+        up[robot] += h
+        down[robot] -= h
+        finite_differences[robot] = (
+            step.global_surrogate(step.ppo_step(up)) - step.global_surrogate(step.ppo_step(down))
+        ) / (2 * h)
+    gradient, moved = step.meta_step()
+
     assert np.abs(finite_differences).max() > 1e-6, "alpha does not change J_G: no test"
-    np.testing.assert_allclose(gradient * eta, finite_differences, rtol=0.02, atol=1e-7)
+    np.testing.assert_allclose(gradient * step.ETA, finite_differences, rtol=0.02, atol=1e-7)
     clear = np.abs(finite_differences) > 0.05 * np.abs(finite_differences).max()
     assert clear.any()
     assert np.all(np.sign(moved[clear]) == np.sign(finite_differences[clear])), (
         moved,
         finite_differences,
     )
+
+
+def test_alpha_rises_where_the_neighbour_signal_helps_the_global_objective(one_ppo_step):
+    """A_G made of the robot's own advantage plus (robot a) or minus (robot b) its neighbour
+    advantage: learning from the neighbour signal helps J_G for a and hurts it for b, so
+    the meta step raises alpha_a and lowers alpha_b."""
+    step = one_ppo_step
+    helped, hurt = step.acting_robots()[:2]
+    original = step.batch[GLOBAL_ADVANTAGES].clone()
+    robots = step.batch[ROBOT_INDEX]
+    own, neighbour = step.batch[OWN_ADVANTAGES], step.batch[NEIGHBOUR_ADVANTAGES]
+    sign = torch.zeros_like(own)
+    sign[robots == int(helped)] = 1.0
+    sign[robots == int(hurt)] = -1.0
+    step.batch[GLOBAL_ADVANTAGES] = own + sign * neighbour
+    try:
+        _, moved = step.meta_step()
+    finally:
+        step.batch[GLOBAL_ADVANTAGES] = original
+    assert moved[helped] > 0 > moved[hurt], moved
 
 
 # ---- item 4: alpha_i in robot i's observation ----
