@@ -16,6 +16,8 @@
 from __future__ import annotations
 
 import gymnasium as gym
+import numpy as np
+from gymnasium.wrappers.vector import DictInfoToList
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 from ray.rllib.utils.annotations import override
@@ -101,6 +103,10 @@ class SlotEnvRunner(SingleAgentEnvRunner):
     for ``worlds * N`` slots and otherwise runs RLlib's code unchanged: one sample call steps
     ``rollout_fragment_length`` world steps in each of its slots. The setting keeps the
     meaning it has on the multi-agent path, worlds per EnvRunner.
+
+    The slots' infos reach the episodes as Python values (`SlotInfoList`, in place of
+    gymnasium's `DictInfoToList`, whose per-slot numpy scalars made the episodes several
+    times slower to pickle on their way to the learner).
     """
 
     @override(SingleAgentEnvRunner)
@@ -112,3 +118,38 @@ class SlotEnvRunner(SingleAgentEnvRunner):
             super().make_env()
         finally:
             self.config.num_envs_per_env_runner = worlds
+        if isinstance(self.env, DictInfoToList):
+            self.env = SlotInfoList(self.env.env)
+
+
+class SlotInfoList(gym.vector.VectorWrapper):
+    """A vector env's infos (dict of slot arrays, ``_key`` masks) as one dict per slot.
+
+    What gymnasium's `DictInfoToList` does (the form RLlib's SingleAgentEnvRunner expects),
+    with Python values (``array.tolist()``) instead of numpy scalars.
+    """
+
+    def reset(self, **kwargs):
+        observations, infos = self.env.reset(**kwargs)
+        return observations, slot_infos(infos, self.num_envs)
+
+    def step(self, actions):
+        observations, rewards, terminations, truncations, infos = self.env.step(actions)
+        return observations, rewards, terminations, truncations, slot_infos(infos, self.num_envs)
+
+
+def slot_infos(infos: dict, num_slots: int) -> list[dict]:
+    """Per slot, the entries of `infos` its ``_key`` mask gives it (all slots without one)."""
+    per_slot = [{} for _ in range(num_slots)]
+    for key, values in infos.items():
+        if key.startswith("_"):
+            continue
+        mask = infos.get(f"_{key}")
+        slots = range(num_slots) if mask is None or mask.all() else np.flatnonzero(mask)
+        if isinstance(values, dict):
+            values = slot_infos(values, num_slots)
+        else:
+            values = np.asarray(values).tolist()
+        for slot in slots:
+            per_slot[slot][key] = values[slot]
+    return per_slot

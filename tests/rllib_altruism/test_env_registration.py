@@ -60,3 +60,34 @@ def test_plain_ppo_samples_the_vector_env_with_rllibs_own_runner(ray_session):
     finally:
         algorithm.stop()
     assert result["env_runners"]["num_env_steps_sampled"] >= 160
+
+
+def test_slot_infos_are_gymnasiums_dict_info_to_list_in_python_values():
+    from gymnasium.wrappers.vector import DictInfoToList
+
+    import freeform_reconfig
+    from rllib_altruism.env import SlotInfoList
+
+    def vector():
+        return freeform_reconfig.vector_env(num_worlds=2, num_modules=4, max_steps=3)
+
+    reference, lean = DictInfoToList(vector()), SlotInfoList(vector())
+    steps = [(reference.reset(seed=1)[1], lean.reset(seed=1)[1])]
+    rng = np.random.default_rng(0)
+    for _ in range(4):  # the third step ends both worlds: episode_metrics on every slot
+        actions = rng.uniform(-1, 1, (8, 3))
+        steps.append((reference.step(actions)[4], lean.step(actions)[4]))
+    assert "episode_metrics" in steps[3][1][0]
+
+    def check(expected, got):
+        assert expected.keys() == got.keys()
+        for key, value in expected.items():
+            if isinstance(value, dict):
+                check(value, got[key])
+            else:
+                np.testing.assert_allclose(got[key], value, err_msg=key)
+                assert not isinstance(got[key], np.generic), f"{key} is a numpy scalar"
+
+    for expected_slots, got_slots in steps:
+        for expected, got in zip(expected_slots, got_slots, strict=True):
+            check(expected, got)
