@@ -68,10 +68,11 @@ MAX_TOLERANCE = MIN_CENTRE_DISTANCE / 2 - RASTER_CELL / np.sqrt(2)
 # Trimmed ICP caps, in tolerances: the first pass catches the modules a pair hypothesis leaves
 # up to ~3 tolerances off (see _pair_radius), later passes fit only the modules in place.
 REFINE_CAPS = (3.0, 2.0)
-# Minimax passes after ICP, on the modules within MINIMAX_CAP tolerances of a slot: enough
-# to pull a module that ICP left just beyond tolerance back in (see _Search._refine).
-MINIMAX_CAP = 1.5
-MINIMAX_PASSES = 6
+# Minimax passes after ICP, on the modules within MINIMAX_CAPS tolerances of a slot (each
+# cap a branch): the tight set when ICP left one of them just beyond tolerance, the wide one
+# when the optimum is a compromise that ICP's best few do not point to (see _Search._refine).
+MINIMAX_CAPS = (1.5, 3.0)
+MINIMAX_PASSES = 8
 # The motions of every second minimax pass are counted (each count is a slot look-up per
 # module; the iteration moves little between two passes).
 MINIMAX_COUNT_EVERY = 2
@@ -371,13 +372,19 @@ class _Search:
             self._offer_best(rotations, translations, gaps)
             weights = np.isfinite(gaps).astype(float)
             rotations, translations = self._fit(weights, nearest, rotations, translations)
-        # two ways on: least squares on the modules within tolerance, and minimax on the
-        # modules within MINIMAX_CAP, followed by the same least-squares pass
-        gaps, nearest = self._nearest(rotations, translations, tol * MINIMAX_CAP)
+        # on in several ways: least squares on the modules within tolerance, and minimax on
+        # the modules within each of MINIMAX_CAPS, each followed by the same least-squares pass
+        gaps, nearest = self._nearest(rotations, translations, tol * max(MINIMAX_CAPS))
         self._offer_best(rotations, translations, gaps)
-        weights = np.isfinite(gaps).astype(float)
+        trimmed, branches = (rotations, translations), len(MINIMAX_CAPS)
+        rotations, translations = (
+            np.tile(rotations, (branches, 1, 1)),
+            np.tile(translations, (branches, 1)),
+        )
+        caps = np.repeat(tol * np.asarray(MINIMAX_CAPS), len(gaps))[:, None]
+        gaps, nearest = np.tile(gaps, (branches, 1)), np.tile(nearest, (branches, 1))
+        weights = (gaps <= caps).astype(float)
         source = self.slots[np.minimum(nearest, self.n - 1)]
-        trimmed = (rotations, translations)
         for step in range(1, MINIMAX_PASSES + 1):
             rotations, translations = self._fit(weights, nearest, rotations, translations)
             if step % MINIMAX_COUNT_EVERY == 0:

@@ -15,9 +15,9 @@ from freeform_reconfig.metrics import CONGRUENCE_TOLERANCE, congruence, kabsch
 
 TOL = CONGRUENCE_TOLERANCE
 # The reference's refinement: capped-assignment ICP passes, caps in tolerances; at the
-# REFERENCE_MINIMAX_CAP pass also REFERENCE_MINIMAX_STEPS minimax steps.
+# REFERENCE_MINIMAX_CAPS passes also REFERENCE_MINIMAX_STEPS minimax steps.
 REFERENCE_CAPS = (3.0, 2.0, 1.5, 1.0)
-REFERENCE_MINIMAX_CAP = 1.5
+REFERENCE_MINIMAX_CAPS = (1.5,)
 REFERENCE_MINIMAX_STEPS = 6
 # The reference's second family of start motions: every module onto every slot, at every
 # REFERENCE_ANGLE_STEP; the REFERENCE_GRID_REFINED best of them are refined as well.
@@ -63,7 +63,7 @@ def _weighted_kabsch(source, destination, weights):
 
 def _reference_refine(points, slots, rotation, translation):
     """Capped-assignment ICP (assign on distances capped at cap, Kabsch on the pairs within
-    it), then minimax steps on the pairs within REFERENCE_MINIMAX_CAP (Lawson: weights times
+    it), with minimax steps on the pairs within each REFERENCE_MINIMAX_CAPS (Lawson: weights times
     residuals) and an ICP pass at TOL after them. Returns the best inlier count of every
     motion visited."""
     best = _inliers(points, slots, rotation, translation)
@@ -73,7 +73,7 @@ def _reference_refine(points, slots, rotation, translation):
         close = distances[rows, cols] <= cap * TOL
         if close.sum() < 2:
             return best
-        if cap == REFERENCE_MINIMAX_CAP:
+        if cap in REFERENCE_MINIMAX_CAPS:
             modules, assigned = rows[close], cols[close]
             weights = np.ones(len(modules))
             for _ in range(REFERENCE_MINIMAX_STEPS):
@@ -161,37 +161,54 @@ def _count(points, target):
     return round(congruence(points, target).congruence * len(points))
 
 
+def _achieved(points, target):
+    """The score, checked to be achieved by the reported motion and assignment."""
+    result = congruence(points, target)
+    placed = target @ result.rotation.T + result.translation
+    within = np.linalg.norm(points - placed[result.assignment], axis=1) <= TOL
+    assert sorted(result.assignment) == list(range(len(points))), "one slot per module"
+    assert within.sum() == round(result.congruence * len(points)), "the score is achieved"
+    return int(within.sum())
+
+
+def _assert_at_least_the_reference(points, target, expected=None):
+    """Never below the exhaustive reference (both are achieved motions, so both are lower
+    bounds of the optimum: the search may find one the reference's refinement misses)."""
+    expected = _exhaustive_congruence(points, target) if expected is None else expected
+    assert _achieved(points, target) >= expected
+
+
 # --- the exhaustive reference ----------------------------------------------------------------
 
 
 @pytest.mark.parametrize("name", ["line_to_L", "L_to_T"])
-def test_library_pairs_match_the_exhaustive_reference(name):
+def test_library_pairs_never_below_the_exhaustive_reference(name):
     start, target = (c.positions for c in library.pair(name))
-    assert _count(start, target) == _exhaustive_congruence(start, target)
+    _assert_at_least_the_reference(start, target)
 
 
 @pytest.mark.parametrize("displaced", range(7))
-def test_displaced_moved_relabelled_random_shapes_match_the_exhaustive_reference(displaced):
+def test_displaced_moved_relabelled_random_shapes_never_below_the_reference(displaced):
     rng = np.random.default_rng(100 + displaced)
     target = library.random_configuration(9, rng).positions
     points = _moved_and_relabelled(_displaced(target, displaced, rng), rng)
     expected = _exhaustive_congruence(points, target)
     assert expected >= len(target) - displaced, "the reference must find the undisplaced rest"
-    assert _count(points, target) == expected
+    _assert_at_least_the_reference(points, target, expected)
 
 
 @pytest.mark.parametrize("name, displaced", [("T", 3), ("zigzag", 5)])
-def test_displaced_moved_relabelled_library_shapes_match_the_exhaustive_reference(name, displaced):
+def test_displaced_moved_relabelled_library_shapes_never_below_the_reference(name, displaced):
     rng = np.random.default_rng(200 + displaced)
     target = shape(name).positions
     points = _moved_and_relabelled(_displaced(target, displaced, rng), rng)
-    assert _count(points, target) == _exhaustive_congruence(points, target)
+    _assert_at_least_the_reference(points, target)
 
 
 @pytest.mark.parametrize("seed", range(2))
-def test_random_pairs_match_the_exhaustive_reference(seed):
+def test_random_pairs_never_below_the_exhaustive_reference(seed):
     start, target = (c.positions for c in library.random_pair(9, np.random.default_rng(seed)))
-    assert _count(start, target) == _exhaustive_congruence(start, target)
+    _assert_at_least_the_reference(start, target)
 
 
 # --- the issue's examples, invariances and the env's placement --------------------------------
