@@ -28,9 +28,10 @@ from freeform_reconfig.world import SUBSTEP_SECONDS, SUBSTEPS
 
 ACTION_BANK = 256  # pre-drawn random action dicts, cycled, so sampling is not timed
 # Congruence is timed on two kinds of state. "displaced": a random target with this many
-# modules moved off their slots, then rigidly moved and relabelled (most modules in place, as
-# at the end of a good episode). "end state": the last step of a random-policy episode on
-# pair="random" (few in place: the search's costly case, since its bounds prune little).
+# modules moved off their slots, then rigidly moved and relabelled (half in place at N = 12,
+# most at N = 48 and 96, as at the end of a good episode). "end state": the last step of a
+# random-policy episode on pair="random" (few in place: the search's costly case, since its
+# bounds prune little).
 CONGRUENCE_DISPLACED = 6
 
 
