@@ -16,6 +16,10 @@ When Ray already runs in this process (a notebook, a test session), that Ray is 
 
 The tuned-example scripts end in :func:`run_script`, which gives a Python ``AlgorithmConfig``
 the same checks, options and output as a file entry.
+
+``rllib-altruism meta file META.yaml`` (Tune's population-based training over AltruismPPO's
+alphas) and ``evaluate``, ``render``, ``compare`` are registered from their own modules
+(:mod:`rllib_altruism.meta`, :mod:`rllib_altruism.commands`).
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from rllib_altruism.experiment import (
     load_experiment_file,
     trial_resources,
 )
+from rllib_altruism.meta import register as register_meta_commands
 
 PROG = "rllib-altruism"
 
@@ -84,6 +89,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_options(train_file)
     train_file.set_defaults(handler=_train_file)
     register_study_commands(commands)  # evaluate, render, compare
+    register_meta_commands(commands)  # meta file
     return parser
 
 

@@ -52,8 +52,8 @@ Faces
   are checked before Ray starts, each fault one line ``file:line: name.meta.key: ...`` and exit
   code 2), with ``train file``'s options ``--stop``, ``--config``, ``--storage-path``,
   ``--address``, ``--num-cpus`` and ``--dry-run``; ``--population-size`` replaces the
-  block's (there is no ``--num-samples``: the population is the block's). The same command
-  runs as ``python -m rllib_altruism.meta file X.yaml``.
+  block's (there is no ``--num-samples``: the population is the block's); also
+  ``python -m rllib_altruism.meta file X.yaml``.
 * The tuned example ``tuned_examples/altruism_ppo/line_to_L_meta.yaml`` and its Python twin,
   which ends in `run_meta_script`.
 """
@@ -95,7 +95,6 @@ APPLIED_PERTURBATION_STATE = "applied_alpha_perturbation"
 DEFAULT_PERTURBATION_FACTORS = (1.2, 0.8)
 DEFAULT_RESAMPLE_PROBABILITY = 0.25
 DEFAULT_QUANTILE_FRACTION = 0.25
-INITIAL_ALPHAS = ("config", "uniform")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -273,7 +272,8 @@ def population_param_space(config: Mapping[str, Any], settings: MetaSettings) ->
     space["meta_step"] = settings.meta_step
     space[ALPHA_PERTURBATION_KEY] = None
     base_seed = space.get("seed")
-    base_seed = settings.seed if base_seed is None else int(base_seed)
+    if isinstance(base_seed, bool) or not isinstance(base_seed, int):  # None, or a search
+        base_seed = settings.seed
     seeds = [base_seed + member for member in range(settings.population_size)]
     space["seed"] = tune.grid_search(seeds)
     if settings.initial_alphas == "uniform":
@@ -537,7 +537,8 @@ def register(commands) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``rllib-altruism meta ...`` on its own (``python -m rllib_altruism.meta``)."""
+    """``rllib-altruism meta ...`` on its own (``python -m rllib_altruism.meta``); the
+    ``rllib-altruism`` command registers the same subcommand (`register`)."""
     from rllib_altruism.cli import _OneLineParser
 
     parser = _OneLineParser(prog=PROG, description="Tune's PBT over AltruismPPO's alphas.")

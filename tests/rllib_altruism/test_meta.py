@@ -433,9 +433,10 @@ pop:
 
 
 def run_meta_cli(argv, capsys):
-    from rllib_altruism import meta
+    """``rllib-altruism meta ARGV...``: exit code, stdout, stderr."""
+    from rllib_altruism.cli import main
 
-    exit_code = meta.main(argv)
+    exit_code = main(["meta", *argv])
     captured = capsys.readouterr()
     return exit_code, captured.out, captured.err
 
