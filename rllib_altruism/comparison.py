@@ -237,6 +237,11 @@ def load_comparison_file(path: str | os.PathLike) -> Comparison:
     for key in _ENV_KEYS_SET_HERE:
         if key in spec.env_config:
             raise fail(("env_config", key), "is set by the comparison (training_pairs); remove it")
+    for label, entry in spec.algorithms.items():
+        if "seed" in entry.config:
+            raise fail(("algorithms", label, "config", "seed"), "is set by the comparison (seeds)")
+    if "seed" in spec.config:
+        raise fail(("config", "seed"), "is set by the comparison (seeds)")
     for key in ("env", "env_config"):
         if key in spec.config:
             fault = f"the env is {freeform_reconfig.ENV_NAME}; give its settings under env_config"

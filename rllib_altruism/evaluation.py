@@ -322,8 +322,9 @@ def evaluation_tasks(
     """The pairs to run, each with its env's keyword arguments: the training env's settings
     (``env_config``) with the pair, pairs file, module count and episode length replaced.
 
-    Without ``pairs``: every pair of ``pairs_file``; else the training pairs at the training
-    module count, or random pairs at another one.
+    Without ``pairs``: every pair of ``pairs_file`` (at its pairs' module count unless
+    ``num_modules`` says otherwise); else the training pairs at the training module count, or
+    random pairs at another one.
 
     Raises:
         EvaluationError: If the env refuses the settings (an unknown pair, an invalid pairs
@@ -337,11 +338,14 @@ def evaluation_tasks(
         base["max_steps"] = max_steps
     if pairs_file is not None:
         base["pairs_file"] = str(pairs_file)
-        if not pairs:
-            try:
-                pairs = list(freeform_reconfig.load_pairs_file(pairs_file))
-            except ValueError as error:
-                raise EvaluationError(_first_line(error)) from None
+        try:
+            from_file = freeform_reconfig.load_pairs_file(pairs_file)
+        except ValueError as error:
+            raise EvaluationError(_first_line(error)) from None
+        pairs = pairs or list(from_file)
+        sizes = {from_file[name][0].num_modules for name in pairs if name in from_file}
+        if num_modules is None and len(sizes) == 1:
+            base["num_modules"] = sizes.pop()  # the file's pairs say how many modules
     elif not pairs:
         trained = base.get("pair")
         if num_modules is not None and num_modules != trained_modules:

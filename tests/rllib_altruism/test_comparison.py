@@ -151,6 +151,10 @@ BAD_FILES = {
         ("[line_to_L]", "[line_to_M]"),
         "tiny.yaml:6: training_pairs: pair: unknown pair name 'line_to_M'",
     ),
+    "a seed in the config": (
+        ("  num_epochs: 1", "  num_epochs: 1\n  seed: 3"),
+        "tiny.yaml:17: config.seed: is set by the comparison (seeds)",
+    ),
     "a pair in env_config": (
         ("{max_steps: 10}", "{max_steps: 10, pair: line_to_T}"),
         "tiny.yaml:11: env_config.pair: is set by the comparison",
