@@ -60,6 +60,9 @@ def progress_reporter(run: str):
         metric_columns=progress_columns(run),
         parameter_columns=[],
         max_report_frequency=REPORT_EVERY_S,
+        # Without it Tune decides from its global verbosity at construction time, which the
+        # previous run in the process left at `TUNE_VERBOSITY`: the tables would disappear.
+        print_intermediate_tables=True,
     )
 
 

@@ -303,3 +303,19 @@ def test_progress_columns_show_alpha_for_altruism_ppo_only():
     assert "altruism_alpha" not in " ".join(progress_columns("IPPO"))
     columns = progress_columns("AltruismPPO")
     assert columns["env_runners/altruism_alpha/mean"] == "alpha mean"
+
+
+def test_a_pairs_file_sets_the_module_count(tiny_trial, tmp_path, capsys):
+    trial, _ = tiny_trial
+    pairs = {"r16": freeform_reconfig.library.random_pair(16, np.random.default_rng(0))}
+    freeform_reconfig.write_pairs_file(tmp_path / "pairs16.yaml", pairs)
+    out = tmp_path / "results.json"
+    exit_code, printed, _ = run(
+        capsys, "evaluate", trial, "--pairs-file", tmp_path / "pairs16.yaml", "--episodes", 1,
+        "--max-steps", 3, "--out", out,
+    )  # fmt: skip
+    assert exit_code == EXIT_OK and "r16@16" in printed
+    (episode,) = json.loads(out.read_text())["episodes"]
+    assert (episode["pair"], episode["num_modules"], episode["reconfiguration_time"]) == (
+        "r16", 16, 3.0
+    )  # fmt: skip
