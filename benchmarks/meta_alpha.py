@@ -200,7 +200,7 @@ def run_members(args, pair: str, regime: str, seed: int, storage: Path) -> list[
         name=f"{pair}__{regime}__seed{seed}",
         stop={NUM_WORLD_STEPS_SAMPLED_LIFETIME: per_member},
         storage_path=str(storage.resolve()),
-        checkpoint_config={"num_to_keep": 2, "checkpoint_at_end": False},
+        checkpoint_config={"num_to_keep": 4, "checkpoint_at_end": False},  # PBT: > 2
     )
     if results.errors:
         raise RuntimeError(f"{pair} {regime} seed {seed}: a member failed: {results.errors[0]}")

@@ -36,7 +36,7 @@ config = (
     .rl_module(model_config={"fcnet_hiddens": [128, 128]})
 )
 stop = {f"env_runners/{CONGRUENCE}": 0.9, "time_total_s": 1800}
-checkpoint_config = {"checkpoint_frequency": 5, "num_to_keep": 2}
+checkpoint_config = {"checkpoint_frequency": 5, "num_to_keep": 4}
 meta = MetaSettings(
     population_size=4,
     perturbation_interval=5,

@@ -37,7 +37,7 @@ altruism_ppo_line_to_L_meta:
     meta_lr: 0.01
   checkpoint_config:
     checkpoint_frequency: 5
-    num_to_keep: 2
+    num_to_keep: 4                    # PBT exploits older checkpoints too: Tune warns at <= 2
   meta:
     population_size: 4
     perturbation_interval: 5          # iterations between two rankings
