@@ -30,6 +30,16 @@ SLOT_DISTANCE_SCALE = 2.0
 MAX_BONDS = 6  # kissing number of equal disks: no module has more bonds
 OWN_FEATURES = 7
 NEIGHBOUR_FEATURES = 6
+# Where the module's own features sit in its observation (the table above), for the floor
+# policies and the learners (a row whose DONE flag is set is a step the env ignored).
+SLOT_DIRECTION, SLOT_DISTANCE, BOND_COUNT, DONE, TARGET_BOND_SHARE, MOVED = (
+    slice(0, 2),
+    2,
+    3,
+    4,
+    5,
+    6,
+)
 
 
 def observation_size(max_neighbours: int) -> int:
@@ -58,12 +68,12 @@ def observe(
     obs = np.zeros((*lead, n, observation_size(max_neighbours)), dtype=np.float32)
     slot_distance = np.linalg.norm(slot_offsets, axis=-1)
     safe = np.where(slot_distance > 0, slot_distance, 1.0)
-    obs[..., 0:2] = slot_offsets / safe[..., None]
-    obs[..., 2] = np.tanh(slot_distance / SLOT_DISTANCE_SCALE)
-    obs[..., 3] = adjacency.sum(axis=-1) / MAX_BONDS
-    obs[..., 4] = done
-    obs[..., 5] = target_bond_share
-    obs[..., 6] = moved
+    obs[..., SLOT_DIRECTION] = slot_offsets / safe[..., None]
+    obs[..., SLOT_DISTANCE] = np.tanh(slot_distance / SLOT_DISTANCE_SCALE)
+    obs[..., BOND_COUNT] = adjacency.sum(axis=-1) / MAX_BONDS
+    obs[..., DONE] = done
+    obs[..., TARGET_BOND_SHARE] = target_bond_share
+    obs[..., MOVED] = moved
 
     k = min(max_neighbours, n - 1)
     if k <= 0:

@@ -10,12 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .observations import MAX_BONDS
-
-# Observation entries (see freeform_reconfig.observations): unit direction to the slot, its
-# squashed distance (0 on the slot), and the bond count over MAX_BONDS.
-SLOT_DIRECTION, SLOT_DISTANCE, BOND_COUNT, MOVED = slice(0, 2), 2, 3, 6
-
+from .observations import BOND_COUNT, MAX_BONDS, MOVED, SLOT_DIRECTION, SLOT_DISTANCE
 
 GO, HOLD = 1.0, -1.0  # the action's third entry: roll, or hold still
 

@@ -5,6 +5,8 @@ Column names are the extra train-batch columns (beside RLlib's `Columns` and
 `Postprocessing`), one row per (agent, timestep) like every other column.
 """
 
+import freeform_reconfig.observations
+
 # ---- env info keys (freeform_reconfig's step contract) ----
 INFO_MEAN_FIELD_REWARD = "mean_field_reward"
 INFO_GLOBAL_REWARD = "global_reward"
@@ -12,10 +14,9 @@ INFO_NEIGHBOURS = "neighbours"
 
 INFO_MODULE_INDEX = "module_index"  # the vector env's slot -> robot id (b * N + i -> i)
 
-# Index of the done flag in freeform_reconfig's observation vector
-# (envs/freeform_reconfig/observations.py): 1 when the robot was done before the step, so the
-# env ignored the row's action.
-OBS_DONE_INDEX = 4
+# Index of the done flag in freeform_reconfig's observation vector: 1 when the robot was done
+# before the step, so the env ignored the row's action.
+OBS_DONE_INDEX = freeform_reconfig.observations.DONE
 
 # ---- columns added from the infos stream (AddNeighbourSignalsToBatch) ----
 # Mean reward of the row's neighbours at that step (R^MF of eq. (2)); 0 without neighbours.
