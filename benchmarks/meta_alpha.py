@@ -208,7 +208,12 @@ def run_members(args, pair: str, regime: str, seed: int, storage: Path) -> list[
     for result in results:
         frame = result.metrics_dataframe.sort_values("training_iteration")
         curve = [record_of(row.to_dict()) for _, row in frame.iterrows()]
-        members.append({"seed": int(result.config["seed"]), "curve": curve})
+        # the member's own seed (its first result's config); an exploit copies the clone's
+        with open(Path(result.path) / "result.json") as results_file:
+            first_seed = json.loads(results_file.readline())["config"]["seed"]
+        members.append(
+            {"seed": int(first_seed), "seed_at_end": int(result.config["seed"]), "curve": curve}
+        )
     return members
 
 
