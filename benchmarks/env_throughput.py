@@ -1,10 +1,12 @@
 """Env throughput: parallel-env steps/s and agent-steps/s with random actions, and beside it the
-time of the bare pymunk ``Space.step`` calls for the same worlds, so our overhead is a ratio.
-A second table times :func:`freeform_reconfig.congruence`, which the env computes once per
+time of the bare pymunk ``Space.step`` calls for the same worlds, so our overhead is a ratio;
+the batched worlds of ``freeform_reconfig.vector_env`` measured right after the parallel env
+at each size (B worlds of N modules, ``--slots`` slots in all, so the ratio is side by side).
+A third table times :func:`freeform_reconfig.congruence`, which the env computes once per
 episode, at its end.
 
-    python benchmarks/env_throughput.py [--seconds 3] [--sizes 12 24 48 96] [--out FILE]
-        [--congruence-sizes 12 48 96] [--congruence-calls 3]
+    python benchmarks/env_throughput.py [--seconds 3] [--sizes 12 24 48 96] [--slots 384]
+        [--out FILE] [--congruence-sizes 12 48 96] [--congruence-calls 3]
 
 Runs on one core (affinity pinned where the OS allows). Prints a table and writes JSON
 (default ``benchmarks/results/env_throughput.json``).
@@ -54,6 +56,21 @@ def measure_env(num_modules: int, seconds: float, seed: int = 0) -> dict:
             steps += 1
     elapsed = time.perf_counter() - start
     return {"steps": steps, "resets": resets, "seconds": elapsed}
+
+
+def measure_vector_env(num_modules: int, num_worlds: int, seconds: float, seed: int = 0) -> dict:
+    """World steps of ``vector_env(num_worlds)`` with random actions (autoreset included)."""
+    env = freeform_reconfig.vector_env(num_worlds=num_worlds, num_modules=num_modules)
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(ACTION_BANK // 8)]
+    calls = 0
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        for _ in range(10):
+            env.step(actions[calls % len(actions)])
+            calls += 1
+    return {"world_steps": calls * num_worlds, "seconds": time.perf_counter() - start}
 
 
 def measure_bare_pymunk(num_modules: int, seconds: float, seed: int = 0) -> dict:
@@ -124,6 +141,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--seconds", type=float, default=3.0, help="timing budget per size")
     parser.add_argument("--sizes", type=int, nargs="+", default=[12, 24, 48, 96])
     parser.add_argument(
+        "--slots", type=int, default=384, help="vector env: worlds x modules (32 x 12)"
+    )
+    parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "env_throughput.json"
     )
     parser.add_argument("--congruence-sizes", type=int, nargs="*", default=[12, 48, 96])
@@ -134,10 +154,23 @@ def main(argv=None) -> dict:
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
 
-    rows = []
+    rows, vector_rows = [], []
     for n in args.sizes:
         env = measure_env(n, args.seconds)
+        worlds = max(1, args.slots // n)
+        vector = measure_vector_env(n, worlds, args.seconds)
         bare = measure_bare_pymunk(n, args.seconds / 2)
+        world_steps_per_s = vector["world_steps"] / vector["seconds"]
+        vector_rows.append(
+            {
+                "num_modules": n,
+                "num_worlds": worlds,
+                "world_steps_per_s": world_steps_per_s,
+                "agent_steps_per_s": n * world_steps_per_s,
+                "us_per_agent_step": 1e6 / (n * world_steps_per_s),
+                "vs_parallel_env": world_steps_per_s / (env["steps"] / env["seconds"]),
+            }
+        )
         us_per_step = 1e6 * env["seconds"] / env["steps"]
         bare_us = 1e6 * bare["seconds"] / bare["steps"]
         rows.append(
@@ -169,6 +202,19 @@ def main(argv=None) -> dict:
             f"{r['agent_step_cost_vs_first']:>11.2f}"
         )
 
+    vector_base = vector_rows[0]["us_per_agent_step"]
+    print(
+        f"\n{'N':>4} {'worlds':>7} {'vector world-steps/s':>21} {'agent-steps/s':>14} "
+        f"{'us/agent-step':>14} {'x parallel env':>15} {'cost vs N0':>11}"
+    )
+    for r in vector_rows:
+        r["agent_step_cost_vs_first"] = r["us_per_agent_step"] / vector_base
+        print(
+            f"{r['num_modules']:>4} {r['num_worlds']:>7} {r['world_steps_per_s']:>21.0f} "
+            f"{r['agent_steps_per_s']:>14.0f} {r['us_per_agent_step']:>14.2f} "
+            f"{r['vs_parallel_env']:>15.1f} {r['agent_step_cost_vs_first']:>11.2f}"
+        )
+
     congruence_rows = [measure_congruence(n, args.congruence_calls) for n in args.congruence_sizes]
     print(
         f"\n{'N':>4} {'congruence ms/call: displaced':>30} {'(max)':>8} {'share':>6} "
@@ -188,6 +234,8 @@ def main(argv=None) -> dict:
         "seconds_per_size": args.seconds,
         "substeps_per_env_step": SUBSTEPS,
         "rows": rows,
+        "vector_slots": args.slots,
+        "vector_rows": vector_rows,
         "congruence_displaced_modules": CONGRUENCE_DISPLACED,
         "congruence_rows": congruence_rows,
     }

@@ -308,20 +308,22 @@ class World:
 
         The env settles a module that arrived within tolerance of its slot exactly onto it, so
         that a finished shape has its bonds too. Valid: no overlap beyond tolerance and the
-        bond graph connected; otherwise nothing changes.
+        bond graph connected; otherwise nothing changes. The overlap test comes first: a slot
+        still covered by another module is the common refusal (retried every step), and it
+        needs no new geometry.
         """
-        start = self.positions[module].copy()
-        self.positions[module] = position
-        gaps = np.linalg.norm(self.positions - self.positions[module], axis=1)
+        gaps = np.linalg.norm(self.positions - position, axis=1)
         gaps[module] = np.inf
-        if gaps.min() >= MIN_CENTRE_DISTANCE:
-            self._update_geometry()
-            if is_connected(self.adjacency):
-                self.bodies[module].position = (float(position[0]), float(position[1]))
-                return True
-        self.positions[module] = start
+        if gaps.min() < MIN_CENTRE_DISTANCE:
+            return False
+        adjacency = self.adjacency.copy()
+        adjacency[module, :] = adjacency[:, module] = gaps <= BOND_DISTANCE
+        if not is_connected(adjacency):
+            return False
+        self.positions[module] = position
         self._update_geometry()
-        return False
+        self.bodies[module].position = (float(position[0]), float(position[1]))
+        return True
 
     def _count_loops(self, old_adjacency: np.ndarray, moving: np.ndarray) -> np.ndarray:
         """Count, per mover, the new non-target bonds it made that close a cycle."""
