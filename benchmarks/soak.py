@@ -31,8 +31,8 @@ Training part. A ``--iterations``-iteration AltruismPPO run on ``line_to_L`` (ma
 with tiny batches and one remote EnvRunner; the resident set size (RSS, psutil) of the learner
 (this process: the learner is local) and of the EnvRunner's process is recorded after every
 iteration, and the figure at the last iteration must lie within ``MEMORY_GROWTH_LIMIT`` of the
-figure at iteration ``MEMORY_BASE_ITERATION`` (by then the imports, the first compilation and
-the replay of metrics windows have settled).
+figure at iteration ``MEMORY_BASE_ITERATION`` (by then the first iterations' one-off
+allocations are made and RLlib's metrics windows have filled).
 
 Prints a table and writes JSON (default ``benchmarks/results/soak.json``); exits 1 if any
 invariant was violated or memory grew beyond the limit. ``--quick``: 10,000 steps and 12
@@ -402,8 +402,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "soak.json")
     args = parser.parse_args(argv)
-    steps = args.steps or (10_000 if args.quick else 100_000)
-    iterations = args.iterations or (12 if args.quick else 60)
+    steps = args.steps if args.steps is not None else (10_000 if args.quick else 100_000)
+    iterations = args.iterations if args.iterations is not None else (12 if args.quick else 60)
     if steps < 2 or iterations < 1:
         parser.error("--steps must be >= 2 and --iterations >= 1")
 

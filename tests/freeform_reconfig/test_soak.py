@@ -32,9 +32,10 @@ SUITE_SIZES = (6, 24)
 
 def test_ten_thousand_random_world_steps_keep_every_invariant():
     result = soak.run_env_soak(SOAK_STEPS, seed=1, sizes=SUITE_SIZES)
-    assert result["total"]["world_steps"] == SOAK_STEPS
+    assert result["total"]["world_steps"] >= SOAK_STEPS
     for face, counts in result["faces"].items():
-        assert counts["world_steps"] == SOAK_STEPS // 2, face
+        # a vector step advances its worlds together: the last one may pass the share
+        assert SOAK_STEPS // 2 <= counts["world_steps"] < SOAK_STEPS // 2 + soak.VECTOR_WORLDS
         assert counts["violations"] == dict.fromkeys(soak.INVARIANTS, 0), (
             f"{face}: {counts['first_violation']}"
         )
