@@ -472,7 +472,8 @@ def run(plan: Plan, *, num_cpus: int | None = None) -> int:
         if started_here:
             ray.shutdown()
     results = aggregate(comparison, records, floors)
-    results["command"] = " ".join(["rllib-altruism", *sys.argv[1:]]) if sys.argv else None
+    from_console = bool(sys.argv) and Path(sys.argv[0]).name == "rllib-altruism"
+    results["command"] = " ".join(["rllib-altruism", *sys.argv[1:]]) if from_console else None
     results["seconds_this_run"] = time.perf_counter() - started
     write_results(results, out_dir)
     print(f"wrote {out_dir}/comparison.json, comparison.md and plots")
