@@ -38,7 +38,11 @@ from rllib_altruism.mixing import MIX_OWN
 MEAN_FIELD_VF_LOSS_KEY = "mean_field_vf_loss"
 GLOBAL_VF_LOSS_KEY = "global_vf_loss"
 META_GRADIENT_NORM_KEY = "meta_gradient_norm"
-META_OBJECTIVE_KEY = "meta_global_surrogate"
+# The meta objective M(w) = mean(s * standardise(A(w))): the first-order gain in the global
+# surrogate that the update predicts (up to the PPO step size), not J_G itself.
+META_OBJECTIVE_KEY = "meta_predicted_global_gain"
+# Its earlier name (it read like J_G itself), logged beside it for one more release.
+LEGACY_META_OBJECTIVE_KEY = "meta_global_surrogate"
 
 # The private `Learner` method (Ray 2.60) that turns the data of one `update()` call into its
 # train batch. `report_train_batch` is the only code that names it.

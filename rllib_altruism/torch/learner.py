@@ -59,6 +59,7 @@ from rllib_altruism.connectors.columns import (
 )
 from rllib_altruism.learner import (
     GLOBAL_VF_LOSS_KEY,
+    LEGACY_META_OBJECTIVE_KEY,
     MEAN_FIELD_VF_LOSS_KEY,
     META_GRADIENT_NORM_KEY,
     META_OBJECTIVE_KEY,
@@ -242,7 +243,11 @@ class NeighbourPPOTorchLearner(NeighbourPPOLearner, PPOTorchLearner):
             else:
                 getattr(module, LCF_BUFFER).copy_(parameter)
         self.metrics.log_dict(
-            {META_GRADIENT_NORM_KEY: gradient_norm.item(), META_OBJECTIVE_KEY: objective.item()},
+            {
+                META_GRADIENT_NORM_KEY: gradient_norm.item(),
+                META_OBJECTIVE_KEY: objective.item(),
+                LEGACY_META_OBJECTIVE_KEY: objective.item(),
+            },
             key=module_id,
             window=1,
         )

@@ -27,6 +27,7 @@ from rllib_altruism.connectors.columns import (
     OWN_ADVANTAGES,
     ROBOT_INDEX,
 )
+from rllib_altruism.learner import LEGACY_META_OBJECTIVE_KEY, META_OBJECTIVE_KEY
 from rllib_altruism.meta import (
     ALPHA_PERTURBATION_KEY,
     GLOBAL_RETURN_METRIC,
@@ -98,7 +99,10 @@ def test_restored_meta_step_continues_as_the_uninterrupted_run(ray_session, tmp_
     config = tiny_config(meta_step=True, meta_lr=0.05, learn_from_done_rows=True)
     algo = config.build_algo()
     try:
-        algo.train()  # one meta step: Adam now has moments
+        result = algo.train()  # one meta step: Adam now has moments
+        learner_results = result["learners"][config.module_id]
+        # the meta objective is named for what it is (the old name logged for one release)
+        assert learner_results[META_OBJECTIVE_KEY] == learner_results[LEGACY_META_OBJECTIVE_KEY]
         algo.save_to_path(tmp_path / "checkpoint")
         episodes = algo.env_runner.sample(num_timesteps=BATCH * NUM_ROBOTS, random_actions=False)
         before = algo.get_alpha()
