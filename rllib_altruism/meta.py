@@ -41,7 +41,9 @@ The population
 either the config's ``initial_alpha`` (``initial_alphas="config"``) or drawn uniformly in
 ``alpha_bounds`` per robot and member (``"uniform"``, from the member's seed). Synchronous
 PBT (``synch=True``, the default) ranks all members at the same iteration, so on a machine
-where members take turns no member is judged on a shorter run than another.
+where members take turns no member is judged on a shorter run than another. An exploit copies
+the exploited member's whole config, as Tune's PBT does, its seed included: right after it the
+two members share weights and seed and differ in their alphas only.
 
 Faces
 -----
