@@ -20,11 +20,19 @@ success) and the final configuration as one pair of the pairs-file schema
 (:func:`freeform_reconfig.write_pairs_file`): ``{"start": final positions, "target": target
 slots}``, from which :func:`freeform_reconfig.congruence` recomputes the episode's score.
 Summaries are means with 95% confidence intervals (`mean_and_ci`, t distribution).
+
+Observations: a robot's observation is the env's, as the policy saw it in training; for an
+AltruismPPO checkpoint trained with ``alpha_in_observation`` it is ``[obs_i, alpha_i]`` with
+robot i's alpha from the module's state (so such a policy serves at most as many robots as it
+holds alphas for). Any other layout (another connector, another ``max_neighbours``) is refused
+by its size.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import logging
 import pickle
 import re
 from collections.abc import Callable, Iterable, Sequence
@@ -169,13 +177,17 @@ class TrainedPolicy:
         env_config: The ``env_config`` it was trained with.
         layout: Where it was read from.
         stochastic: Sample actions instead of taking the distribution's mode.
+        alpha_observed: The policy reads ``[obs_i, alpha_i]`` (AltruismPPO's
+            ``alpha_in_observation``, `rllib_altruism.connectors.alpha_observation`): robot i's
+            alpha from the module's state is appended to its observation, as in training.
     """
 
     module: Any
     algorithm: str
     env_config: dict[str, Any]
-    layout: CheckpointLayout
+    layout: CheckpointLayout | None
     stochastic: bool = False
+    alpha_observed: bool = False
 
     @property
     def observation_size(self) -> int:
@@ -185,7 +197,12 @@ class TrainedPolicy:
         import torch
 
         agents = list(observations)
-        batch = {"obs": torch.as_tensor(np.stack([observations[a] for a in agents]))}
+        rows = np.stack([observations[a] for a in agents])
+        if self.alpha_observed:  # agent "module_<i>" is robot i
+            robots = [int(agent.rsplit("_", 1)[1]) for agent in agents]
+            alpha = self.module.get_alpha()[robots].astype(rows.dtype)
+            rows = np.concatenate([rows, alpha[:, None]], axis=1)
+        batch = {"obs": torch.as_tensor(rows)}
         with torch.no_grad():
             if self.stochastic:
                 outputs = self.module.forward_exploration(batch)
@@ -205,12 +222,18 @@ class TrainedPolicy:
     def check_env(self, env, where: str) -> None:
         """Refuses an env whose observations the policy was not trained on (one line)."""
         env_size = int(np.prod(env.observation_space(env.possible_agents[0]).shape))
-        if env_size != self.observation_size:
+        given = env_size + (1 if self.alpha_observed else 0)
+        if given != self.observation_size:
+            appended = " plus alpha" if self.alpha_observed else ""
             raise EvaluationError(
                 f"{where}: the policy expects observations of {self.observation_size} entries "
-                f"but the env gives {env_size} (max_neighbours={env.max_neighbours}): it was "
-                "trained on another observation layout (e.g. alpha or the LCF appended by a "
-                "connector), which evaluate does not rebuild"
+                f"but the env gives {env_size}{appended} (max_neighbours={env.max_neighbours}): "
+                "it was trained on another observation layout, which evaluate does not rebuild"
+            )
+        if self.alpha_observed and env.num_modules > len(self.module.get_alpha()):
+            raise EvaluationError(
+                f"{where}: the policy observes each robot's alpha and holds alphas for "
+                f"{len(self.module.get_alpha())} robots; it cannot serve {env.num_modules}"
             )
 
 
@@ -245,7 +268,8 @@ def load_policy(checkpoint: str | Path, *, stochastic: bool = False) -> TrainedP
     from ray.rllib.core.rl_module.rl_module import RLModule
 
     try:
-        module = RLModule.from_checkpoint(layout.module_dir)
+        with _without_rllib_module_config_notice():
+            module = RLModule.from_checkpoint(layout.module_dir)
     except Exception as error:  # noqa: BLE001 -- a broken checkpoint, in one line
         raise EvaluationError(
             f"{layout.module_dir}: RLlib cannot load the RLModule: {type(error).__name__}: "
@@ -253,7 +277,27 @@ def load_policy(checkpoint: str | Path, *, stochastic: bool = False) -> TrainedP
         ) from None
     module.eval()
     env_config = dict(config.get("env_config") or {})
-    return TrainedPolicy(module, name, env_config, layout, stochastic=stochastic)
+    alpha_observed = bool(config.get("alpha_in_observation", False))
+    return TrainedPolicy(module, name, env_config, layout, stochastic, alpha_observed)
+
+
+# RLlib 2.60's RLModule.__init__ builds a deprecated RLModuleConfig itself, for every module,
+# and so logs "`RLModule(config=[RLModuleConfig object])` has been deprecated" however it is
+# called: a notice about Ray's own code, kept off the user's terminal while a module loads.
+_RLLIB_MODULE_CONFIG_NOTICE = "RLModule(config=[RLModuleConfig object])"
+
+
+@contextlib.contextmanager
+def _without_rllib_module_config_notice():
+    def keep(record: logging.LogRecord) -> bool:
+        return _RLLIB_MODULE_CONFIG_NOTICE not in record.getMessage()
+
+    logger = logging.getLogger("ray._common.deprecation")
+    logger.addFilter(keep)
+    try:
+        yield
+    finally:
+        logger.removeFilter(keep)
 
 
 def _algorithm_class_and_config(layout: CheckpointLayout) -> tuple[type, dict[str, Any]]:

@@ -319,3 +319,45 @@ def test_a_pairs_file_sets_the_module_count(tiny_trial, tmp_path, capsys):
     assert (episode["pair"], episode["num_modules"], episode["reconfiguration_time"]) == (
         "r16", 16, 3.0
     )  # fmt: skip
+
+
+def _alpha_observing_policy(num_robots: int = 12):
+    """A policy like one of AltruismPPO with alpha_in_observation: 43 + 1 observation entries."""
+    import gymnasium as gym
+    from ray.rllib.algorithms.ppo.ppo_catalog import PPOCatalog
+
+    from rllib_altruism.evaluation import TrainedPolicy
+    from rllib_altruism.rl_module import MODEL_NUM_ROBOTS, NeighbourPPOTorchRLModule
+
+    module = NeighbourPPOTorchRLModule(
+        observation_space=gym.spaces.Box(-1.0, 1.0, (44,), np.float32),
+        action_space=gym.spaces.Box(-1.0, 1.0, (3,), np.float32),
+        model_config={"fcnet_hiddens": [8], MODEL_NUM_ROBOTS: num_robots},
+        catalog_class=PPOCatalog,
+    )
+    return TrainedPolicy(module, "AltruismPPO", {}, None, alpha_observed=True)
+
+
+def test_a_policy_that_observes_alpha_gets_each_robots_alpha():
+    policy = _alpha_observing_policy()
+    env = freeform_reconfig.parallel_env(pair="line_to_U")
+    policy.check_env(env, "line_to_U")  # 43 entries plus alpha
+    observations, _ = env.reset(seed=0)
+    policy.module.set_alpha(np.zeros(12))
+    before = policy(observations)
+    alpha = np.zeros(12)
+    alpha[7] = 0.9
+    policy.module.set_alpha(alpha)
+    after = policy(observations)
+    assert not np.allclose(after["module_7"], before["module_7"])
+    np.testing.assert_allclose(after["module_3"], before["module_3"], rtol=1e-5, atol=1e-6)
+
+
+def test_a_policy_that_observes_alpha_cannot_serve_more_robots_than_it_has_alphas():
+    policy = _alpha_observing_policy(num_robots=12)
+    env = freeform_reconfig.parallel_env(num_modules=16)
+    with pytest.raises(EvaluationError, match="holds alphas for 12 robots; it cannot serve 16"):
+        policy.check_env(env, "random pairs with 16 modules")
+    with pytest.raises(EvaluationError, match="expects observations of 44 entries but the env "
+                       "gives 31 plus alpha"):  # fmt: skip
+        policy.check_env(freeform_reconfig.parallel_env(max_neighbours=4), "here")
