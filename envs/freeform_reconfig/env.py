@@ -51,7 +51,9 @@ Rewards
     * ``done``: the module is on its slot and holds still.
     * ``episode_metrics`` (last step only): ``congruence``, ``topological_congruence``,
       ``conflict_rate``, ``collision_rate``, ``loop_rate``, ``break_rate``,
-      ``reconfiguration_time``, ``success``.
+      ``reconfiguration_time``, ``success``, the conflict counts per kind, and
+      ``congruence_exact`` (0 when the search budget ``EPISODE_CONGRUENCE_REFINEMENTS`` made
+      ``congruence`` a lower bound: only at large N with few modules in place).
 
 Conflicts (attributed to the module that caused them, see :mod:`freeform_reconfig.world`)
     collision (a mover penetrates another module and stops), loop (a new bond the target lacks
@@ -126,6 +128,12 @@ CONFLICT_KINDS = ("collision", "loop", "break")
 MAX_PLACEMENT_ANCHORS = 24
 # Translations that tie on modules-on-slots are compared by total distance; at most these.
 MAX_PLACEMENT_FINALISTS = 16
+# Hypotheses the congruence search may refine at an episode's end. Enough for the exact optimum
+# at 12 modules and nearly always at 24 (~0.1 s); at 48 modules and more, end states with few
+# modules in place would cost seconds to minutes exactly, so the metric is then the best of the
+# most promising hypotheses, a lower bound (~0.2 s at N = 48), flagged in ``congruence_exact``.
+# freeform_reconfig.congruence(...) without a budget gives the optimum for evaluation.
+EPISODE_CONGRUENCE_REFINEMENTS = 1024
 TERMINATIONS = ("distributed", "congruence")
 ACTION_SIZE = 3  # (vx, vy, go)
 
@@ -499,10 +507,11 @@ def episode_metrics(
 ) -> dict[str, float]:
     """The episode's metrics from its final configuration, target (row i: module i's slot),
     conflicts caused per module and kind (N x 3, ``CONFLICT_KINDS``) and its length."""
-    result = congruence(configuration, target)
+    result = congruence(configuration, target, max_refinements=EPISODE_CONGRUENCE_REFINEMENTS)
     caused = conflict_counts > 0
     metrics = {
         "congruence": result.congruence,
+        "congruence_exact": float(result.exact),
         "topological_congruence": result.topological_congruence,
         "conflict_rate": float(caused.any(axis=1).mean()),
         "reconfiguration_time": float(steps),

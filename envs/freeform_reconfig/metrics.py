@@ -37,6 +37,11 @@ the best, so the result is the optimum as soon as refining the optimum's own far
 reaches it, and it does not depend on the labels. The tests compare it with a plain
 exhaustive search (every pair hypothesis and a grid of rotations, each refined).
 
+A budget (``max_refinements``, opt-in) stops the search after that many hypotheses were refined
+and says so: the result is then a lower bound (``exact=False``), the best of the hypotheses
+with the largest bounds. The env uses one for the metrics of every episode end (see
+``freeform_reconfig.env.EPISODE_CONGRUENCE_REFINEMENTS``); evaluation computes the optimum.
+
 Cost: cheap when most modules are in place (a high best count prunes nearly everything; a few
 ms at N = 12, tens of ms at N = 96), dear when few are (end states of random policies: the
 bounds prune little and every hypothesis of a big lens is refined). See
@@ -96,6 +101,8 @@ class CongruenceResult:
     assignment: np.ndarray  # assignment[i] = target slot of module i
     rotation: np.ndarray  # 2 x 2, maps target coordinates onto the configuration's frame
     translation: np.ndarray  # 2
+    # False when a refinement budget stopped the search: congruence is then a lower bound
+    exact: bool = True
 
 
 def kabsch(source: np.ndarray, destination: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -113,11 +120,14 @@ def congruence(
     target: Configuration | np.ndarray,
     *,
     tolerance: float = CONGRUENCE_TOLERANCE,
+    max_refinements: int | None = None,
 ) -> CongruenceResult:
     """Best share of modules within ``tolerance`` of a slot over rigid motions and assignments.
 
     Accepts :class:`Configuration` objects or bare (N x 2) position arrays (bonds are then
-    inferred from contact). Both must hold the same number of modules.
+    inferred from contact). Both must hold the same number of modules. ``max_refinements``
+    (default: none) caps the hypotheses refined; a search it stops reports ``exact=False``
+    and a lower bound.
     """
     configuration = _as_configuration(configuration, "configuration")
     target = _as_configuration(target, "target")
@@ -131,8 +141,18 @@ def congruence(
             f"congruence: tolerance must lie in (0, {MAX_TOLERANCE}) (half the smallest centre "
             f"distance), got {tolerance}"
         )
+    if max_refinements is not None and (
+        isinstance(max_refinements, bool)
+        or not isinstance(max_refinements, (int, np.integer))
+        or max_refinements < 1
+    ):
+        raise ValueError(
+            f"congruence: max_refinements must be a whole number >= 1 or None, "
+            f"got {max_refinements!r}"
+        )
     points, slots = configuration.positions, target.positions
-    rotation, translation = _Search(points, slots, tolerance).run()
+    search = _Search(points, slots, tolerance, max_refinements)
+    rotation, translation = search.run()
     placed = slots @ rotation.T + translation
     assignment = _assignment(points, placed, tolerance)
     inliers = np.linalg.norm(points - placed[assignment], axis=1) <= tolerance
@@ -142,6 +162,7 @@ def congruence(
         assignment=assignment,
         rotation=rotation,
         translation=translation,
+        exact=not search.exhausted,
     )
 
 
@@ -241,9 +262,11 @@ class _SlotRaster:
 class _Search:
     """Best-first search over pair hypotheses, pruned by upper bounds (module docstring)."""
 
-    def __init__(self, points: np.ndarray, slots: np.ndarray, tolerance: float):
+    def __init__(self, points, slots, tolerance: float, max_refinements: int | None = None):
         self.points, self.slots, self.tolerance = points, slots, tolerance
         self.n = len(points)
+        self.refinements_left = np.inf if max_refinements is None else max_refinements
+        self.exhausted = False  # the budget stopped the search before the bounds did
         self.raster = _SlotRaster(slots, margin=REFINE_CAPS[0] * tolerance + 1.0)
         self.best_count = 0
         self.best_motion = (np.eye(2), np.zeros(2))
@@ -305,12 +328,16 @@ class _Search:
             chunk = chunk[lens_counts[chunk] > self.best_count]
             if len(chunk) == 0:
                 break  # sorted: no later pair can beat the best either
+            if self.exhausted:
+                break
             low = np.searchsorted(sorted_slot_gaps, gaps[chunk] - 2 * tol - EPSILON, "left")
             high = np.searchsorted(sorted_slot_gaps, gaps[chunk] + 2 * tol + EPSILON, "right")
             sizes = high - low
             pair = np.repeat(chunk, sizes)
             slot_pair = np.repeat(low - np.cumsum(sizes) + sizes, sizes) + np.arange(sizes.sum())
             for part in range(0, len(pair), HYPOTHESIS_BATCH):
+                if self.exhausted:
+                    break
                 rows = slice(part, part + HYPOTHESIS_BATCH)
                 self._hypotheses(
                     first[pair[rows]],
@@ -355,7 +382,15 @@ class _Search:
             batch = batch[bounds[batch] > self.best_count]
             if len(batch) == 0:
                 break  # sorted by bound
+            if len(batch) > self.refinements_left:
+                self.exhausted = True
+                batch = batch[: int(self.refinements_left)]
+                if len(batch) == 0:
+                    return
+            self.refinements_left -= len(batch)
             self._refine(rotations[batch], translations[batch])
+            if self.exhausted:
+                return
 
     def _refine(self, rotations: np.ndarray, translations: np.ndarray) -> None:
         """Trimmed ICP from each start motion, then minimax passes; every motion is counted.

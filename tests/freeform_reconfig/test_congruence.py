@@ -361,3 +361,17 @@ def test_a_misplaced_module_beside_the_chain_does_not_shift_the_others():
     positions = target.positions.copy()
     positions[11] = [7.0, 1.0]
     assert congruence(positions, target).congruence == pytest.approx(11 / 12)
+
+
+def test_a_refinement_budget_gives_a_flagged_lower_bound():
+    from freeform_reconfig.library import random_pair
+
+    rng = np.random.default_rng(5)
+    start, target = random_pair(24, rng)
+    exact = congruence(start, target)
+    budgeted = congruence(start, target, max_refinements=1)
+    assert exact.exact and not budgeted.exact
+    assert budgeted.congruence <= exact.congruence
+    assert congruence(start, target, max_refinements=10**9).congruence == exact.congruence
+    with pytest.raises(ValueError, match="max_refinements"):
+        congruence(start, target, max_refinements=0)
