@@ -6,7 +6,7 @@ A third table times :func:`freeform_reconfig.congruence`, which the env computes
 episode, at its end.
 
     python benchmarks/env_throughput.py [--seconds 3] [--sizes 12 24 48 96] [--slots 384]
-        [--out FILE] [--congruence-sizes 12 48 96] [--congruence-calls 3]
+        [--out FILE] [--congruence-sizes 12 48 96] [--congruence-calls 3] [--exact-up-to 24]
 
 Runs on one core (affinity pinned where the OS allows). Prints a table and writes JSON
 (default ``benchmarks/results/env_throughput.json``).
@@ -25,6 +25,7 @@ import numpy as np
 
 import freeform_reconfig
 from freeform_reconfig import library
+from freeform_reconfig.env import EPISODE_CONGRUENCE_REFINEMENTS
 from freeform_reconfig.policies import RandomPolicy
 from freeform_reconfig.world import SUBSTEP_SECONDS, SUBSTEPS
 
@@ -116,23 +117,30 @@ def _end_state(num_modules: int, seed: int):
     return env.configuration().positions, env.target_configuration().positions
 
 
-def measure_congruence(num_modules: int, calls: int, seed: int = 0) -> dict:
-    """Milliseconds per congruence() call, and the congruence found, on both kinds of state."""
+def measure_congruence(num_modules: int, calls: int, exact: bool, seed: int = 0) -> dict:
+    """Milliseconds per congruence() call, and the congruence found, on both kinds of state:
+    with the env's per-episode budget (``EPISODE_CONGRUENCE_REFINEMENTS``) and, if ``exact``,
+    without one (the optimum: seconds to minutes for end states from N = 48 on)."""
     rng = np.random.default_rng(seed)
     states = {
         "displaced": [_displaced_state(num_modules, rng) for _ in range(calls)],
         "end_state": [_end_state(num_modules, seed + k) for k in range(calls)],
     }
+    budgets = {"budget": EPISODE_CONGRUENCE_REFINEMENTS, **({"exact": None} if exact else {})}
     row = {"num_modules": num_modules, "calls": calls}
     for kind, pairs in states.items():
-        times, values = [], []
-        for points, target in pairs:
-            start = time.perf_counter()
-            values.append(freeform_reconfig.congruence(points, target).congruence)
-            times.append(time.perf_counter() - start)
-        row[f"{kind}_ms_per_call"] = 1e3 * float(np.mean(times))
-        row[f"{kind}_max_ms"] = 1e3 * float(np.max(times))
-        row[f"{kind}_congruence"] = float(np.mean(values))
+        for name, budget in budgets.items():
+            times, values, flags = [], [], []
+            for points, target in pairs:
+                start = time.perf_counter()
+                result = freeform_reconfig.congruence(points, target, max_refinements=budget)
+                times.append(time.perf_counter() - start)
+                values.append(result.congruence)
+                flags.append(result.exact)
+            row[f"{kind}_{name}_ms_per_call"] = 1e3 * float(np.mean(times))
+            row[f"{kind}_{name}_max_ms"] = 1e3 * float(np.max(times))
+            row[f"{kind}_{name}_congruence"] = float(np.mean(values))
+            row[f"{kind}_{name}_exact_share"] = float(np.mean(flags))
     return row
 
 
@@ -149,6 +157,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--congruence-sizes", type=int, nargs="*", default=[12, 48, 96])
     parser.add_argument(
         "--congruence-calls", type=int, default=3, help="states of each kind per size"
+    )
+    parser.add_argument(
+        "--exact-up-to", type=int, default=24, help="also time the unbudgeted optimum up to N"
     )
     args = parser.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
@@ -215,18 +226,25 @@ def main(argv=None) -> dict:
             f"{r['vs_parallel_env']:>15.1f} {r['agent_step_cost_vs_first']:>11.2f}"
         )
 
-    congruence_rows = [measure_congruence(n, args.congruence_calls) for n in args.congruence_sizes]
+    congruence_rows = [
+        measure_congruence(n, args.congruence_calls, exact=n <= args.exact_up_to)
+        for n in args.congruence_sizes
+    ]
     print(
-        f"\n{'N':>4} {'congruence ms/call: displaced':>30} {'(max)':>8} {'share':>6} "
-        f"{'end state':>10} {'(max)':>8} {'share':>6}"
+        f"\n{'N':>4} {'congruence ms/call':>19} {'(max)':>8} {'share':>6} {'exact':>6}   "
+        f"(budget of {EPISODE_CONGRUENCE_REFINEMENTS} refinements / no budget)"
     )
     for r in congruence_rows:
-        print(
-            f"{r['num_modules']:>4} {r['displaced_ms_per_call']:>30.1f} "
-            f"{r['displaced_max_ms']:>8.1f} {r['displaced_congruence']:>6.3f} "
-            f"{r['end_state_ms_per_call']:>10.1f} "
-            f"{r['end_state_max_ms']:>8.1f} {r['end_state_congruence']:>6.3f}"
-        )
+        for kind in ("displaced", "end_state"):
+            for name in ("budget", "exact"):
+                if f"{kind}_{name}_ms_per_call" not in r:
+                    continue
+                key = f"{kind}_{name}"
+                print(
+                    f"{r['num_modules']:>4} {kind + ' ' + name:>19} "
+                    f"{r[f'{key}_ms_per_call']:>8.1f} {r[f'{key}_max_ms']:>8.1f} "
+                    f"{r[f'{key}_congruence']:>6.3f} {r[f'{key}_exact_share']:>6.2f}"
+                )
     result = {
         "benchmark": "env_throughput",
         "python": platform.python_version(),
