@@ -34,9 +34,9 @@ from .world import (
     MIN_ROLLING_SPEED,
     MODULE_COLLISION_TYPE,
     PENETRATION_DISTANCE,
-    ROUNDING_SLACK,
     SUBSTEP_SECONDS,
     SUBSTEPS,
+    collision_culprits,
 )
 
 # Gap between the origins of neighbouring worlds in the shared pymunk space, per module: a
@@ -221,19 +221,7 @@ class BatchedWorld:
         before[flat_movers] = current
         after = before.copy()
         after[flat_movers[rolling]] = goal[rolling]
-
-        def gap(a, b):
-            return np.linalg.norm(a - b, axis=1)
-
-        gap_before = gap(before[first], before[second]) - ROUNDING_SLACK
-        first_closes = gap(after[first], before[second]) < gap_before
-        second_closes = gap(before[first], after[second]) < gap_before
-        pair_closes = gap(after[first], after[second]) < gap_before
-        neither = pair_closes & ~first_closes & ~second_closes
-        culprits = np.zeros(self.num_worlds * n, dtype=bool)
-        culprits[first[first_closes | neither]] = True
-        culprits[second[second_closes | neither]] = True
-        return culprits[flat_movers] & rolling
+        return collision_culprits(before, after, first, second)[flat_movers] & rolling
 
     def _stop(self, worlds, movers, blocked, rolling, current, goal, collisions) -> None:
         """Put blocked movers back and stop them; then any rolling mover of the same world that

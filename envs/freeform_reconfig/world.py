@@ -67,6 +67,29 @@ MIN_ROLLING_SPEED = 0.05
 PENETRATION_DISTANCE = 2 * (MODULE_RADIUS - COLLISION_MARGIN)
 
 
+def collision_culprits(before, after, first, second) -> np.ndarray:
+    """Per module (rows of ``before``): its own motion closed in on a contact (first, second).
+
+    Each end of a contact is judged against the other end where that one was before the
+    substep; a pair that closes in while neither end's own motion does is blamed on both
+    ends. Shared by :class:`World` and the batched worlds (there rows are b * N + i).
+    """
+
+    def gap(a, b):
+        return np.linalg.norm(a - b, axis=1)
+
+    # (rolling around a pivot keeps the distance, up to rounding: hence the slack)
+    gap_before = gap(before[first], before[second]) - ROUNDING_SLACK
+    first_closes = gap(after[first], before[second]) < gap_before
+    second_closes = gap(before[first], after[second]) < gap_before
+    pair_closes = gap(after[first], after[second]) < gap_before
+    neither = pair_closes & ~first_closes & ~second_closes
+    culprits = np.zeros(len(before), dtype=bool)
+    culprits[first[first_closes | neither]] = True
+    culprits[second[second_closes | neither]] = True
+    return culprits
+
+
 @dataclass
 class StepOutcome:
     """What happened to each module in one world step (arrays of length N)."""
@@ -227,20 +250,7 @@ class World:
         after = before.copy()
         after[movers[rolling]] = goal[rolling]
         pairs = np.asarray(self._contacts)
-        first, second = pairs[:, 0], pairs[:, 1]
-
-        def gap(a, b):
-            return np.linalg.norm(a - b, axis=1)
-
-        # (rolling around a pivot keeps the distance, up to rounding: hence the slack)
-        gap_before = gap(before[first], before[second]) - ROUNDING_SLACK
-        first_closes = gap(after[first], before[second]) < gap_before
-        second_closes = gap(before[first], after[second]) < gap_before
-        pair_closes = gap(after[first], after[second]) < gap_before
-        neither = pair_closes & ~first_closes & ~second_closes
-        culprits = np.zeros(self.num_modules, dtype=bool)
-        culprits[first[first_closes | neither]] = True
-        culprits[second[second_closes | neither]] = True
+        culprits = collision_culprits(before, after, pairs[:, 0], pairs[:, 1])
         return culprits[movers] & rolling
 
     def _set_velocities(self, velocities: np.ndarray) -> None:
