@@ -61,7 +61,9 @@ def measure_env(num_modules: int, seconds: float, seed: int = 0) -> dict:
 
 def measure_vector_env(num_modules: int, num_worlds: int, seconds: float, seed: int = 0) -> dict:
     """World steps of ``vector_env(num_worlds)`` with random actions (autoreset included)."""
-    env = freeform_reconfig.vector_env(num_worlds=num_worlds, num_modules=num_modules)
+    env = freeform_reconfig.vector_env(
+        num_worlds=num_worlds, num_modules=num_modules, pair="random"
+    )
     env.reset(seed=seed)
     env.action_space.seed(seed)
     actions = [env.action_space.sample() for _ in range(ACTION_BANK // 8)]
