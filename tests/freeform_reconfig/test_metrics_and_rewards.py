@@ -74,8 +74,40 @@ def test_scripted_policy_solves_the_easiest_pair_and_metrics_say_so():
     metrics = infos["module_0"]["episode_metrics"]
     assert all(terminations.values())
     assert metrics["congruence"] == 1.0 and metrics["success"] == 1.0
+    # success is the shape with its bonds: the last arrival settled onto its slot
+    assert metrics["topological_congruence"] == 1.0
+    assert env.configuration().bonds == env.target_configuration().bonds
     assert metrics["conflict_rate"] == 0.0
     assert metrics["reconfiguration_time"] == env.steps < env.max_steps
+
+
+def _on_slot_count(points, slots) -> int:
+    """Modules within tolerance of a distinct slot, the best one-to-one way (plain reference)."""
+    from scipy.optimize import linear_sum_assignment
+    from scipy.spatial.distance import cdist
+
+    near = cdist(points, slots) <= freeform_reconfig.metrics.CONGRUENCE_TOLERANCE
+    rows, columns = linear_sum_assignment(-near.astype(float))
+    return int(near[rows, columns].sum())
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_first_placement_leaves_the_most_modules_on_slots(seed):
+    from freeform_reconfig.env import _place_target
+    from freeform_reconfig.library import random_pair
+
+    rng = np.random.default_rng(seed)
+    start, target = random_pair(int(rng.integers(4, 16)), rng)
+    placed, assignment = _place_target(start, target)
+    on_slots = np.linalg.norm(start.positions - placed[assignment], axis=1) <= 0.25
+    # every translation that lays one module exactly on one slot, counted one-to-one
+    best = max(
+        _on_slot_count(start.positions, target.positions + p - s)
+        for p in start.positions
+        for s in target.positions
+    )
+    assert on_slots.sum() == best
+    assert sorted(assignment.tolist()) == list(range(start.num_modules)), "one slot each"
 
 
 def test_congruence_termination_stops_at_the_threshold():
