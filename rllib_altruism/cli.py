@@ -11,7 +11,8 @@ on stderr naming the file, the key path and the fault.
 
 Ray: without ``--address`` a new local Ray starts, reachable from this machine only and with
 the dashboard off (see :func:`start_local_ray`); it never attaches to a running cluster by
-itself (not through ``RAY_ADDRESS`` either). ``--address`` is the only way to reach one.
+itself (not through ``RAY_ADDRESS`` either). ``--address`` is the only way to reach one; an
+address where nothing accepts a TCP connection within a few seconds fails at once (exit 1).
 When Ray already runs in this process (a notebook, a test session), that Ray is used.
 
 The tuned-example scripts end in :func:`run_script`, which gives a Python ``AlgorithmConfig``
@@ -28,6 +29,7 @@ import argparse
 import contextlib
 import json
 import os
+import socket
 import sys
 from collections.abc import Sequence
 from typing import Any
@@ -55,6 +57,10 @@ EXIT_USAGE = 2
 # believes clusters are unsupported on this platform; this is the switch for that belief.
 _RAY_CLUSTER_SWITCH = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 LOOPBACK_ADDRESSES = frozenset({"127.0.0.1", "::1", "localhost"})
+# How long `--address HOST:PORT` may take to accept a TCP connection before the run is given
+# up: a live Ray head on a reachable network answers in milliseconds, and Ray's own attempt at
+# an address where nothing answers takes about two minutes to fail.
+ADDRESS_CONNECT_TIMEOUT_S = 5.0
 
 
 class _OneLineParser(argparse.ArgumentParser):
@@ -224,6 +230,11 @@ def run_experiments(
     started_here = not ray.is_initialized()
     if not started_here and address:
         _print_warning(f"Ray already runs in this process; --address {address} is not used")
+    if started_here and address:
+        fault = unreachable_address_fault(address)
+        if fault:
+            _print_error(fault)
+            return EXIT_RUN_FAILED
     if started_here:
         try:
             if address:
@@ -352,6 +363,31 @@ def start_local_ray(num_cpus: int | None = None):
             "other machines on this network may reach it"
         )
     return context
+
+
+def unreachable_address_fault(
+    address: str, timeout_s: float = ADDRESS_CONNECT_TIMEOUT_S
+) -> str | None:
+    """Why nothing can be reached at ``--address``, or None if a TCP connection to it opens
+    within ``timeout_s`` (or the address is not ``HOST:PORT`` / ``ray://HOST:PORT``, such as
+    ``auto``, which Ray resolves itself and refuses quickly when there is nothing to find).
+
+    Ray 2.60's ``ray.init(address=...)`` has no timeout of its own: at a port where nothing
+    listens it retries the GCS for about two minutes. One TCP connect answers in seconds.
+    """
+    target = address.removeprefix("ray://")
+    host, separator, port_text = target.rpartition(":")
+    if not separator or not host or not port_text.isdigit():
+        return None
+    host = host.strip("[]")  # [::1]:6379
+    try:
+        with socket.create_connection((host, int(port_text)), timeout=timeout_s):
+            return None
+    except TimeoutError:
+        reason = f"no answer within {timeout_s:g} s"
+    except OSError as error:
+        reason = error.strerror or type(error).__name__
+    return f"could not reach Ray at {address!r}: {reason} (is a Ray head running there?)"
 
 
 @contextlib.contextmanager

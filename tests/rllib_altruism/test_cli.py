@@ -1,16 +1,25 @@
 """`rllib-altruism train file` end to end: a tiny PPO run writes its results and checkpoint where
-it says, a failing trial exits 1 naming the trial, and a local Ray listens on loopback only."""
+it says, a failing trial exits 1 naming the trial, a local Ray listens on loopback only, and an
+unreachable `--address` fails in seconds."""
 
 import json
 import os
 import re
+import socket
 import subprocess
 import sys
 import textwrap
+import time
 
 import ray
 
-from rllib_altruism.cli import EXIT_OK, EXIT_RUN_FAILED, EXIT_USAGE, main
+from rllib_altruism.cli import (
+    EXIT_OK,
+    EXIT_RUN_FAILED,
+    EXIT_USAGE,
+    main,
+    unreachable_address_fault,
+)
 
 # Three iterations in the file: the --stop override must cut it to one.
 TINY_CARTPOLE = """\
@@ -144,3 +153,35 @@ def test_a_trial_the_cluster_cannot_hold_is_refused_instead_of_pending(
     assert f"{path}: tiny_cartpole.config: a trial needs 3 CPU" in err
     assert "the Ray cluster has 2" in err
     assert not (tmp_path / "results").exists(), "nothing may be written for a refused run"
+
+
+def test_an_unreachable_address_fails_fast_in_one_line(tmp_path):
+    """`--address` where nothing listens: one line naming the address, exit 1, in seconds
+    (Ray's own attempt takes about two minutes). A fresh interpreter, so no Ray runs in it."""
+    path = write(tmp_path, TINY_CARTPOLE)
+    env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
+    started = time.monotonic()
+    done = subprocess.run(
+        [sys.executable, "-m", "rllib_altruism.cli", "train", "file", str(path)]
+        + ["--address", "127.0.0.1:1", "--storage-path", str(tmp_path / "results")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
+    elapsed = time.monotonic() - started
+    assert done.returncode == EXIT_RUN_FAILED, done.stderr
+    assert elapsed < 20.0, f"took {elapsed:.1f} s"
+    assert done.stderr.count("\n") == 1, done.stderr
+    assert "could not reach Ray at '127.0.0.1:1'" in done.stderr
+    assert not (tmp_path / "results").exists()
+
+
+def test_the_address_check_passes_a_listening_port_and_names_a_dead_one():
+    with socket.create_server(("127.0.0.1", 0)) as server:
+        port = server.getsockname()[1]
+        assert unreachable_address_fault(f"127.0.0.1:{port}") is None
+        assert unreachable_address_fault(f"ray://127.0.0.1:{port}") is None
+    fault = unreachable_address_fault(f"ray://127.0.0.1:{port}")
+    assert fault is not None and f"'ray://127.0.0.1:{port}'" in fault
+    assert unreachable_address_fault("auto") is None  # left to Ray
