@@ -269,7 +269,9 @@ def load_policy(checkpoint: str | Path, *, stochastic: bool = False) -> TrainedP
 
     try:
         with _without_rllib_module_config_notice():
-            module = RLModule.from_checkpoint(layout.module_dir)
+            # Absolute: RLlib 2.60 reads the folder through pyarrow, which refuses a relative
+            # path ("URI has empty scheme").
+            module = RLModule.from_checkpoint(layout.module_dir.absolute())
     except Exception as error:  # noqa: BLE001 -- a broken checkpoint, in one line
         raise EvaluationError(
             f"{layout.module_dir}: RLlib cannot load the RLModule: {type(error).__name__}: "

@@ -5,6 +5,7 @@ the movie has a frame per step, every bad input is one line and exit code 2."""
 import contextlib
 import io
 import json
+import os
 import pickle
 import re
 import shutil
@@ -361,3 +362,64 @@ def test_a_policy_that_observes_alpha_cannot_serve_more_robots_than_it_has_alpha
     with pytest.raises(EvaluationError, match="expects observations of 44 entries but the env "
                        "gives 31 plus alpha"):  # fmt: skip
         policy.check_env(freeform_reconfig.parallel_env(max_neighbours=4), "here")
+
+
+# ---- damaged checkpoints ------------------------------------------------------------------
+
+
+def _damaged_checkpoint(trial: Path, tmp_path: Path, damage: str) -> Path:
+    """A copy of the trial's checkpoint with one part broken, as an interrupted save or a
+    stray copy leaves it."""
+    (checkpoint,) = trial.glob("checkpoint_*")
+    copy = tmp_path / "damaged" / checkpoint.name
+    shutil.copytree(checkpoint, copy)
+    module = copy / "learner_group" / "learner" / "rl_module" / "default_policy"
+    if damage == "module folder deleted":
+        shutil.rmtree(module)
+    elif damage == "module state truncated":
+        state = module / "module_state.pkl"
+        state.write_bytes(state.read_bytes()[: state.stat().st_size // 2])
+    elif damage == "algorithm pickle truncated":
+        ctor = copy / "class_and_ctor_args.pkl"
+        ctor.write_bytes(ctor.read_bytes()[: ctor.stat().st_size // 2])
+    elif damage == "a random file only":
+        shutil.rmtree(copy)
+        copy.mkdir()
+        (copy / "notes.txt").write_bytes(os.urandom(64))
+    elif damage == "empty":
+        shutil.rmtree(copy)
+        copy.mkdir()
+    return copy
+
+
+DAMAGES = {
+    "empty": "not a checkpoint of rllib-altruism train file",
+    "a random file only": "not a checkpoint of rllib-altruism train file",
+    "module folder deleted": "no RLModule default_policy or shared_policy",
+    "module state truncated": "default_policy: RLlib cannot load the RLModule: UnpicklingError",
+    "algorithm pickle truncated": "class_and_ctor_args.pkl: cannot read the algorithm",
+}
+
+
+@pytest.mark.parametrize("command", ["evaluate", "render"])
+@pytest.mark.parametrize("damage", list(DAMAGES))
+def test_a_damaged_checkpoint_is_one_line_and_exit_2(damage, command, tiny_trial, tmp_path, capsys):
+    trial, _ = tiny_trial
+    copy = _damaged_checkpoint(trial, tmp_path, damage)
+    argv = [command, copy, "--pair", "line_to_L"]
+    if command == "render":
+        argv += ["--out", tmp_path / "m.gif"]
+    exit_code, printed, error = run(capsys, *argv)
+    assert exit_code == EXIT_USAGE, error
+    assert error.startswith("rllib-altruism: error: ") and error.count("\n") == 1, error
+    assert DAMAGES[damage] in error
+    assert "Traceback" not in error + printed
+    assert not (tmp_path / "m.gif").exists()
+
+
+def test_a_relative_checkpoint_path_loads(tiny_trial, tmp_path, monkeypatch):
+    trial, _ = tiny_trial
+    (checkpoint,) = trial.glob("checkpoint_*")
+    monkeypatch.chdir(checkpoint.parent)
+    policy = load_policy(checkpoint.name)
+    assert policy.algorithm == "IPPO"
