@@ -93,6 +93,20 @@ STATEFUL_MODEL_KEYS = ("use_lstm", "use_attention")
 DEFAULT_META_LR = 0.01
 
 
+# EnvRunner faults (`NeighbourPPOConfig.__init__`; README "Reliability"). A remote EnvRunner
+# whose process dies is restarted by Ray as an identical copy (same worker index, weights
+# synced from the learner) and the iteration goes on without it; with the limits below a
+# runner that keeps dying (an env bug, not a lost machine) stops the run instead of spinning.
+# Restarts of one EnvRunner over the run: RLlib's 1000 would hide a crash loop for hours.
+DEFAULT_MAX_ENV_RUNNER_RESTARTS = 100
+# Seconds an EnvRunner that raised waits before its process ends and Ray restarts it (time
+# for its error to reach the driver's log). Ours has no remote service to spare from
+# reconnection storms, RLlib's reason for its 60 s, so 5 s keeps a long run from idling.
+DEFAULT_DELAY_BETWEEN_ENV_RUNNER_RESTARTS_S = 5.0
+# Failed EnvRunner calls in a row before the algorithm gives up (RLlib's default is 100).
+DEFAULT_CONSECUTIVE_ENV_RUNNER_FAILURES_TOLERANCE = 20
+
+
 # RLlib's default when no vector entry point is asked for (the multi-agent path's value).
 _DEFAULT_VECTORIZE_MODE = "sync"
 VECTOR_ENTRY_POINT = "vector_entry_point"
@@ -161,6 +175,15 @@ class NeighbourPPOConfig(PPOConfig):
         # The env's episode metrics and alpha / LCF in every result (replace to log other
         # things; chain `NeighbourPPOMetricsCallback` in a list to keep them).
         self.callbacks(NeighbourPPOMetricsCallback)
+        # A dead remote EnvRunner is restarted and training goes on (see the constants).
+        self.fault_tolerance(
+            restart_failed_env_runners=True,
+            max_num_env_runner_restarts=DEFAULT_MAX_ENV_RUNNER_RESTARTS,
+            delay_between_env_runner_restarts_s=DEFAULT_DELAY_BETWEEN_ENV_RUNNER_RESTARTS_S,
+            num_consecutive_env_runner_failures_tolerance=(
+                DEFAULT_CONSECUTIVE_ENV_RUNNER_FAILURES_TOLERANCE
+            ),
+        )
 
     @override(PPOConfig)
     def env_runners(
