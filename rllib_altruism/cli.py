@@ -93,6 +93,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train_file.add_argument("experiment_file", metavar="EXPERIMENT_FILE", help="a YAML file")
     _add_run_options(train_file)
+    train_file.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted run of the file: each experiment's trials go on from "
+        "their last checkpoints (Tune's Tuner.restore; finished trials are kept, failed ones "
+        "retried) with the stop criteria and config it started with",
+    )
     train_file.set_defaults(handler=_train_file)
     register_study_commands(commands)  # evaluate, render, compare
     register_meta_commands(commands)  # meta file
@@ -166,7 +173,34 @@ def _train_file(args: argparse.Namespace) -> int:
         print(yaml.safe_dump(resolved, sort_keys=False, default_flow_style=False), end="")
         return EXIT_OK
 
-    return run_experiments(experiments, address=args.address, num_cpus=args.num_cpus)
+    if args.resume:
+        for experiment in experiments:
+            fault = _not_resumable_fault(experiment)
+            if fault:
+                _print_error(fault)
+                return EXIT_USAGE
+    return run_experiments(
+        experiments, address=args.address, num_cpus=args.num_cpus, resume=args.resume
+    )
+
+
+def experiment_path(experiment: Experiment) -> str:
+    """The folder Tune writes ``experiment`` to (its state, one folder per trial)."""
+    from ray.train.constants import DEFAULT_STORAGE_PATH
+
+    return os.path.join(experiment.storage_path or DEFAULT_STORAGE_PATH, experiment.name)
+
+
+def _not_resumable_fault(experiment: Experiment) -> str | None:
+    from ray.tune import Tuner
+
+    path = experiment_path(experiment)
+    if Tuner.can_restore(path):
+        return None
+    return (
+        f"{experiment.source}: {experiment.name}: nothing to resume at {path} (no Tune "
+        "experiment state there); run without --resume, or give its --storage-path"
+    )
 
 
 def run_script(
@@ -217,10 +251,15 @@ def run_script(
 
 
 def run_experiments(
-    experiments: Sequence[Experiment], *, address: str | None = None, num_cpus: int | None = None
+    experiments: Sequence[Experiment],
+    *,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    resume: bool = False,
 ) -> int:
     """Runs validated experiments one after the other on a Ray: the one already running in
     this process, else the cluster at ``address``, else a new local one (stopped afterwards).
+    With ``resume``, each continues from the state Tune saved in `experiment_path`.
 
     Returns:
         The exit code: 0 if every trial finished, 1 if one failed, 2 if one cannot be scheduled.
@@ -254,20 +293,35 @@ def run_experiments(
                 return EXIT_USAGE
         exit_code = EXIT_OK
         for experiment in experiments:
-            exit_code = max(exit_code, _run_and_report(experiment))
+            exit_code = max(exit_code, _run_and_report(experiment, resume=resume))
         return exit_code
     finally:
         if started_here:
             ray.shutdown()
 
 
-def run_experiment(experiment: Experiment):
+def run_experiment(experiment: Experiment, *, resume: bool = False):
     """Runs one validated experiment through ``ray.tune.Tuner``; returns Tune's ResultGrid.
-    The progress table shows the task's metrics (`rllib_altruism.progress`)."""
+    The progress table shows the task's metrics (`rllib_altruism.progress`).
+
+    With ``resume``, ``Tuner.restore`` continues the run saved in `experiment_path`:
+    unfinished trials from their last checkpoints, failed ones retried from theirs, finished
+    ones kept; Tune keeps the run settings (stop, checkpoints, failures) it saved.
+    """
     from ray import tune
 
     from rllib_altruism.progress import TUNE_VERBOSITY, progress_reporter, tune_reporter_output
 
+    if resume:
+        tuner = tune.Tuner.restore(
+            experiment_path(experiment),
+            trainable=experiment.run,
+            param_space=experiment.config,
+            resume_unfinished=True,
+            resume_errored=True,
+        )
+        with tune_reporter_output():
+            return tuner.fit()
     tuner = tune.Tuner(
         experiment.run,
         param_space=experiment.config,
@@ -302,9 +356,9 @@ def _unschedulable_fault(experiment: Experiment, cluster: dict[str, float]) -> s
     return None
 
 
-def _run_and_report(experiment: Experiment) -> int:
+def _run_and_report(experiment: Experiment, *, resume: bool = False) -> int:
     try:
-        results = run_experiment(experiment)
+        results = run_experiment(experiment, resume=resume)
     except Exception as error:  # noqa: BLE001 -- Tune's own failure, in one line
         _print_error(
             f"{experiment.source}: {experiment.name}: Tune failed: "

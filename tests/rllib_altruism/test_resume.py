@@ -1,0 +1,101 @@
+"""`train file --resume`: an experiment whose process was killed after its second checkpoint
+continues from its last checkpoint (Tune's `Tuner.restore`) instead of starting over."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from rllib_altruism.cli import EXIT_OK, EXIT_USAGE, main
+
+# Many: a tiny iteration takes a fraction of a second, and the kill must land mid-run.
+NUM_ITERATIONS = 40
+TINY_ALTRUISM_PPO = f"""\
+tiny_resume:
+  run: AltruismPPO
+  env: FreeformReconfig-v0
+  stop: {{training_iteration: {NUM_ITERATIONS}}}
+  checkpoint_config: {{checkpoint_frequency: 1}}
+  config:
+    env_config: {{num_modules: 4, max_steps: 15}}
+    num_env_runners: 0
+    train_batch_size_per_learner: 30
+    minibatch_size: 30
+    num_epochs: 1
+    model_config: {{fcnet_hiddens: [8]}}
+"""
+# Generous: the interpreter, Ray and the first iterations on a busy two-core machine.
+START_TIMEOUT_S = 150
+
+
+def iterations(trial: Path) -> list[int]:
+    lines = (trial / "result.json").read_text().splitlines()
+    return [json.loads(line)["training_iteration"] for line in lines if line.strip()]
+
+
+def test_resume_continues_a_killed_experiment_from_its_last_checkpoint(
+    ray_session, tmp_path, capsys
+):
+    experiment_file = tmp_path / "tiny.yaml"
+    experiment_file.write_text(TINY_ALTRUISM_PPO)
+    results = tmp_path / "results"
+    argv = ["train", "file", str(experiment_file), "--storage-path", str(results)]
+    # Tune saves its experiment state on every loop step, so the state names the latest
+    # checkpoint when the process dies.
+    env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
+    env["TUNE_GLOBAL_CHECKPOINT_S"] = "0"
+    run = subprocess.Popen(
+        [sys.executable, "-m", "rllib_altruism.cli", *argv, "--num-cpus", "1"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env=env,
+        start_new_session=True,
+    )
+    try:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        second = None
+        while second is None or not second.is_dir():
+            assert run.poll() is None, "the run ended before its second checkpoint"
+            assert time.monotonic() < deadline, "no second checkpoint in time"
+            time.sleep(0.2)
+            second = next(results.glob("tiny_resume/AltruismPPO_*/checkpoint_000001"), None)
+        time.sleep(0.3)  # let Tune record it
+        os.kill(run.pid, signal.SIGKILL)
+        run.wait(timeout=30)
+    finally:
+        if run.poll() is None:
+            os.kill(run.pid, signal.SIGKILL)
+        # The Ray processes the killed driver started, in the session it led.
+        with_pgid = subprocess.run(["pgrep", "-g", str(run.pid)], capture_output=True, text=True)
+        for pid in with_pgid.stdout.split():
+            os.kill(int(pid), signal.SIGKILL)
+    trial = second.parent
+    before = iterations(trial)
+    assert before[-1] < NUM_ITERATIONS, "killed too late to test a resume"
+    checkpointed = sorted(int(p.name.rsplit("_", 1)[1]) + 1 for p in trial.glob("checkpoint_*"))
+    assert checkpointed[-1] >= 2
+
+    exit_code = main([*argv, "--resume"])
+    assert exit_code == EXIT_OK, capsys.readouterr().err
+
+    after = iterations(trial)[len(before) :]
+    assert after, "the resumed run reported nothing"
+    # Continues right after a checkpoint of the killed run, not from iteration 1.
+    assert after[0] - 1 in checkpointed and after[0] >= 2, (before, after)
+    assert after == list(range(after[0], NUM_ITERATIONS + 1))
+
+
+def test_resume_with_nothing_to_resume_is_one_line_and_exit_2(tmp_path, capsys):
+    experiment_file = tmp_path / "tiny.yaml"
+    experiment_file.write_text(TINY_ALTRUISM_PPO)
+    results = tmp_path / "results"
+    exit_code = main(
+        ["train", "file", str(experiment_file), "--storage-path", str(results), "--resume"]
+    )
+    error = capsys.readouterr().err
+    assert exit_code == EXIT_USAGE
+    assert error.count("\n") == 1, error
+    assert f"tiny_resume: nothing to resume at {results / 'tiny_resume'}" in error
