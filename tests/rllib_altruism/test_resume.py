@@ -1,5 +1,6 @@
 """`train file --resume`: an experiment whose process was killed after its second checkpoint
-continues from its last checkpoint (Tune's `Tuner.restore`) instead of starting over."""
+continues from its last checkpoint (Tune's `Tuner.restore`) instead of starting over; and a
+restored algorithm continues exactly: iteration, weights, alpha / LCF, env-step counters."""
 
 import json
 import os
@@ -9,7 +10,13 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+import pytest
+
+from rllib_altruism import AltruismPPOConfig, CoPOConfig
+from rllib_altruism.callbacks import NUM_WORLD_STEPS_SAMPLED_LIFETIME
 from rllib_altruism.cli import EXIT_OK, EXIT_USAGE, main
+from rllib_altruism.rl_module import ALPHA_BUFFER, LCF_BUFFER
 
 # Many: a tiny iteration takes a fraction of a second, and the kill must land mid-run.
 NUM_ITERATIONS = 40
@@ -27,6 +34,8 @@ tiny_resume:
     num_epochs: 1
     model_config: {{fcnet_hiddens: [8]}}
 """
+ENV_STEPS = "num_env_steps_sampled_lifetime"
+WORLD_STEPS = NUM_WORLD_STEPS_SAMPLED_LIFETIME
 # Generous: the interpreter, Ray and the first iterations on a busy two-core machine.
 START_TIMEOUT_S = 150
 
@@ -99,3 +108,67 @@ def test_resume_with_nothing_to_resume_is_one_line_and_exit_2(tmp_path, capsys):
     assert exit_code == EXIT_USAGE
     assert error.count("\n") == 1, error
     assert f"tiny_resume: nothing to resume at {results / 'tiny_resume'}" in error
+
+
+# ---- what a restore brings back (Tune's path: Trainable.save, then Trainable.restore) ------
+
+
+def learner_weights(algo) -> dict:
+    module_id = algo.config.module_id
+
+    def weights(learner):
+        state = learner.module[module_id].unwrapped().state_dict()
+        return {name: tensor.detach().cpu().numpy().copy() for name, tensor in state.items()}
+
+    (result,) = [result.get() for result in algo.learner_group.foreach_learner(weights)]
+    return result
+
+
+@pytest.mark.parametrize(
+    "config_class, training, mix_state",
+    [
+        (AltruismPPOConfig, {"meta_step": True, "meta_lr": 0.05}, ALPHA_BUFFER),
+        (CoPOConfig, {"meta_lr": 0.05}, LCF_BUFFER),
+    ],
+    ids=["AltruismPPO", "CoPO"],
+)
+def test_a_restored_algorithm_continues_where_its_checkpoint_left(
+    config_class, training, mix_state, ray_session, tmp_path
+):
+    config = (
+        config_class()
+        .environment("FreeformReconfig-v0", env_config={"num_modules": 4, "max_steps": 20})
+        .env_runners(num_env_runners=0)
+        .training(train_batch_size=100, minibatch_size=100, num_epochs=1, **training)
+        .debugging(seed=0)
+    )
+    algo = config.build_algo()
+    try:
+        algo.train()
+        saved_result = algo.train()
+        checkpoint = algo.save(str(tmp_path / "checkpoint"))
+        saved_weights = learner_weights(algo)
+    finally:
+        algo.stop()
+    fresh = config.build_algo()
+    fresh_mix = learner_weights(fresh)[mix_state]
+    fresh.stop()
+    # The meta step moved alpha / the LCF, so an equal value after restore is the saved one.
+    assert not np.allclose(saved_weights[mix_state], fresh_mix), f"{mix_state} did not move"
+
+    restored = config.build_algo()
+    try:
+        restored.restore(checkpoint)
+        assert restored.iteration == 2
+        weights = learner_weights(restored)
+        assert weights.keys() == saved_weights.keys()
+        for name, value in saved_weights.items():  # the mix state among them
+            np.testing.assert_array_equal(weights[name], value, err_msg=name)
+
+        result = restored.train()
+        assert result["training_iteration"] == 3
+        for counter in (ENV_STEPS, WORLD_STEPS):  # go on from the checkpoint's counts
+            per_iteration = saved_result[counter] / 2
+            assert result[counter] == saved_result[counter] + per_iteration, counter
+    finally:
+        restored.stop()
