@@ -101,6 +101,8 @@ def test_a_failing_trial_exits_1_and_names_the_trial(tmp_path, capsys, ray_sessi
     ), last_error_line
 
 
+# Where Ray's dashboard would serve its web page.
+RAY_DASHBOARD_PORT = 8265
 LISTENING_SOCKETS_OF_A_LOCAL_RAY = """
 import json
 import ray
@@ -115,7 +117,17 @@ listening = sorted({
     for connection in psutil.net_connections("inet")
     if connection.status == psutil.CONN_LISTEN and connection.pid in ray_processes
 })
-print(json.dumps({"node": context.address_info["node_ip_address"], "listening": listening}))
+ports = sorted({
+    connection.laddr.port
+    for connection in psutil.net_connections("inet")
+    if connection.status == psutil.CONN_LISTEN and connection.pid in ray_processes
+})
+print(json.dumps({
+    "node": context.address_info["node_ip_address"],
+    "listening": listening,
+    "ports": ports,
+    "dashboard": context.dashboard_url,
+}))
 ray.shutdown()
 """
 
@@ -137,6 +149,8 @@ def test_local_ray_listens_on_loopback_only():
     assert outcome["listening"], "found no listening socket of the Ray processes"
     loopback = {"127.0.0.1", "::1", "::ffff:127.0.0.1"}
     assert set(outcome["listening"]) <= loopback, outcome["listening"]
+    assert not outcome["dashboard"], outcome["dashboard"]  # the dashboard is off
+    assert RAY_DASHBOARD_PORT not in outcome["ports"]
 
 
 def test_a_trial_the_cluster_cannot_hold_is_refused_instead_of_pending(
