@@ -380,15 +380,31 @@ def progress_reporter(metric: str = GLOBAL_RETURN_METRIC):
     )
 
 
-def run_population(config, settings: MetaSettings, **kwargs):
+def run_population(config, settings: MetaSettings, *, resume_from: str | None = None, **kwargs):
     """Builds the population's Tuner (arguments of `build_tuner`) and fits it.
+
+    With ``resume_from`` (the folder of an interrupted run), ``Tuner.restore`` continues it
+    instead: each member from its last checkpoint, with the scheduler's saved state.
 
     Returns:
         Tune's ResultGrid.
     """
+    from ray import tune
+
     from rllib_altruism.progress import tune_reporter_output
 
-    tuner = build_tuner(config, settings, **kwargs)
+    if resume_from is not None:
+        if isinstance(config, AltruismPPOConfig):
+            config = config.to_dict()
+        tuner = tune.Tuner.restore(
+            resume_from,
+            trainable=PopulationAltruismPPO,
+            param_space=population_param_space(config, settings),
+            resume_unfinished=True,
+            resume_errored=True,
+        )
+    else:
+        tuner = build_tuner(config, settings, **kwargs)
     with tune_reporter_output():
         return tuner.fit()
 
@@ -404,12 +420,16 @@ class MetaExperiment:
     def name(self) -> str:
         return self.experiment.name
 
-    def run(self):
-        """Runs the population through Tune; returns Tune's ResultGrid."""
+    def run(self, *, resume: bool = False):
+        """Runs the population through Tune (with ``resume``, continues the interrupted run
+        in its folder); returns Tune's ResultGrid."""
+        from rllib_altruism.cli import experiment_path
+
         experiment = self.experiment
         return run_population(
             experiment.config,
             self.settings,
+            resume_from=experiment_path(experiment) if resume else None,
             name=experiment.name,
             stop=experiment.stop,
             storage_path=experiment.storage_path,
@@ -595,6 +615,12 @@ def _add_meta_run_options(parser) -> None:
     parser.add_argument(
         "--dry-run", action="store_true", help="check the file and print it resolved, no Ray"
     )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted run of the file: each member from its last checkpoint "
+        "(Tune's Tuner.restore), with the stop criteria and config it started with",
+    )
 
 
 def _positive_int(text: str) -> int:
@@ -623,7 +649,17 @@ def _meta_file(args) -> int:
     if args.dry_run:
         _print_entries(entries)
         return EXIT_OK
-    return run_meta_experiments(entries, address=args.address, num_cpus=args.num_cpus)
+    if args.resume:
+        from rllib_altruism.cli import _not_resumable_fault
+
+        for entry in entries:
+            fault = _not_resumable_fault(entry.experiment)
+            if fault:
+                _print_error(fault)
+                return EXIT_USAGE
+    return run_meta_experiments(
+        entries, address=args.address, num_cpus=args.num_cpus, resume=args.resume
+    )
 
 
 def _print_entries(entries: Sequence[MetaExperiment]) -> None:
@@ -675,11 +711,24 @@ def run_meta_script(
     if args.dry_run:
         _print_entries([entry])
         return EXIT_OK
-    return run_meta_experiments([entry], address=args.address, num_cpus=args.num_cpus)
+    if args.resume:
+        from rllib_altruism.cli import _not_resumable_fault
+
+        fault = _not_resumable_fault(entry.experiment)
+        if fault:
+            _print_error(fault)
+            return EXIT_USAGE
+    return run_meta_experiments(
+        [entry], address=args.address, num_cpus=args.num_cpus, resume=args.resume
+    )
 
 
 def run_meta_experiments(
-    entries: Sequence[MetaExperiment], *, address: str | None = None, num_cpus: int | None = None
+    entries: Sequence[MetaExperiment],
+    *,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    resume: bool = False,
 ) -> int:
     """Runs the populations one after the other on a Ray (as ``train file`` runs its
     experiments: the Ray of this process, else ``address``, else a new local one).
@@ -692,6 +741,11 @@ def run_meta_experiments(
     from rllib_altruism import cli
 
     started_here = not ray.is_initialized()
+    if started_here and address:
+        fault = cli.unreachable_address_fault(address)
+        if fault:
+            cli._print_error(fault)
+            return cli.EXIT_RUN_FAILED
     if started_here:
         try:
             if address:
@@ -710,17 +764,17 @@ def run_meta_experiments(
             if fault:
                 cli._print_error(fault)
                 return cli.EXIT_USAGE
-        return max(_run_and_report(entry) for entry in entries)
+        return max(_run_and_report(entry, resume=resume) for entry in entries)
     finally:
         if started_here:
             ray.shutdown()
 
 
-def _run_and_report(entry: MetaExperiment) -> int:
+def _run_and_report(entry: MetaExperiment, *, resume: bool = False) -> int:
     from rllib_altruism import cli
 
     try:
-        results = entry.run()
+        results = entry.run(resume=resume)
     except Exception as error:  # noqa: BLE001 -- Tune's own failure, in one line
         cli._print_error(
             f"{entry.experiment.source}: {entry.name}: Tune failed: "

@@ -570,3 +570,45 @@ def test_the_meta_script_checks_its_experiment_without_ray():
     (entry,) = yaml.safe_load(done.stdout).values()
     assert entry["meta"]["population_size"] == 4
     assert entry["config"]["env_config"]["pair"] == "line_to_L"
+
+
+def test_meta_file_resume_continues_the_saved_population(ray_session, tmp_path, capsys):
+    budget = {
+        "env_config": {"max_steps": 10},
+        "train_batch_size_per_learner": 40,
+        "minibatch_size": 20,
+        "num_epochs": 1,
+        "num_envs_per_env_runner": 1,
+    }
+    argv = ["file", str(META_EXAMPLE), "--population-size", "2", "--storage-path", str(tmp_path)]
+    argv += ["--config", json.dumps(budget)]
+    exit_code, out, err = run_meta_cli([*argv, "--resume"], capsys)
+    assert exit_code == 2, err
+    assert f"nothing to resume at {tmp_path / 'altruism_ppo_line_to_L_meta'}" in err
+
+    exit_code, out, err = run_meta_cli([*argv, "--stop", '{"training_iteration": 1}'], capsys)
+    assert exit_code == 0, err
+    members = sorted((tmp_path / "altruism_ppo_line_to_L_meta").glob("PopulationAltruismPPO_*"))
+    rows_before = {member: (member / "result.json").read_text() for member in members}
+
+    # Restored with the saved stop criteria: the finished members are kept, none runs again.
+    exit_code, out, err = run_meta_cli([*argv, "--resume"], capsys)
+    assert exit_code == 0, err
+    assert out.count(": finished, env_runners/global_return ") == 2, out
+    for member, rows in rows_before.items():
+        assert (member / "result.json").read_text() == rows, member.name
+
+
+def test_meta_file_at_an_unreachable_address_fails_fast_in_one_line(tmp_path):
+    env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
+    done = subprocess.run(
+        [sys.executable, "-m", "rllib_altruism.cli", "meta", "file", str(META_EXAMPLE)]
+        + ["--address", "127.0.0.1:1", "--storage-path", str(tmp_path / "results")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        env=env,
+    )
+    assert done.returncode == 1, done.stderr
+    assert done.stderr.count("\n") == 1, done.stderr
+    assert "could not reach Ray at '127.0.0.1:1'" in done.stderr
