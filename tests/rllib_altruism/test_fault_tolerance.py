@@ -4,8 +4,6 @@ and training goes on (the family's `fault_tolerance` defaults, README "Reliabili
 import os
 import signal
 
-import psutil
-
 from rllib_altruism import IPPOConfig
 from rllib_altruism.neighbour_ppo import (
     DEFAULT_DELAY_BETWEEN_ENV_RUNNER_RESTARTS_S,
@@ -39,6 +37,8 @@ def test_training_goes_on_after_an_env_runner_process_is_killed(ray_session):
         steps_before = algo.train()[ENV_STEPS]
         (pid,) = runners.foreach_env_runner(lambda runner: os.getpid(), local_env_runner=False)
         os.kill(pid, signal.SIGKILL)
+        import psutil  # Ray's vendored copy: importable once ray is imported
+
         psutil.Process(pid).wait(timeout=30)  # gone before the next iteration starts
 
         # The iteration that meets the dead runner does not fail (it finds no samples); the

@@ -1,12 +1,14 @@
 """`train file --resume`: an experiment whose process was killed after its second checkpoint
 continues from its last checkpoint (Tune's `Tuner.restore`) instead of starting over; and a
-restored algorithm continues exactly: iteration, weights, alpha / LCF, env-step counters."""
+restored algorithm continues exactly: iteration, weights, alpha / LCF, env-step counters; and
+a trial whose actor dies restarts from its last checkpoint (the file's `max_failures`)."""
 
 import json
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -172,3 +174,54 @@ def test_a_restored_algorithm_continues_where_its_checkpoint_left(
             assert result[counter] == saved_result[counter] + per_iteration, counter
     finally:
         restored.stop()
+
+
+# ---- max_failures: a trial whose actor dies restarts from its last checkpoint ------------
+
+
+def trial_actors() -> list:
+    """The trial actors of the session's Ray: its worker processes titled after our class."""
+    import psutil  # Ray's vendored copy: importable once ray is imported
+
+    return [
+        process
+        for process in psutil.Process().children(recursive=True)
+        if process.cmdline()[:1] and process.cmdline()[0].startswith("ray::AltruismPPO")
+    ]
+
+
+def test_a_trial_whose_actor_dies_restarts_from_its_last_checkpoint(ray_session, tmp_path, capsys):
+    experiment_file = tmp_path / "tiny.yaml"
+    experiment_file.write_text(
+        TINY_ALTRUISM_PPO.replace("  checkpoint_config:", "  max_failures: 1\n  checkpoint_config:")
+    )
+    results = tmp_path / "results"
+    killed: list[int] = []
+
+    def kill_the_trial_actor_after_its_second_checkpoint():
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            trial = next(results.glob("tiny_resume/AltruismPPO_*"), None)
+            if trial is not None and (trial / "checkpoint_000001").is_dir():
+                (actor,) = trial_actors()
+                actor.kill()  # SIGKILL
+                killed.append(actor.pid)
+                return
+            time.sleep(0.1)
+
+    killer = threading.Thread(target=kill_the_trial_actor_after_its_second_checkpoint)
+    killer.start()
+    try:
+        exit_code = main(["train", "file", str(experiment_file), "--storage-path", str(results)])
+    finally:
+        killer.join()
+    assert killed, "the trial ended before its second checkpoint"
+    assert exit_code == EXIT_OK, capsys.readouterr().err
+
+    (trial,) = results.glob("tiny_resume/AltruismPPO_*")
+    rows = [json.loads(line) for line in (trial / "result.json").read_text().splitlines()]
+    restarted = [row["training_iteration"] for row in rows if row["pid"] != killed[0]]
+    checkpointed = {int(p.name.rsplit("_", 1)[1]) + 1 for p in trial.glob("checkpoint_*")}
+    # The new actor starts right after a checkpoint of the dead one, not from iteration 1.
+    assert restarted[0] >= 2 and restarted[0] - 1 in checkpointed, restarted
+    assert restarted == list(range(restarted[0], NUM_ITERATIONS + 1))
