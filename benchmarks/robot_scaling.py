@@ -19,13 +19,12 @@ import argparse
 import json
 import os
 import platform
-import time
 from pathlib import Path
 
 import ray
 import ray.rllib.algorithms.ppo.ppo as rllib_ppo
 import torch
-from train_throughput import TUNED_EXAMPLES, Stopwatch, tuned_config
+from train_throughput import TUNED_EXAMPLES, Stopwatch, train_interleaved, tuned_config
 
 import rllib_altruism  # noqa: F401 -- registers FreeformReconfig-v0 and the algorithms
 from rllib_altruism.cli import start_local_ray
@@ -63,22 +62,8 @@ def main(argv=None) -> dict:
         algorithm = build(args.algorithm, n, args.seed)
         algorithm.learner_group.update = stopwatch.wrap(algorithm.learner_group.update, "learning")
         algorithms[n] = algorithm
-    totals = {n: {"seconds": 0.0, "sampling": 0.0, "learning": 0.0, "rows": 0} for n in algorithms}
     try:
-        for algorithm in algorithms.values():
-            algorithm.train()
-        for _ in range(args.rounds):
-            for n, algorithm in algorithms.items():
-                stopwatch.sampling = stopwatch.learning = 0.0
-                start = time.perf_counter()
-                result = algorithm.train()
-                total = totals[n]
-                total["seconds"] += time.perf_counter() - start
-                total["sampling"] += stopwatch.sampling
-                total["learning"] += stopwatch.learning
-                total["rows"] += sum(
-                    int(k) for k in result["env_runners"]["num_agent_steps_sampled"].values()
-                )
+        totals = train_interleaved(algorithms, args.rounds, stopwatch)
     finally:
         for algorithm in algorithms.values():
             algorithm.stop()
@@ -90,8 +75,8 @@ def main(argv=None) -> dict:
             {
                 "num_robots": n,
                 "worlds_per_env_runner": max(1, SLOTS_PER_ENV_RUNNER // n),
-                "agent_steps_per_s": total["rows"] / total["seconds"],
-                "us_per_agent_step": 1e6 * total["seconds"] / total["rows"],
+                "agent_steps_per_s": total["agent_steps"] / total["seconds"],
+                "us_per_agent_step": 1e6 * total["seconds"] / total["agent_steps"],
                 "sampling_s_per_iteration": total["sampling"] / args.rounds,
                 "learning_s_per_iteration": total["learning"] / args.rounds,
             }

@@ -83,6 +83,31 @@ class Stopwatch:
         return timed
 
 
+def train_interleaved(algorithms: dict, rounds: int, stopwatch: Stopwatch) -> dict:
+    """One warm-up iteration each (the first pays for tracing), then ``rounds`` interleaved
+    rounds, so the machine's noise falls on all alike. Per key: seconds of ``train()``, its
+    sampling and learning seconds, and the agent-steps (robot rows) sampled."""
+    totals = {
+        key: {"seconds": 0.0, "sampling": 0.0, "learning": 0.0, "agent_steps": 0}
+        for key in algorithms
+    }
+    for algorithm in algorithms.values():
+        algorithm.train()
+    for _ in range(rounds):
+        for key, algorithm in algorithms.items():
+            stopwatch.sampling = stopwatch.learning = 0.0
+            start = time.perf_counter()
+            result = algorithm.train()
+            total = totals[key]
+            total["seconds"] += time.perf_counter() - start
+            total["sampling"] += stopwatch.sampling
+            total["learning"] += stopwatch.learning
+            total["agent_steps"] += sum(
+                int(n) for n in result["env_runners"]["num_agent_steps_sampled"].values()
+            )
+    return totals
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=3, help="timed iterations per variant")
@@ -116,26 +141,9 @@ def main(argv=None) -> dict:
         if algo is not None:
             algo.learner_group.update = stopwatch.wrap(algo.learner_group.update, "learning")
             algorithms[(name, path)] = algo
-    totals = {
-        key: {"seconds": 0.0, "sampling": 0.0, "learning": 0.0, "agent_steps": 0}
-        for key in algorithms
-    }
     settings = {}
     try:
-        for algorithm in algorithms.values():  # warm-up: first iteration pays for tracing
-            algorithm.train()
-        for _ in range(args.rounds):
-            for key, algorithm in algorithms.items():
-                stopwatch.sampling = stopwatch.learning = 0.0
-                start = time.perf_counter()
-                result = algorithm.train()
-                total = totals[key]
-                total["seconds"] += time.perf_counter() - start
-                total["sampling"] += stopwatch.sampling
-                total["learning"] += stopwatch.learning
-                total["agent_steps"] += sum(
-                    int(n) for n in result["env_runners"]["num_agent_steps_sampled"].values()
-                )
+        totals = train_interleaved(algorithms, args.rounds, stopwatch)
         for key, algorithm in algorithms.items():
             config = algorithm.config
             settings[f"{key[0]}/{key[1]}"] = {
