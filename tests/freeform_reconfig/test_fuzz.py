@@ -5,14 +5,12 @@ the box; either way the next good step works and keeps every invariant the soak 
 (``benchmarks/soak.py``). Pair-file contents are fuzzed in ``test_inputs.py``.
 """
 
-import importlib.util
 import math
 import re
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from benchmark_soak import soak  # benchmarks/soak.py's invariant checker
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as npst
@@ -26,18 +24,6 @@ from freeform_reconfig.env import (
     TERMINATIONS,
 )
 from freeform_reconfig.vector_env import MAX_WORLDS
-
-
-def _load_soak():
-    path = Path(__file__).parents[2] / "benchmarks" / "soak.py"
-    spec = importlib.util.spec_from_file_location("benchmarks_soak", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-soak = _load_soak()
 
 AGENTS = [f"module_{i}" for i in range(12)]
 HOLD = np.array([0.0, 0.0, -1.0])

@@ -1,27 +1,12 @@
 """The soak (``benchmarks/soak.py``) in short: random steps on both faces keep every invariant,
 and its checker sees each invariant broken."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
+from benchmark_soak import soak  # benchmarks/soak.py's invariant checker
 
 import freeform_reconfig
 from freeform_reconfig.policies import MOVED
-
-
-def _load_soak():
-    path = Path(__file__).parents[2] / "benchmarks" / "soak.py"
-    spec = importlib.util.spec_from_file_location("benchmarks_soak", path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-soak = _load_soak()
 
 SOAK_STEPS = 10_000
 # The suite's soak draws N from 6 to 24, the script from 6 to 48: an episode's last step
