@@ -357,7 +357,24 @@ class NeighbourPPOConfig(PPOConfig):
 
     @override(PPOConfig)
     def validate(self) -> None:
-        super().validate()
+        # PPO's check compares `minibatch_size` (rows) with `train_batch_size_per_learner`,
+        # which counts world steps in this family: a batch holds N rows per world step.
+        # Check it in rows here, and let PPO's check see a minibatch that fits.
+        minibatch, batch = self.minibatch_size, self.train_batch_size_per_learner
+        rows = batch * self.num_robots if isinstance(batch, int) else None
+        if isinstance(minibatch, int) and rows is not None and minibatch > rows:
+            raise ValueError(
+                f"minibatch_size ({minibatch} rows) must be <= the train batch in rows: "
+                f"train_batch_size_per_learner ({batch} world steps) x {self.num_robots} robots "
+                f"= {rows}"
+            )
+        # object.__setattr__: a frozen config (validated again by RLlib) refuses setattr.
+        try:
+            if isinstance(minibatch, int) and rows is not None:
+                object.__setattr__(self, "minibatch_size", min(minibatch, batch))
+            super().validate()
+        finally:
+            object.__setattr__(self, "minibatch_size", minibatch)
         if self.advantage_mix not in MIXES:
             raise ValueError(
                 f"{type(self).__name__} sets advantage_mix {self.advantage_mix!r}, not one of "

@@ -459,3 +459,22 @@ def test_recurrent_models_are_refused_before_building():
     config = AltruismPPOConfig().rl_module(model_config={"use_lstm": True})
     with pytest.raises(ValueError, match="model_config use_lstm=True"):
         validated(config)
+
+
+@pytest.mark.parametrize("vector_sampling", [True, False])
+def test_minibatch_size_counts_rows_against_a_batch_in_world_steps(vector_sampling):
+    # 48 robots x 1000 world steps = 48,000 rows: a 2000-row minibatch fits (PPO's own check,
+    # comparing rows with world steps, refused it); one beyond the rows does not.
+    def config(minibatch_size):
+        return (
+            AltruismPPOConfig()
+            .environment(rllib_altruism.ENV_NAME, env_config={"num_modules": 48})
+            .env_runners(vector_sampling=vector_sampling)
+            .training(train_batch_size_per_learner=1000, minibatch_size=minibatch_size)
+        )
+
+    accepted = config(2000)
+    accepted.validate()
+    assert accepted.minibatch_size == 2000
+    with pytest.raises(ValueError, match=r"minibatch_size \(48001 rows\).*x 48 robots = 48000"):
+        config(48001).validate()
