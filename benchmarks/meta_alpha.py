@@ -377,9 +377,11 @@ def main(argv=None) -> dict:
     start = time.perf_counter()
     start_local_ray(num_cpus=2)
     try:
-        for pair in args.pairs:
-            for regime in regimes:
-                for seed in args.seeds:
+        # Seeds outermost: an interrupted run has whole seeds of every regime, which the
+        # tables can already compare (a rerun resumes with the next seed's runs).
+        for seed in args.seeds:
+            for pair in args.pairs:
+                for regime in regimes:
                     path = runs_dir / f"{pair}__{regime}__seed{seed}.json"
                     if path.exists():
                         print(f"{pair} {regime} seed {seed}: finished in an earlier run, skipped")
@@ -426,8 +428,38 @@ def write_summary(out_dir: Path, runs_dir: Path) -> dict:
         "equal_per_member": table(runs, "equal_per_member"),
     }
     (out_dir / "meta_alpha.json").write_text(json.dumps(result, indent=1))
+    (out_dir / "meta_alpha.md").write_text(markdown(runs, result))
     plot_alphas(runs, out_dir / "meta_alpha_alpha.png")
     return result
+
+
+def markdown(runs: list[dict], result: dict) -> str:
+    """The two tables as Markdown, with what the runs so far cover and what they took."""
+    settings = runs[0]["settings"] if runs else {}
+    seeds = sorted({r["seed"] for r in runs})
+    lines = [
+        "# AltruismPPO's alpha regimes (benchmarks/meta_alpha.py)",
+        "",
+        f"Command: `{settings.get('command', '')}`",
+        "",
+        f"Runs finished: {len(runs)} (seeds {seeds}), "
+        f"{sum(r['seconds'] for r in runs) / 3600:.2f} h of wall-clock time in all. "
+        "Means ± 95% confidence half-widths over seeds (n = seeds).",
+        "",
+    ]
+    for which, title in (
+        ("equal_total", "At equal total env steps (population: its best member)"),
+        ("equal_per_member", "At equal steps per member (single runs cut at steps / P)"),
+    ):
+        lines += [f"## {title}", ""]
+        header = ["pair", "regime", "n", "world steps"] + [n for _, n in TABLE_METRICS]
+        lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        for row in result[which]:
+            cells = [row["pair"], row["regime"], str(row["seeds"]), f"{row['env_steps']:.0f}"]
+            cells += ["{:.3f} ± {:.3f}".format(*row[m]) for m, _ in TABLE_METRICS]
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -237,6 +237,22 @@ class PopulationAltruismPPO(AltruismPPO):
     def get_default_config(cls) -> PopulationAltruismPPOConfig:
         return PopulationAltruismPPOConfig()
 
+    # The ranking metric of the last iteration that finished an episode. PBT requires the
+    # metric in every result, but an iteration shorter than an episode finishes none.
+    _last_global_return: float = float("-inf")
+
+    @override(AltruismPPO)
+    def step(self) -> dict:
+        """One training iteration; a result without finished episodes carries the member's
+        last global return forward (-inf before its first episode: it ranks last)."""
+        result = super().step()
+        runners = result.setdefault(ENV_RUNNER_RESULTS, {})
+        if GLOBAL_RETURN in runners:
+            self._last_global_return = float(runners[GLOBAL_RETURN])
+        else:
+            runners[GLOBAL_RETURN] = self._last_global_return
+        return result
+
     @override(AltruismPPO)
     def load_checkpoint(self, checkpoint_dir: str) -> None:
         super().load_checkpoint(checkpoint_dir)

@@ -612,3 +612,16 @@ def test_meta_file_at_an_unreachable_address_fails_fast_in_one_line(tmp_path):
     assert done.returncode == 1, done.stderr
     assert done.stderr.count("\n") == 1, done.stderr
     assert "could not reach Ray at '127.0.0.1:1'" in done.stderr
+
+
+def test_an_iteration_without_episodes_carries_the_ranking_metric_forward(monkeypatch):
+    # PBT requires its metric in every result; an iteration shorter than an episode has none.
+    from rllib_altruism.altruism_ppo import AltruismPPO
+    from rllib_altruism.meta import PopulationAltruismPPO
+
+    results = iter([{"env_runners": {}}, {"env_runners": {"global_return": -2.5}}, {}])
+    monkeypatch.setattr(AltruismPPO, "step", lambda self: next(results))
+    member = PopulationAltruismPPO.__new__(PopulationAltruismPPO)  # no Ray: only step() runs
+    assert member.step()["env_runners"]["global_return"] == float("-inf")  # ranks last
+    assert member.step()["env_runners"]["global_return"] == -2.5
+    assert member.step()["env_runners"]["global_return"] == -2.5  # carried forward
