@@ -281,13 +281,17 @@ def load_comparison_file(path: str | os.PathLike) -> Comparison:
     if not re.fullmatch(r"[\w.-]+", name):
         raise fail(("name",), f"names a folder: letters, digits, '_', '-', '.' only, got {name!r}")
     held_out_digest = _fingerprint(Path(held_out).read_text()) if held_out else None
-    trials = []
+    firsts = {}
     for label, entry in spec.algorithms.items():
         if not re.fullmatch(r"[\w.-]+", label):
             raise fail(("algorithms", label), "a label names a folder: letters, digits, _ - .")
         # RLlib's checks once per algorithm: the seed changes nothing they judge.
-        first = _trial(checker, spec, label, entry, spec.seeds[0], env_config, lines)
-        for seed in spec.seeds:
+        firsts[label] = _trial(checker, spec, label, entry, spec.seeds[0], env_config, lines)
+    # Seeds outermost: an interrupted comparison holds whole seeds of every algorithm, which
+    # already compare like with like.
+    trials = []
+    for seed in spec.seeds:
+        for label, first in firsts.items():
             experiment = dataclasses.replace(
                 first.experiment,
                 name=f"{label}_seed{seed}",

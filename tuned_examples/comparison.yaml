@@ -11,9 +11,8 @@
 #   rllib-altruism compare tuned_examples/comparison.yaml --dry-run # check it, list the trials
 #
 # Results: benchmarks/results/comparison/ (comparison.md, comparison.json, *.png, trials/).
-# The budget below is a placeholder for the run on this machine: set env_steps to what fits
-# (12 trials; IPPO's line_to_L curve needed ~150k world steps to complete a third of its
-# episodes) and say it in the table.
+# Budget: 500,000 world steps per trial (12 trials, ~10-15 min of training each on this
+# 2-core machine, plus evaluation); the table states it.
 name: comparison
 out_dir: ../benchmarks/results/comparison   # relative to this file, as held_out_pairs_file
 algorithms:
@@ -23,7 +22,7 @@ algorithms:
   MFPPO: {}
   IPPO: {}
 seeds: [0, 1, 2]
-env_steps: 400000
+env_steps: 500000
 training_pairs: [line_to_U, zigzag_to_line, square_to_blob, stairs_to_line, line_to_ring,
                  blob_to_line, line_to_L]
 held_out_pairs_file: comparison_held_out_pairs.yaml
