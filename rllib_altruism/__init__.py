@@ -10,6 +10,8 @@ and sample through the vector env by default (``env_runners(vector_sampling=Fals
 ``MultiAgentEnv``).
 """
 
+import logging
+
 from ray.tune.registry import register_env, register_trainable
 
 from .altruism_ppo import AltruismPPO, AltruismPPOConfig
@@ -18,6 +20,19 @@ from .env import ENV_NAME, FreeformReconfigMultiAgentEnv, SlotEnvRunner, make_en
 from .neighbour_ppo import NeighbourPPO, NeighbourPPOConfig
 
 register_env(ENV_NAME, make_env)
+
+# RLlib 2.60's RLModule.__init__ builds a deprecated RLModuleConfig itself, for every module,
+# and so logs "`RLModule(config=[RLModuleConfig object])` has been deprecated" in every
+# process however the module is called: a notice about Ray's own code that no user can act
+# on. Every process that builds one of our modules imports this package first.
+RLLIB_MODULE_CONFIG_NOTICE = "RLModule(config=[RLModuleConfig object])"
+
+
+def _not_rllib_module_config_notice(record: logging.LogRecord) -> bool:
+    return RLLIB_MODULE_CONFIG_NOTICE not in record.getMessage()
+
+
+logging.getLogger("ray._common.deprecation").addFilter(_not_rllib_module_config_notice)
 
 # The algorithms by name for Tune (and for `rllib-altruism train`'s `run:` key).
 ALGORITHMS = {"AltruismPPO": AltruismPPO, "IPPO": IPPO, "MFPPO": MFPPO, "CoPO": CoPO}

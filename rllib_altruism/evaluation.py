@@ -30,9 +30,7 @@ by its size.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
-import logging
 import pickle
 import re
 from collections.abc import Callable, Iterable, Sequence
@@ -268,10 +266,9 @@ def load_policy(checkpoint: str | Path, *, stochastic: bool = False) -> TrainedP
     from ray.rllib.core.rl_module.rl_module import RLModule
 
     try:
-        with _without_rllib_module_config_notice():
-            # Absolute: RLlib 2.60 reads the folder through pyarrow, which refuses a relative
-            # path ("URI has empty scheme").
-            module = RLModule.from_checkpoint(layout.module_dir.absolute())
+        # Absolute: RLlib 2.60 reads the folder through pyarrow, which refuses a relative
+        # path ("URI has empty scheme").
+        module = RLModule.from_checkpoint(layout.module_dir.absolute())
     except Exception as error:  # noqa: BLE001 -- a broken checkpoint, in one line
         raise EvaluationError(
             f"{layout.module_dir}: RLlib cannot load the RLModule: {type(error).__name__}: "
@@ -281,25 +278,6 @@ def load_policy(checkpoint: str | Path, *, stochastic: bool = False) -> TrainedP
     env_config = dict(config.get("env_config") or {})
     alpha_observed = bool(config.get("alpha_in_observation", False))
     return TrainedPolicy(module, name, env_config, layout, stochastic, alpha_observed)
-
-
-# RLlib 2.60's RLModule.__init__ builds a deprecated RLModuleConfig itself, for every module,
-# and so logs "`RLModule(config=[RLModuleConfig object])` has been deprecated" however it is
-# called: a notice about Ray's own code, kept off the user's terminal while a module loads.
-_RLLIB_MODULE_CONFIG_NOTICE = "RLModule(config=[RLModuleConfig object])"
-
-
-@contextlib.contextmanager
-def _without_rllib_module_config_notice():
-    def keep(record: logging.LogRecord) -> bool:
-        return _RLLIB_MODULE_CONFIG_NOTICE not in record.getMessage()
-
-    logger = logging.getLogger("ray._common.deprecation")
-    logger.addFilter(keep)
-    try:
-        yield
-    finally:
-        logger.removeFilter(keep)
 
 
 def _algorithm_class_and_config(layout: CheckpointLayout) -> tuple[type, dict[str, Any]]:

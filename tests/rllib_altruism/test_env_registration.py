@@ -1,5 +1,8 @@
 """Another project's view: plain RLlib PPO on the env registered by ``import rllib_altruism``."""
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 from ray.rllib.algorithms.ppo import PPOConfig
@@ -91,3 +94,24 @@ def test_slot_infos_are_gymnasiums_dict_info_to_list_in_python_values():
     for expected_slots, got_slots in steps:
         for expected, got in zip(expected_slots, got_slots, strict=True):
             check(expected, got)
+
+
+BUILD_A_PPO_MODULE = """
+import gymnasium as gym
+from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import DefaultPPOTorchRLModule
+DefaultPPOTorchRLModule(
+    observation_space=gym.spaces.Box(-1, 1, (3,)),
+    action_space=gym.spaces.Box(-1, 1, (2,)),
+    model_config={"fcnet_hiddens": [8]},
+)
+"""
+
+
+@pytest.mark.parametrize("import_package", [False, True])
+def test_rllibs_own_module_config_notice_is_kept_off_the_terminal(import_package):
+    # RLlib logs it for every RLModule it builds; importing our package filters that one line.
+    script = ("import rllib_altruism\n" if import_package else "") + BUILD_A_PPO_MODULE
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    shown = "RLModule(config=[RLModuleConfig object])" in run.stdout + run.stderr
+    assert shown != import_package
