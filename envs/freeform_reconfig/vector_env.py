@@ -30,6 +30,22 @@ Infos (a gymnasium vector info dict: arrays with a leading slot axis, with ``_ke
 step, and on a world's last step ``episode_metrics`` (a dict of float arrays, masked to the
 slots of the worlds that ended). Bad actions (NaN, inf, wrong shape) raise a ``ValueError``
 naming the slot, its world and module, and leave every world unchanged.
+
+Two infos serve learners that read the neighbours' observations and actions (MFPPO's
+critic), which on a vector path live in the other slots of the same world; both come with
+every observation, the reset's included:
+
+* ``neighbours`` (int, (slots, K)): the world-local module ids of the slot's neighbours in the
+  state of the observation it comes with (bonded, or within ``neighbour_radius``: the
+  parallel env's ``infos[agent]["neighbours"]``), ascending, padded with -1. K is the largest
+  neighbour count of that step, so the array stays small (a module touches at most a handful
+  of others) and no neighbour is ever cut off; K varies from step to step. The parallel env
+  reports a step's neighbours with the step's infos but none at reset; here the reset's
+  infos have them too, so the first observation has its neighbours as well.
+* ``world_episode_id`` (int): the same in all slots of a world for one of its episodes, new at
+  each of its resets, drawn from the OS's entropy (not from the seeded generators, so seeding
+  still reproduces every world exactly): together with the slot's ``module_index`` it tells
+  a learner which slot episodes are the modules of one world episode.
 """
 
 from __future__ import annotations
@@ -58,6 +74,9 @@ from .rewards import mean_field_rewards, module_rewards, target_bond_share
 # More worlds than this in one process buy no speed (the arrays outgrow the caches) and
 # usually mean a typo: refuse them with a message rather than exhaust memory.
 MAX_WORLDS = 4096
+# World episode ids are drawn below 2**62: a collision among a run's episodes is negligible
+# and the ids stay int64.
+WORLD_EPISODE_ID_BOUND = 2**62
 
 
 class FreeformReconfigVectorEnv(VectorEnv):
@@ -81,6 +100,9 @@ class FreeformReconfigVectorEnv(VectorEnv):
         self.render_mode = None
         self.world = BatchedWorld(self.num_worlds, self.num_modules)
         self._generators = [np.random.default_rng() for _ in range(self.num_worlds)]
+        # world episode ids: unseeded on purpose (see the module docstring)
+        self._episode_id_generator = np.random.default_rng()
+        self._world_episode_ids = np.zeros(self.num_worlds, dtype=np.int64)
         self._module_index = np.tile(np.arange(self.num_modules), self.num_worlds)
         self._ended = np.zeros(self.num_worlds, dtype=bool)
         shape = (self.num_worlds, self.num_modules)
@@ -126,6 +148,9 @@ class FreeformReconfigVectorEnv(VectorEnv):
             self.world.set_world(
                 b, start.positions, self._slot_adjacency[b][np.ix_(assignment, assignment)]
             )
+        self._world_episode_ids[worlds] = self._episode_id_generator.integers(
+            1, WORLD_EPISODE_ID_BOUND, size=int(worlds.sum())
+        )
         self._steps[worlds] = 0
         self._moved[worlds] = False
         self._done[worlds] = False
@@ -163,9 +188,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
             bond_share_before=before_share,
             bond_share_after=self._bond_share,
         )
-        world = self.world
-        neighbours = world.adjacency | (world.distances <= reference.neighbour_radius)
-        mean_field = mean_field_rewards(rewards, neighbours)
+        mean_field = mean_field_rewards(rewards, self._neighbours())
         global_reward = np.broadcast_to(rewards.mean(axis=-1, keepdims=True), rewards.shape)
 
         self._update_assignment(outcome.moving.any(axis=-1))
@@ -308,6 +331,11 @@ class FreeformReconfigVectorEnv(VectorEnv):
         )
         return observations.reshape(self.num_envs, -1)
 
+    def _neighbours(self) -> np.ndarray:
+        """(B, N, N): bonded or within ``neighbour_radius``, as ``FreeformReconfigEnv``'s."""
+        world = self.world
+        return world.adjacency | (world.distances <= self.reference.neighbour_radius)
+
     def _infos(self, ending: np.ndarray, metrics: dict | None = None) -> dict:
         slots = np.ones(self.num_envs, dtype=bool)
         infos = {
@@ -315,6 +343,10 @@ class FreeformReconfigVectorEnv(VectorEnv):
             "_module_index": slots,
             "done": self._done.reshape(-1).copy(),
             "_done": slots,
+            "neighbours": padded_neighbour_ids(self._neighbours().reshape(self.num_envs, -1)),
+            "_neighbours": slots,
+            "world_episode_id": np.repeat(self._world_episode_ids, self.num_modules),
+            "_world_episode_id": slots,
         }
         if metrics is not None:
             mask = np.repeat(ending, self.num_modules)
@@ -349,6 +381,19 @@ class FreeformReconfigVectorEnv(VectorEnv):
 
     def close(self, **kwargs):
         pass
+
+
+def padded_neighbour_ids(neighbours: np.ndarray) -> np.ndarray:
+    """(slots, N) bool -> (slots, K) int64: each row's True columns ascending, -1 padded.
+
+    K is the largest row count (0 when no slot has a neighbour).
+    """
+    rows, columns = np.nonzero(neighbours)
+    counts = np.bincount(rows, minlength=len(neighbours))
+    ids = np.full((len(neighbours), int(counts.max(initial=0))), -1, dtype=np.int64)
+    starts = np.cumsum(counts) - counts
+    ids[rows, np.arange(len(rows)) - starts[rows]] = columns
+    return ids
 
 
 def _short_repr(value, limit: int = 80) -> str:

@@ -42,12 +42,24 @@ def test_batched_world_steps_exactly_like_single_worlds(first_pair):
     assert (conflicts > 0).all(), f"the rollouts must exercise every conflict rule: {conflicts}"
 
 
+def _unpadded(neighbours) -> list[tuple[int, ...]]:
+    """The vector env's -1 padded neighbour rows as the parallel env's tuples."""
+    return [tuple(int(j) for j in row if j >= 0) for row in neighbours]
+
+
+def _state_neighbours(env) -> list[tuple[int, ...]]:
+    """A parallel env's neighbours in its current state (its next step's infos would say)."""
+    world = env.world
+    neighbours = world.adjacency | (world.distances <= env.neighbour_radius)
+    return [tuple(np.flatnonzero(row).tolist()) for row in neighbours]
+
+
 def _compare_with_parallel_envs(num_worlds, steps, seed, **kwargs):
     """Step the vector env and one parallel env per world with the same actions; compare all."""
     vector = freeform_reconfig.vector_env(num_worlds=num_worlds, **kwargs)
     singles = [freeform_reconfig.parallel_env(**kwargs) for _ in range(num_worlds)]
     n = vector.num_modules
-    observations, _ = vector.reset(seed=seed)
+    observations, infos = vector.reset(seed=seed)
     single_observations = [env.reset(seed=seed + b)[0] for b, env in enumerate(singles)]
     rng = np.random.default_rng(seed)
     ended, episodes = [False] * num_worlds, 0
@@ -57,6 +69,9 @@ def _compare_with_parallel_envs(num_worlds, steps, seed, **kwargs):
             expected = np.stack([single_observations[b][a] for a in env.possible_agents])
             assert np.array_equal(observations[b * n : (b + 1) * n], expected), where
             assert vector.observation_space.contains(observations)
+            # the neighbours come with every observation, a (auto)reset's included
+            neighbours = _unpadded(infos["neighbours"][b * n : (b + 1) * n])
+            assert neighbours == _state_neighbours(env), where
         actions = rng.uniform(-1, 1, (num_worlds * n, 3)).astype(np.float32)
         observations, rewards, terminations, truncations, infos = vector.step(actions)
         for b, env in enumerate(singles):
@@ -79,6 +94,7 @@ def _compare_with_parallel_envs(num_worlds, steps, seed, **kwargs):
             kinds = [list(info[a]["conflicts"].values()) for a in agents]
             assert infos["conflicts"][rows].tolist() == kinds, where
             assert infos["module_index"][rows].tolist() == list(range(n))
+            assert _unpadded(infos["neighbours"][rows]) == [info[a]["neighbours"] for a in agents]
             if terminated[agents[0]] or truncated[agents[0]]:
                 ended[b], episodes = True, episodes + 1
                 assert infos["_episode_metrics"][rows].all(), where
@@ -128,6 +144,32 @@ def test_vector_env_follows_gymnasium_conventions():
     assert infos["module_index"].tolist() == list(range(12)) * 3
     observations, rewards, terminations, truncations, _ = vector.step(vector.action_space.sample())
     assert rewards.shape == terminations.shape == truncations.shape == (36,)
+
+
+def test_vector_env_reports_neighbours_and_world_episodes_with_every_observation():
+    vector = freeform_reconfig.vector_env(num_worlds=3, pair="line_to_L", max_steps=3)
+    _, infos = vector.reset(seed=0)
+    # a line: module i touches i - 1 and i + 1, ascending, padded with -1 to the widest row
+    assert infos["neighbours"].shape == (36, 2) and infos["_neighbours"].all()
+    assert _unpadded(infos["neighbours"][:12]) == [
+        (1,),
+        *((i - 1, i + 1) for i in range(1, 11)),
+        (10,),
+    ]
+    ids = infos["world_episode_id"].reshape(3, 12)
+    assert (ids == ids[:, :1]).all() and len(set(ids[:, 0].tolist())) == 3
+    first = ids[:, 0].copy()
+    for _ in range(3):  # max_steps: every world ends on the third step ...
+        _, _, _, truncations, infos = vector.step(np.zeros((36, 3)))
+        assert (infos["world_episode_id"].reshape(3, 12)[:, 0] == first).all()
+    assert truncations.all()
+    _, _, _, _, infos = vector.step(np.zeros((36, 3)))  # ... and starts anew on the fourth
+    renewed = infos["world_episode_id"].reshape(3, 12)
+    assert (renewed == renewed[:, :1]).all() and not set(renewed[:, 0]) & set(first)
+    # ids do not come from the seeded generators: the same seed, other ids, the same worlds
+    again = freeform_reconfig.vector_env(num_worlds=3, pair="line_to_L", max_steps=3)
+    _, infos_again = again.reset(seed=0)
+    assert not set(infos_again["world_episode_id"]) & set(first)
 
 
 @pytest.mark.parametrize(
