@@ -16,14 +16,30 @@ conditions on its observation and the mean of its neighbours' observations and a
 that step (the neighbours the env reports with the observation).
 
 CoPO follows Peng et al. 2021 and decisionforce/CoPO (copo_code/copo/torch_copo/): one LCF
-distribution N(mean, std) for all robots (in units of pi/2, mean = tanh of its parameter);
-each agent's episode chunk draws its LCF from it; the advantage is
-``cos(phi) A_i + sin(phi) A_nb`` with A_nb from the neighbour (mean-field) value head; a global
-head gives A_G, and the LCF meta step (first order, `rllib_altruism.torch.learner`) ascends
-the global surrogate. Differences from the reference: the policy does not observe its LCF
-(our env's observation has a fixed layout), the LCF is drawn per chunk the learner sees rather
-than per episode in the env, and the meta gradient is taken per row rather than as the product
-of batch means.
+distribution N(mean, std) for all robots (in units of pi/2, mean = tanh of its parameter,
+both in the RLModule's state, so checkpointed and synced to the EnvRunners with the weights).
+As in the reference, each robot draws its LCF phi once per episode on the sampling side,
+clipped into [-1, 1], keeps it for the episode and observes it: an env-to-module piece
+appends phi to the robot's observation (`rllib_altruism.connectors.lcf_observation`; the
+env and its spaces stay as they are), on both sampling paths (a vector slot's episode is one
+robot's episode in one world). The episode's observations store the draw, and the learner
+mixes each row's advantage with the phi that row's observation carries,
+``cos(phi pi/2) A_i + sin(phi pi/2) A_nb`` with A_nb from the neighbour (mean-field) value
+head; a global head gives A_G, and the LCF meta step (`rllib_altruism.torch.learner`) ascends
+the global surrogate through the same per-row LCFs. Differences from the reference:
+
+* the meta step is first order per row (the sensitivity of the global surrogate to each
+  row's log-probability times the derivative of that row's standardised mixed advantage,
+  through the standardisation statistics) where the reference multiplies two batch means
+  with the statistics held fixed; and it differentiates each row's own drawn LCF
+  (reparameterised with its noise held fixed) where the reference draws fresh noise in the
+  meta step;
+* one meta step per iteration on the whole batch (the reference: several epochs of
+  minibatch meta steps);
+* the observed entry is phi in [-1, 1] (the reference appends (phi + 1) / 2, its
+  observations lying in [0, 1]);
+* the done rows of a robot (its action had no effect) leave the policy loss and the meta
+  step, as for every algorithm of this package.
 """
 
 from __future__ import annotations
@@ -121,6 +137,18 @@ class CoPOConfig(NeighbourPPOConfig):
             raise ValueError(f"initial_lcf_mean {self.initial_lcf_mean!r} is outside (-1, 1)")
         if not self.initial_lcf_std > 0:
             raise ValueError(f"initial_lcf_std must be > 0, got {self.initial_lcf_std!r}")
+
+    @override(NeighbourPPOConfig)
+    def build_env_to_module_connector(self, env=None, spaces=None, device=None):
+        # Each robot's LCF, drawn once per episode, appended to its observation (the module
+        # docstring); the RLModule's observation space follows from this pipeline's output.
+        from ray.rllib.connectors.env_to_module import AddObservationsFromEpisodesToBatch
+
+        from rllib_altruism.connectors.lcf_observation import AppendLCFToObservation
+
+        pipeline = super().build_env_to_module_connector(env=env, spaces=spaces, device=device)
+        pipeline.insert_before(AddObservationsFromEpisodesToBatch, AppendLCFToObservation())
+        return pipeline
 
     @override(NeighbourPPOConfig)
     def _mix_model_config(self) -> dict[str, Any]:

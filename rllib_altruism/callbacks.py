@@ -16,9 +16,14 @@ Per sample call, i.e. per iteration (`on_sample_end`), the altruism factors the 
 RLModule holds (AltruismPPO only): mean, std, min, max and one value per robot, under
 ``result["env_runners"][ALPHA_METRICS_KEY]`` (``robot_<i>``; also under the key of 0.1,
 ``module_<i>``, for one more release); for CoPO the LCF distribution's mean and std under
-``result["env_runners"][LCF_METRICS_KEY]``. These are the alpha values the iteration's
-episodes were collected with (they reach the EnvRunners with the weights). RLModules without
+``result["env_runners"][LCF_METRICS_KEY]``. These are the values the iteration's episodes
+were collected with (they reach the EnvRunners with the weights). RLModules without
 alpha (not `NeighbourPPOTorchRLModule`) log nothing.
+
+Per episode, for CoPO, `LCF_DRAWN_MEAN` under the same key: the mean over the iteration's
+finished episodes of the LCF their robots drew (per episode the mean over its robots, one on
+the vector path), read from the episode's observations, where CoPO's env-to-module piece
+appends it (`rllib_altruism.connectors.lcf_observation`).
 """
 
 from __future__ import annotations
@@ -73,6 +78,8 @@ LEGACY_ALPHA_PER_ROBOT_PREFIX = "module_"
 LCF_METRICS_KEY = "copo_lcf"
 LCF_MEAN = "mean"
 LCF_STD = "std"
+# Mean over the iteration's finished episodes of the LCFs their robots drew and observed.
+LCF_DRAWN_MEAN = "drawn_mean"
 
 
 def alpha_statistics(alpha: np.ndarray) -> dict[str, float]:
@@ -93,13 +100,18 @@ class NeighbourPPOMetricsCallback(RLlibCallback):
 
     @override(RLlibCallback)
     def on_episode_end(
-        self, *, episode, metrics_logger=None, prev_episode_chunks=(), **kwargs
+        self, *, episode, env_runner=None, metrics_logger=None, prev_episode_chunks=(), **kwargs
     ) -> None:
         if metrics_logger is None:
             return
         metrics_logger.log_value(
             GLOBAL_RETURN, global_return(episode, prev_episode_chunks), reduce="mean"
         )
+        mix = getattr(getattr(env_runner, "config", None), "advantage_mix", None)
+        if mix == MIX_COORDINATED:
+            metrics_logger.log_value(
+                (LCF_METRICS_KEY, LCF_DRAWN_MEAN), episode_lcf(episode), reduce="mean"
+            )
         metrics = _last_episode_metrics(episode)
         if metrics is None:
             return
@@ -148,6 +160,14 @@ def global_return(episode: Any, prev_episode_chunks: Any = ()) -> float:
     total = sum(float(chunk.get_return()) for chunk in chunks)
     agent_ids = getattr(episode, "agent_ids", None)
     return total / max(len(agent_ids), 1) if agent_ids is not None else total
+
+
+def episode_lcf(episode: Any) -> float:
+    """The mean LCF the episode's robots drew (the last entry of their observations, where
+    `rllib_altruism.connectors.lcf_observation` appends it; constant along an episode)."""
+    agent_episodes = getattr(episode, "agent_episodes", None)
+    robots = [episode] if agent_episodes is None else list(agent_episodes.values())
+    return float(np.mean([np.asarray(sa.get_observations(-1))[-1] for sa in robots]))
 
 
 def _last_episode_metrics(episode: Any) -> dict | None:

@@ -24,8 +24,11 @@ Summaries are means with 95% confidence intervals (`mean_and_ci`, t distribution
 Observations: a robot's observation is the env's, as the policy saw it in training; for an
 AltruismPPO checkpoint trained with ``alpha_in_observation`` it is ``[obs_i, alpha_i]`` with
 robot i's alpha from the module's state (so such a policy serves at most as many robots as it
-holds alphas for). Any other layout (another connector, another ``max_neighbours``) is refused
-by its size.
+holds alphas for); for a CoPO checkpoint (trained since its LCF is observed) it is
+``[obs_i, phi]`` with phi the mean of the module's LCF distribution for every robot (training
+drew phi per robot and episode from that distribution; evaluation runs the policy at its
+centre, deterministically, in both action modes). Any other layout (another connector,
+another ``max_neighbours``) is refused by its size.
 """
 
 from __future__ import annotations
@@ -178,6 +181,9 @@ class TrainedPolicy:
         alpha_observed: The policy reads ``[obs_i, alpha_i]`` (AltruismPPO's
             ``alpha_in_observation``, `rllib_altruism.connectors.alpha_observation`): robot i's
             alpha from the module's state is appended to its observation, as in training.
+        lcf_observed: The policy reads ``[obs_i, phi]`` (CoPO,
+            `rllib_altruism.connectors.lcf_observation`): the mean of the module's LCF
+            distribution is appended to every robot's observation.
     """
 
     module: Any
@@ -186,6 +192,7 @@ class TrainedPolicy:
     layout: CheckpointLayout | None
     stochastic: bool = False
     alpha_observed: bool = False
+    lcf_observed: bool = False
 
     @property
     def observation_size(self) -> int:
@@ -200,6 +207,9 @@ class TrainedPolicy:
             robots = [int(agent.rsplit("_", 1)[1]) for agent in agents]
             alpha = self.module.get_alpha()[robots].astype(rows.dtype)
             rows = np.concatenate([rows, alpha[:, None]], axis=1)
+        if self.lcf_observed:
+            mean, _ = self.module.lcf_mean_std()
+            rows = np.concatenate([rows, np.full((len(rows), 1), float(mean), rows.dtype)], axis=1)
         batch = {"obs": torch.as_tensor(rows)}
         with torch.no_grad():
             if self.stochastic:
@@ -220,9 +230,10 @@ class TrainedPolicy:
     def check_env(self, env, where: str) -> None:
         """Refuses an env whose observations the policy was not trained on (one line)."""
         env_size = int(np.prod(env.observation_space(env.possible_agents[0]).shape))
-        given = env_size + (1 if self.alpha_observed else 0)
+        given = env_size + int(self.alpha_observed) + int(self.lcf_observed)
         if given != self.observation_size:
             appended = " plus alpha" if self.alpha_observed else ""
+            appended += " plus the LCF" if self.lcf_observed else ""
             raise EvaluationError(
                 f"{where}: the policy expects observations of {self.observation_size} entries "
                 f"but the env gives {env_size}{appended} (max_neighbours={env.max_neighbours}): "
@@ -277,7 +288,19 @@ def load_policy(checkpoint: str | Path, *, stochastic: bool = False) -> TrainedP
     module.eval()
     env_config = dict(config.get("env_config") or {})
     alpha_observed = bool(config.get("alpha_in_observation", False))
-    return TrainedPolicy(module, name, env_config, layout, stochastic, alpha_observed)
+    lcf_observed = name == "CoPO" and _observes_one_more_entry(module, env_config)
+    return TrainedPolicy(module, name, env_config, layout, stochastic, alpha_observed, lcf_observed)
+
+
+def _observes_one_more_entry(module: Any, env_config: dict[str, Any]) -> bool:
+    """Whether the policy's observation is its training env's plus one entry (CoPO's LCF;
+    CoPO checkpoints from before the LCF was observed have the env's own size)."""
+    try:
+        env = freeform_reconfig.parallel_env(**env_config)
+    except Exception:  # noqa: BLE001 -- an env the checkpoint names but cannot build: as is
+        return False
+    env_size = int(np.prod(env.observation_space(env.possible_agents[0]).shape))
+    return int(np.prod(module.observation_space.shape)) == env_size + 1
 
 
 def _algorithm_class_and_config(layout: CheckpointLayout) -> tuple[type, dict[str, Any]]:

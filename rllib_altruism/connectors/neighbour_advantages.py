@@ -15,7 +15,11 @@ Order of operations per RLModule in the batch (one shared policy, so normally on
    Every real row's reward is in the returns, done rows' included: what happens after a robot
    is done (the time penalty, bonds its neighbours form with it, its neighbours' progress) is
    part of the return of the actions that got it there.
-3. Mix the raw advantages per row (`rllib_altruism.mixing`, the row's robot's alpha or LCF).
+3. Mix the raw advantages per row (`rllib_altruism.mixing`): with the row's robot's alpha
+   (AltruismPPO), or with the row's LCF (CoPO), read from the row's observation, where the
+   env-to-module piece `AppendLCFToObservation` put the LCF the robot drew for its episode and
+   acted on (`rllib_altruism.connectors.lcf_observation`); it is also written as
+   `LCF_RADIANS` for the meta step.
 4. Standardise the mix once, over the rows that *acted* (loss-mask rows whose robot was not
    done before the step, read from the observation's done flag): this is where PPO's advantage
    standardisation happens for all four algorithms (``Postprocessing.ADVANTAGES``). ``A_G`` is
@@ -58,6 +62,7 @@ from rllib_altruism.connectors.columns import (
     OWN_ADVANTAGES,
     ROBOT_INDEX,
 )
+from rllib_altruism.connectors.lcf_observation import LCF_BOUNDS, LCF_OBSERVATION_INDEX
 from rllib_altruism.mixing import (
     MIX_ALTRUISM,
     MIX_COORDINATED,
@@ -91,6 +96,7 @@ class NeighbourAdvantages(ConnectorV2):
         neighbour_signal: str = "mean_field",
         done_flag_index: int | None = None,
         done_row_keep_share: float = 1.0,
+        lcf_observation_index: int = LCF_OBSERVATION_INDEX,
         seed: int | None = None,
         **kwargs,
     ):
@@ -107,7 +113,10 @@ class NeighbourAdvantages(ConnectorV2):
                 not act. None: every row acted (learn from all rows, as plain PPO does).
             done_row_keep_share: Share in [0, 1] of the done rows kept (drawn at random) for
                 the value heads; the others leave the batch.
-            seed: Seed of the LCF sampler (CoPO) and of the done-row subsample.
+            lcf_observation_index: Index of the LCF (CoPO's phi, units of pi/2) in the
+                observation: the entry `AppendLCFToObservation` appends (the last). Read by
+                the ``coordinated`` mix only.
+            seed: Seed of the done-row subsample.
         """
         super().__init__(input_observation_space, input_action_space, **kwargs)
         self.gamma = gamma
@@ -120,14 +129,11 @@ class NeighbourAdvantages(ConnectorV2):
         self.neighbour_signal = neighbour_signal
         self.done_flag_index = done_flag_index
         self.done_row_keep_share = float(done_row_keep_share)
-        self._lcf_rng = np.random.default_rng(seed)
+        self.lcf_observation_index = lcf_observation_index
         self._keep_rng = np.random.default_rng(None if seed is None else seed + 1)
 
     @override(ConnectorV2)
     def __call__(self, *, rl_module, batch: dict[str, Any], episodes: list, **kwargs) -> Any:
-        sa_episodes = list(
-            self.single_agent_episode_iterator(episodes, agents_that_stepped_only=False)
-        )
         for module_id, module_batch in batch.items():
             module = rl_module[module_id].unwrapped()
             if module.is_stateful():
@@ -137,8 +143,7 @@ class NeighbourAdvantages(ConnectorV2):
                     f"RLModule {module_id!r} is stateful; the neighbour advantage piece "
                     "supports stateless RLModules only"
                 )
-            episode_lens = [len(e) for e in sa_episodes if e.module_id in (None, module_id)]
-            results = self.compute_module_advantages(module, module_batch, episode_lens)
+            results = self.compute_module_advantages(module, module_batch)
             keep = results.pop("_keep")
             device = module_batch[Columns.OBS].device
             index = torch.from_numpy(np.flatnonzero(keep)).to(device)
@@ -157,7 +162,7 @@ class NeighbourAdvantages(ConnectorV2):
         return observations[:, self.done_flag_index] < 0.5
 
     def compute_module_advantages(
-        self, module, module_batch: dict[str, Any], episode_lens: list[int]
+        self, module, module_batch: dict[str, Any]
     ) -> dict[str, np.ndarray]:
         """The numpy maths for one RLModule's rows (see the module docstring for the order).
 
@@ -223,7 +228,7 @@ class NeighbourAdvantages(ConnectorV2):
                 )
             alpha = all_alpha[index]
         elif self.mix == MIX_COORDINATED:
-            lcf = self.sample_lcf_radians(module, episode_lens, num_rows)
+            lcf = self.observed_lcf_radians(column(Columns.OBS))
             results[LCF_RADIANS] = lcf
         mixed = mix_advantages(self.mix, own, neighbour, alpha=alpha, lcf_rad=lcf)
         results[Postprocessing.ADVANTAGES] = standardise(mixed, acted)
@@ -233,17 +238,22 @@ class NeighbourAdvantages(ConnectorV2):
         results["_keep"] = valid & (acted | kept_done)
         return results
 
-    def sample_lcf_radians(self, module, episode_lens: list[int], num_rows: int) -> np.ndarray:
-        """One LCF per (agent, episode chunk), drawn from the RLModule's LCF distribution.
+    def observed_lcf_radians(self, observations: np.ndarray) -> np.ndarray:
+        """Each row's LCF in radians: the phi its observation carries (units of pi/2) * pi/2.
 
-        As in decisionforce/CoPO, the LCF lives in [-1, 1] (units of pi/2) and is drawn once
-        per agent and episode; here once per chunk, because the chunk is what the learner sees.
+        The phi the robot drew for its episode and acted on (`AppendLCFToObservation`); the
+        bootstrap row repeats its chunk's last observation, so it carries the same.
         """
-        mean, std = (float(x) for x in module.lcf_mean_std())
-        if sum(episode_lens) != num_rows:
-            raise ValueError(f"episode lengths {episode_lens} do not cover {num_rows} rows")
-        draws = np.clip(self._lcf_rng.normal(mean, std, size=len(episode_lens)), -1.0, 1.0)
-        return np.repeat(draws * np.pi / 2, episode_lens).astype(np.float32)
+        phi = observations[:, self.lcf_observation_index]
+        low, high = LCF_BOUNDS
+        if phi.size and not (low <= phi.min() and phi.max() <= high):
+            raise ValueError(
+                f"LCF entries (observation index {self.lcf_observation_index}) range over "
+                f"[{phi.min()}, {phi.max()}], outside [{low}, {high}]: the coordinated mix reads "
+                "each row's LCF from the observation, where CoPO's env-to-module piece "
+                "AppendLCFToObservation puts it"
+            )
+        return (phi * (np.pi / 2)).astype(np.float32)
 
 
 # The name of 0.1.0 (the piece serves all four algorithms); kept for one release.

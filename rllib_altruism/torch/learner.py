@@ -25,6 +25,17 @@ and Adam takes one ascent step; alpha is clamped into ``alpha_bounds``. The scal
 a positive constant that Adam's normalisation absorbs. Adam's moments are part of the
 learner's state (`META_OPTIMIZER_STATE`, beside RLlib's optimiser state), so a restored run
 continues exactly; alpha itself is in the RLModule state.
+
+CoPO's ``w`` is its LCF distribution ``[atanh(mean), log(std)]`` (units of pi/2). Each row's
+advantage was mixed with the LCF its robot drew for the episode and observed
+(`rllib_altruism.connectors.lcf_observation`); the meta step uses the same per-row LCFs,
+re-expressed as draws of the current distribution with their noise held fixed
+(`_reparameterised_lcf`), so ``dA_r/dw`` reaches the mean (d phi_r/d mean = 1) and the std
+(d phi_r/d std = eps_r) through the row's own phi. That is the first-order form above with
+per-row phi; CoPO's reference (``meta_update`` in copo_code/copo/torch_copo/algo_copo.py)
+instead multiplies two batch means (the parameter-gradient product by the minibatch's mean
+coordinated advantage), draws fresh LCF noise in the meta step (``rsample``) and holds the
+standardisation statistics fixed.
 """
 
 from __future__ import annotations
@@ -83,6 +94,9 @@ from rllib_altruism.rl_module import (
 torch, nn = try_import_torch()
 
 _HALF_PI = np.pi / 2
+# A drawn LCF this close to -1 or 1 (units of pi/2) is taken as clipped (float32 round trip
+# through radians); a normal draw lands there with probability ~0.
+_CLIPPED_LCF_TOLERANCE = 1e-6
 # The learner-state key of the meta step's Adam state (per RLModule id), beside RLlib's own
 # ``COMPONENT_OPTIMIZER``: checkpoints and `get_state` carry the moments with the weights.
 META_OPTIMIZER_STATE = "meta_optimizer"
@@ -320,12 +334,26 @@ class NeighbourPPOTorchLearner(NeighbourPPOLearner, PPOTorchLearner):
         if mix == MIX_ALTRUISM:
             alpha = parameter[batch[ROBOT_INDEX].long()]
             return mix_advantages(mix, own, neighbour, alpha=alpha)
-        # CoPO: re-express each row's LCF draw as mean + std * noise (reparameterisation) so
-        # the gradient reaches the distribution's mean and std, as in CoPO's `rsample`.
-        mean, std = lcf_mean_std_from_parameters(parameter)
-        noise = (batch[LCF_RADIANS] / _HALF_PI - mean.detach()) / std.detach()
-        lcf_rad = (mean + std * noise) * _HALF_PI
-        return mix_advantages(mix, own, neighbour, lcf_rad=lcf_rad)
+        return mix_advantages(mix, own, neighbour, lcf_rad=_reparameterised_lcf(parameter, batch))
+
+
+def _reparameterised_lcf(parameter: Any, batch: dict) -> Any:
+    """Each row's LCF (radians) as a differentiable function of the LCF distribution.
+
+    A row's phi (units of pi/2) was drawn once for its robot's episode on the sampling side,
+    ``phi_r = clip(mean + std * eps_r, -1, 1)``, observed by the policy and mixed into the
+    row's advantage (`LCF_RADIANS`). Its noise is recovered under the current distribution,
+    ``eps_r = (phi_r - mean) / std``, and held fixed: ``phi_r(mean, std) = mean + std * eps_r``
+    equals the drawn value and has the pathwise derivatives d/dmean = 1, d/dstd = eps_r
+    (CoPO's reparameterisation, with each row's own draw instead of fresh noise). A draw the
+    clip stopped at -1 or 1 does not move with the distribution: its gradient is zero.
+    """
+    mean, std = lcf_mean_std_from_parameters(parameter)
+    drawn = batch[LCF_RADIANS] / _HALF_PI
+    noise = (drawn - mean.detach()) / std.detach()
+    moving = drawn.abs() < 1.0 - _CLIPPED_LCF_TOLERANCE
+    phi = torch.where(moving, mean + std * noise, drawn)
+    return phi * _HALF_PI
 
 
 def learner_threads(config: Any) -> int:

@@ -123,7 +123,7 @@ def make_episode(
 ):
     """One MultiAgentEpisode chunk with random values, rewards and the env's info keys.
 
-    The reset info is empty, as freeform_reconfig's is. The robots in `done_agents` are done
+    The reset info holds only the neighbours, as rllib_altruism's MultiAgentEnv's does. The robots in `done_agents` are done
     throughout (their observations carry the done flag at `STUB_DONE_INDEX`, the others 0);
     their rewards are scaled by `done_reward_scale`.
     """
@@ -136,7 +136,7 @@ def make_episode(
     actions = [
         {a: rng.uniform(-1, 1, size=2).astype(np.float32) for a in AGENTS} for _ in range(length)
     ]
-    rewards, infos = [], [{a: {} for a in AGENTS}]
+    rewards, infos = [], [{a: {"neighbours": NEIGHBOURS[a]} for a in AGENTS}]
     for _ in range(length):
         step_rewards = {a: float(rng.normal() * own_scale) for a in AGENTS}
         for agent in done_agents:
@@ -344,19 +344,39 @@ def test_own_mix_is_ppo_standardised_own_advantage(episodes):
     )
 
 
-def test_coordinated_mix_uses_one_lcf_per_agent_chunk(episodes):
+def test_coordinated_mix_uses_the_lcf_each_row_observed(episodes):
+    # CoPO's env-to-module piece appends each robot's LCF (drawn once per episode) as the
+    # observation's last entry; the stub's last entry (its done flag, unread here) carries it.
+    rng = np.random.default_rng(7)
+    for episode in episodes:
+        for sa in episode.agent_episodes.values():
+            phi = np.float32(rng.uniform(-1, 1))
+            for t in range(len(sa) + 1):
+                observation = np.array(sa.get_observations(t))
+                observation[-1] = phi
+                sa.set_observations(at_indices=t, new_data=observation)
     expected = reference_streams(episodes)
     batch = run_learner_pipeline(episodes, mix=MIX_COORDINATED)
     valid = real_rows(batch)
     lcf = batch[LCF_RADIANS]
-    # Rows of one (agent, chunk) share the draw: 3 agents x 2 chunks = 6 distinct values.
+    np.testing.assert_allclose(lcf, batch[Columns.OBS][:, -1] * np.pi / 2, rtol=1e-6)
+    # Rows of one (agent, episode) share its draw: 3 agents x 2 episodes = 6 distinct values.
     assert len(np.unique(lcf)) == len(AGENTS) * len(episodes)
-    assert np.all(np.abs(lcf) <= np.pi / 2)
     own = np.array([r["own_adv"] for r in expected])
     neighbour = np.array([r["mf_adv"] for r in expected])
     phi = lcf[valid]
     reference = standardise(np.cos(phi) * own + np.sin(phi) * neighbour)
     np.testing.assert_allclose(batch[Postprocessing.ADVANTAGES][valid], reference, atol=1e-4)
+
+
+def test_coordinated_mix_refuses_an_observation_without_the_lcf(episodes):
+    for episode in episodes:
+        for sa in episode.agent_episodes.values():
+            observation = np.array(sa.get_observations(0))
+            observation[-1] = 3.0
+            sa.set_observations(at_indices=0, new_data=observation)
+    with pytest.raises(ValueError, match="AppendLCFToObservation"):
+        run_learner_pipeline(episodes, mix=MIX_COORDINATED)
 
 
 def test_mix_formulas():

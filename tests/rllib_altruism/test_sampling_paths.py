@@ -22,12 +22,15 @@ from ray.rllib.evaluation.postprocessing import Postprocessing
 import freeform_reconfig
 from rllib_altruism import AltruismPPOConfig, CoPOConfig
 from rllib_altruism.connectors.columns import ACTED, LCF_RADIANS, ROBOT_INDEX
+from rllib_altruism.connectors.lcf_observation import with_lcf_entry
 from rllib_altruism.env import make_env
 from rllib_altruism.neighbour_ppo import SHARED_POLICY_ID
 
 NUM_ROBOTS = 4
 ENV_CONFIG = {"num_modules": NUM_ROBOTS, "max_steps": 15}
 ALPHA = np.array([0.9, -0.5, 0.1, 0.6], dtype=np.float32)
+# CoPO: each robot's LCF for the episode, as its env-to-module piece appends it.
+LCF = np.array([0.3, -0.6, 0.1, 0.9], dtype=np.float32)
 
 
 def record(seed=4):
@@ -105,22 +108,30 @@ def multi_agent_episode(steps) -> MultiAgentEpisode:
     )
 
 
+def with_observed_lcf(steps):
+    """The record as CoPO's policy observed it: robot i's `LCF` appended to its observations
+    (`rllib_altruism.connectors.lcf_observation`, on both paths)."""
+    steps = copy.deepcopy(steps)
+    for step in steps:
+        step["obs"] = np.concatenate([step["obs"], LCF[:, None]], axis=1)
+    return steps
+
+
 def learner_for(config_class, vector_sampling: bool):
-    # CoPO draws one LCF per (robot, chunk) in each path's order of chunks (the multi-agent
-    # episode orders its agents its own way): a narrow LCF distribution makes the draws
-    # equal, so the rows can be compared one by one
-    mix = {"initial_lcf_mean": 0.4, "initial_lcf_std": 1e-7} if config_class is CoPOConfig else {}
     config = (
         config_class()
         .environment("FreeformReconfig-v0", env_config=ENV_CONFIG)
         .env_runners(vector_sampling=vector_sampling)
         # keep every row: the batches align row by row
-        .training(done_row_keep_share=1.0, **mix)
+        .training(done_row_keep_share=1.0)
         .rl_module(model_config={"fcnet_hiddens": [16]})
         .debugging(seed=0)
     )
     env = make_env(ENV_CONFIG)
-    spaces = {config.module_id: (env.observation_spaces["module_0"], env.action_spaces["module_0"])}
+    observation_space = env.observation_spaces["module_0"]
+    if config_class is CoPOConfig:  # built from spaces, not through the env-to-module pipeline
+        observation_space = with_lcf_entry(observation_space)
+    spaces = {config.module_id: (observation_space, env.action_spaces["module_0"])}
     learner = config.build_learner(env=None, spaces=spaces)
     return learner
 
@@ -139,6 +150,8 @@ def train_batch(learner, episodes) -> dict[str, np.ndarray]:
 @pytest.mark.parametrize("config_class", [AltruismPPOConfig, CoPOConfig])
 def test_one_recorded_batch_gives_the_same_mixed_advantages_on_both_paths(config_class):
     steps = record()
+    if config_class is CoPOConfig:
+        steps = with_observed_lcf(steps)
     vector, multi_agent = learner_for(config_class, True), learner_for(config_class, False)
     shared = vector.module[vector.config.module_id].unwrapped()
     shared.set_alpha(ALPHA)
@@ -156,6 +169,7 @@ def test_one_recorded_batch_gives_the_same_mixed_advantages_on_both_paths(config
     np.testing.assert_array_equal(from_slots[ROBOT_INDEX], from_agents[ROBOT_INDEX])
     for key in (Postprocessing.ADVANTAGES, Postprocessing.VALUE_TARGETS, ACTED):
         np.testing.assert_allclose(from_slots[key], from_agents[key], atol=1e-6, err_msg=key)
-    if config_class is CoPOConfig:
-        np.testing.assert_allclose(from_slots[LCF_RADIANS], 0.4 * np.pi / 2, rtol=1e-5)
-        np.testing.assert_allclose(from_agents[LCF_RADIANS], 0.4 * np.pi / 2, rtol=1e-5)
+    if config_class is CoPOConfig:  # each row mixed with its robot's LCF, on both paths
+        expected = LCF[from_slots[ROBOT_INDEX]] * np.pi / 2
+        np.testing.assert_allclose(from_slots[LCF_RADIANS], expected, rtol=1e-6)
+        np.testing.assert_allclose(from_agents[LCF_RADIANS], expected, rtol=1e-6)
