@@ -93,13 +93,6 @@ def build_parser() -> argparse.ArgumentParser:
     )
     train_file.add_argument("experiment_file", metavar="EXPERIMENT_FILE", help="a YAML file")
     _add_run_options(train_file)
-    train_file.add_argument(
-        "--resume",
-        action="store_true",
-        help="continue an interrupted run of the file: each experiment's trials go on from "
-        "their last checkpoints (Tune's Tuner.restore; finished trials are kept, failed ones "
-        "retried) with the stop criteria and config it started with",
-    )
     train_file.set_defaults(handler=_train_file)
     register_study_commands(commands)  # evaluate, render, compare
     register_meta_commands(commands)  # meta file
@@ -142,6 +135,13 @@ def _add_run_options(parser: argparse.ArgumentParser) -> None:
         action="store_true",
         help="check the file and print the resolved experiments, without starting Ray",
     )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue an interrupted run: each experiment's trials go on from their last "
+        "checkpoints (Tune's Tuner.restore; finished trials are kept, failed ones retried) "
+        "with the stop criteria and config it started with",
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -173,12 +173,10 @@ def _train_file(args: argparse.Namespace) -> int:
         print(yaml.safe_dump(resolved, sort_keys=False, default_flow_style=False), end="")
         return EXIT_OK
 
-    if args.resume:
-        for experiment in experiments:
-            fault = _not_resumable_fault(experiment)
-            if fault:
-                _print_error(fault)
-                return EXIT_USAGE
+    fault = resume_fault(args, experiments)
+    if fault:
+        _print_error(fault)
+        return EXIT_USAGE
     return run_experiments(
         experiments, address=args.address, num_cpus=args.num_cpus, resume=args.resume
     )
@@ -189,6 +187,29 @@ def experiment_path(experiment: Experiment) -> str:
     from ray.train.constants import DEFAULT_STORAGE_PATH
 
     return os.path.join(experiment.storage_path or DEFAULT_STORAGE_PATH, experiment.name)
+
+
+# Options that would change a run: Tuner.restore continues it with the ones it started with.
+_RUN_CHANGING_OPTIONS = ("stop", "config", "num_samples", "population_size")
+
+
+def resume_fault(args: argparse.Namespace, experiments: Sequence[Experiment]) -> str | None:
+    """Why ``--resume`` cannot run (None if it can, or is not asked for): an option that
+    would change the run, which a restore does not apply, or no saved run to continue."""
+    if not args.resume:
+        return None
+    for option in _RUN_CHANGING_OPTIONS:
+        if getattr(args, option, None) is not None:
+            flag = "--" + option.replace("_", "-")
+            return (
+                f"{flag} cannot change a resumed run: --resume continues with the settings "
+                "it started with (drop the option, or start a new run without --resume)"
+            )
+    for experiment in experiments:
+        fault = _not_resumable_fault(experiment)
+        if fault:
+            return fault
+    return None
 
 
 def _not_resumable_fault(experiment: Experiment) -> str | None:
@@ -213,7 +234,8 @@ def run_script(
 ) -> int:
     """The ``__main__`` of a tuned-example script: runs ``algorithm_config`` until ``stop``
     through Tune, as ``train file`` runs a file entry, with the same options (``--stop``,
-    ``--config``, ``--num-samples``, ``--storage-path``, ``--address``, ``--num-cpus``).
+    ``--config``, ``--num-samples``, ``--storage-path``, ``--address``, ``--num-cpus``,
+    ``--dry-run``, ``--resume``).
 
     Returns:
         The exit code, as :func:`main` does.
@@ -247,7 +269,13 @@ def run_script(
         print(f"# {name}: settings that differ from {experiment.run}'s defaults")
         print(yaml.safe_dump({name: entry}, sort_keys=False), end="")
         return EXIT_OK
-    return run_experiments([experiment], address=args.address, num_cpus=args.num_cpus)
+    fault = resume_fault(args, [experiment])
+    if fault:
+        _print_error(fault)
+        return EXIT_USAGE
+    return run_experiments(
+        [experiment], address=args.address, num_cpus=args.num_cpus, resume=args.resume
+    )
 
 
 def run_experiments(

@@ -652,7 +652,7 @@ def _overrides(args):
 
 
 def _meta_file(args) -> int:
-    from rllib_altruism.cli import EXIT_OK, EXIT_USAGE, _print_error
+    from rllib_altruism.cli import EXIT_OK, EXIT_USAGE, _print_error, resume_fault
     from rllib_altruism.experiment import ExperimentFileError
 
     try:
@@ -665,14 +665,10 @@ def _meta_file(args) -> int:
     if args.dry_run:
         _print_entries(entries)
         return EXIT_OK
-    if args.resume:
-        from rllib_altruism.cli import _not_resumable_fault
-
-        for entry in entries:
-            fault = _not_resumable_fault(entry.experiment)
-            if fault:
-                _print_error(fault)
-                return EXIT_USAGE
+    fault = resume_fault(args, [entry.experiment for entry in entries])
+    if fault:
+        _print_error(fault)
+        return EXIT_USAGE
     return run_meta_experiments(
         entries, address=args.address, num_cpus=args.num_cpus, resume=args.resume
     )
@@ -702,7 +698,13 @@ def run_meta_script(
     """
     import sys
 
-    from rllib_altruism.cli import EXIT_OK, EXIT_USAGE, _OneLineParser, _print_error
+    from rllib_altruism.cli import (
+        EXIT_OK,
+        EXIT_USAGE,
+        _OneLineParser,
+        _print_error,
+        resume_fault,
+    )
     from rllib_altruism.experiment import ExperimentFileError
 
     script = os.path.relpath(sys.argv[0]) if argv is None and sys.argv[0] else name
@@ -727,13 +729,10 @@ def run_meta_script(
     if args.dry_run:
         _print_entries([entry])
         return EXIT_OK
-    if args.resume:
-        from rllib_altruism.cli import _not_resumable_fault
-
-        fault = _not_resumable_fault(entry.experiment)
-        if fault:
-            _print_error(fault)
-            return EXIT_USAGE
+    fault = resume_fault(args, [entry.experiment])
+    if fault:
+        _print_error(fault)
+        return EXIT_USAGE
     return run_meta_experiments(
         [entry], address=args.address, num_cpus=args.num_cpus, resume=args.resume
     )

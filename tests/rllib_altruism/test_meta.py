@@ -580,11 +580,15 @@ def test_meta_file_resume_continues_the_saved_population(ray_session, tmp_path, 
         "num_epochs": 1,
         "num_envs_per_env_runner": 1,
     }
-    argv = ["file", str(META_EXAMPLE), "--population-size", "2", "--storage-path", str(tmp_path)]
-    argv += ["--config", json.dumps(budget)]
-    exit_code, out, err = run_meta_cli([*argv, "--resume"], capsys)
+    # A resume continues with the settings the run started with: no --config and the like.
+    resume = ["file", str(META_EXAMPLE), "--storage-path", str(tmp_path), "--resume"]
+    argv = [*resume[:-1], "--population-size", "2", "--config", json.dumps(budget)]
+    exit_code, out, err = run_meta_cli(resume, capsys)
     assert exit_code == 2, err
     assert f"nothing to resume at {tmp_path / 'altruism_ppo_line_to_L_meta'}" in err
+    exit_code, out, err = run_meta_cli([*argv, "--resume"], capsys)
+    assert exit_code == 2, err
+    assert "--config cannot change a resumed run" in err
 
     exit_code, out, err = run_meta_cli([*argv, "--stop", '{"training_iteration": 1}'], capsys)
     assert exit_code == 0, err
@@ -592,7 +596,7 @@ def test_meta_file_resume_continues_the_saved_population(ray_session, tmp_path, 
     rows_before = {member: (member / "result.json").read_text() for member in members}
 
     # Restored with the saved stop criteria: the finished members are kept, none runs again.
-    exit_code, out, err = run_meta_cli([*argv, "--resume"], capsys)
+    exit_code, out, err = run_meta_cli(resume, capsys)
     assert exit_code == 0, err
     assert out.count(": finished, env_runners/global_return ") == 2, out
     for member, rows in rows_before.items():

@@ -225,3 +225,30 @@ def test_a_trial_whose_actor_dies_restarts_from_its_last_checkpoint(ray_session,
     # The new actor starts right after a checkpoint of the dead one, not from iteration 1.
     assert restarted[0] >= 2 and restarted[0] - 1 in checkpointed, restarted
     assert restarted == list(range(restarted[0], NUM_ITERATIONS + 1))
+
+
+@pytest.mark.parametrize(
+    "option, value", [("--stop", '{"training_iteration": 9}'), ("--config", '{"lr": 0.1}')]
+)
+def test_resume_refuses_options_a_restore_would_not_apply(tmp_path, capsys, option, value):
+    # Tuner.restore continues with the run's own stop criteria and config: an override
+    # would be silently ignored, so it is one line and exit 2.
+    experiment_file = tmp_path / "tiny.yaml"
+    experiment_file.write_text(TINY_ALTRUISM_PPO)
+    exit_code = main(["train", "file", str(experiment_file), "--resume", option, value])
+    error = capsys.readouterr().err
+    assert exit_code == EXIT_USAGE
+    assert error.count("\n") == 1, error
+    assert f"{option} cannot change a resumed run" in error
+
+
+def test_a_tuned_example_script_resumes_like_train_file(tmp_path, capsys):
+    from rllib_altruism import ENV_NAME, IPPOConfig
+    from rllib_altruism.cli import run_script
+
+    config = IPPOConfig().environment(ENV_NAME)
+    argv = ["--storage-path", str(tmp_path), "--resume"]
+    exit_code = run_script(config, {"training_iteration": 1}, name="tiny_script", argv=argv)
+    error = capsys.readouterr().err
+    assert exit_code == EXIT_USAGE
+    assert f"tiny_script: nothing to resume at {tmp_path / 'tiny_script'}" in error
