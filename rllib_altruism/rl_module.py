@@ -12,7 +12,12 @@ torch module plus
 * CoPO's LCF distribution parameters (``lcf_parameters`` = [atanh(mean), log(std)], mean and
   std in units of pi/2 as in decisionforce/CoPO), also a buffer, for the same reasons;
 * for MFPPO, a critic encoder whose input is ``[obs, mean neighbour obs, mean neighbour
-  action]`` instead of ``obs`` (the actor still sees its local observation only).
+  action]`` (``neighbour_aware_critic_encoder``; the actor still sees its local observation
+  only). It replaces the catalog's observation-only critic encoder, which this module then
+  does not build into its state: an MFPPO module's state has no ``encoder.critic_encoder.*``
+  keys (modules saved before had them, unused; `set_state` ignores them, so such RLModule
+  checkpoints still load; a Learner checkpoint's optimiser state of such a module counts
+  those parameters and does not).
 
 The settings come through ``model_config`` (the algorithm configs put them there, see
 `NeighbourPPOConfig._model_config_auto_includes`); keys are the ``MODEL_*`` constants below.
@@ -108,6 +113,9 @@ class NeighbourPPOTorchRLModule(DefaultPPOTorchRLModule):
             self.neighbour_aware_critic_encoder = dataclasses.replace(
                 base, input_dims=[obs_dim + self.critic_neighbour_input_dim]
             ).build(framework=self.framework)
+            # the catalog's obs-only critic encoder would never run: not built into the state
+            if getattr(self.encoder, "critic_encoder", None) is not None:
+                self.encoder.critic_encoder = None
 
     # ---- alpha and LCF state ----
     def get_alpha(self) -> np.ndarray:
@@ -132,17 +140,19 @@ class NeighbourPPOTorchRLModule(DefaultPPOTorchRLModule):
 
     # ---- forward passes ----
     @override(DefaultPPOTorchRLModule)
+    def _forward(self, batch: dict[str, Any], **kwargs) -> dict[str, Any]:
+        if not self.critic_neighbour_input_dim:
+            return super()._forward(batch, **kwargs)
+        # MFPPO (the encoder has no critic half to run): the actor alone
+        return {Columns.ACTION_DIST_INPUTS: self.pi(self._actor_embeddings(batch))}
+
+    @override(DefaultPPOTorchRLModule)
     def _forward_train(self, batch: dict[str, Any], **kwargs) -> dict[str, Any]:
         if not self.critic_neighbour_input_dim:
             return super()._forward_train(batch, **kwargs)
-        # MFPPO: actor on obs only, critic embedding from the neighbour-aware encoder (the
-        # catalog's obs-only critic encoder is not run).
-        if hasattr(self.encoder, "actor_encoder"):
-            actor_embeddings = self.encoder.actor_encoder(batch)[ENCODER_OUT]
-        else:  # shared trunk (vf_share_layers=True): only the actor output is used
-            actor_embeddings = self.encoder(batch)[ENCODER_OUT][ACTOR]
+        # MFPPO: actor on obs only, critic embedding from the neighbour-aware encoder
         return {
-            Columns.ACTION_DIST_INPUTS: self.pi(actor_embeddings),
+            Columns.ACTION_DIST_INPUTS: self.pi(self._actor_embeddings(batch)),
             Columns.EMBEDDINGS: self._neighbour_aware_embeddings(batch),
         }
 
@@ -185,9 +195,14 @@ class NeighbourPPOTorchRLModule(DefaultPPOTorchRLModule):
 
     def action_log_probs(self, batch: dict[str, Any]) -> Any:
         """log pi(a|s) of the batch's actions under the current weights (meta steps)."""
-        actor_embeddings = self.encoder(batch)[ENCODER_OUT][ACTOR]
-        dist = self.get_train_action_dist_cls().from_logits(self.pi(actor_embeddings))
-        return dist.logp(batch[Columns.ACTIONS])
+        logits = self.pi(self._actor_embeddings(batch))
+        return self.get_train_action_dist_cls().from_logits(logits).logp(batch[Columns.ACTIONS])
+
+    def _actor_embeddings(self, batch: dict[str, Any]) -> Any:
+        if getattr(self.encoder, "actor_encoder", None) is not None:
+            return self.encoder.actor_encoder(batch)[ENCODER_OUT]
+        # shared trunk (vf_share_layers=True): its actor output
+        return self.encoder(batch)[ENCODER_OUT][ACTOR]
 
     def _neighbour_aware_embeddings(self, batch: dict[str, Any]) -> Any:
         critic_input = torch.cat([batch[Columns.OBS], batch[NEIGHBOUR_MEAN_OBS_ACTIONS]], dim=-1)
