@@ -13,7 +13,9 @@ theirs.
 
 MFPPO follows mean-field MARL (Yang et al. 2018) on the critic side: the value of robot i
 conditions on its observation and the mean of its neighbours' observations and actions at
-that step (the neighbours the env reports with the observation).
+that step (the neighbours the env reports with the observation, the actions they took then;
+at RLlib's bootstrap row, where no action was sampled, the current policy's mean actions:
+`rllib_altruism.connectors.neighbour_signals`). It samples on either path like the others.
 
 CoPO follows Peng et al. 2021 and decisionforce/CoPO (copo_code/copo/torch_copo/): one LCF
 distribution N(mean, std) for all robots (in units of pi/2, mean = tanh of its parameter,
@@ -79,9 +81,6 @@ class MFPPOConfig(NeighbourPPOConfig):
 
     advantage_mix = MIX_OWN
     critic_sees_neighbours = True
-    # The neighbour features need each robot's neighbours and all robots of a world in one
-    # episode: the multi-agent path has both, the vector env neither (issue 9 revisits it).
-    default_vector_sampling = False
 
     def __init__(self, algo_class=None):
         super().__init__(algo_class=algo_class or MFPPO)

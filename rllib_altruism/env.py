@@ -11,6 +11,11 @@
   ``num_envs_per_env_runner`` counting worlds, as it does on the multi-agent path.
 
 ``env_config`` holds the keyword arguments of :func:`freeform_reconfig.parallel_env`.
+
+Both faces report each robot's ``neighbours`` with every observation, the first included:
+the parallel env's reset infos are empty, so the adapter adds them there (the ids the
+parallel env's next step would report for the start state). A learner that reads the
+neighbours of observation t (MFPPO's critic) then finds them for t = 0 too, on both paths.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 from ray.rllib.utils.annotations import override
 
 import freeform_reconfig
+from rllib_altruism.connectors.columns import INFO_NEIGHBOURS
 
 ENV_NAME = freeform_reconfig.ENV_NAME
 
@@ -44,6 +50,10 @@ class FreeformReconfigMultiAgentEnv(MultiAgentEnv):
     def reset(self, *, seed=None, options=None):
         observations, infos = self.par_env.reset(seed=seed, options=options)
         self.agents = list(self.par_env.agents)
+        for agent, neighbours in zip(
+            self.par_env.possible_agents, neighbour_ids(self.par_env), strict=True
+        ):
+            infos.setdefault(agent, {})[INFO_NEIGHBOURS] = neighbours
         return observations, infos
 
     def step(self, action_dict):
@@ -59,6 +69,13 @@ class FreeformReconfigMultiAgentEnv(MultiAgentEnv):
 
     def close(self):
         self.par_env.close()
+
+
+def neighbour_ids(par_env) -> list[tuple[int, ...]]:
+    """Per robot, its neighbours' ids now, as the parallel env's step infos give them."""
+    world = par_env.world
+    neighbours = world.adjacency | (world.distances <= par_env.neighbour_radius)
+    return [tuple(np.flatnonzero(row).tolist()) for row in neighbours]
 
 
 # The key RLlib's SingleAgentEnvRunner adds to env_config for a vector entry point.

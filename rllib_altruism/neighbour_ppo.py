@@ -26,7 +26,7 @@ sets ``advantage_mix``).
 
 Sampling paths (``env_runners(vector_sampling=...)``):
 
-* ``vector_sampling=True`` (the default; MFPPO excepted): RLlib's `SingleAgentEnvRunner`
+* ``vector_sampling=True`` (the default): RLlib's `SingleAgentEnvRunner`
   (our `rllib_altruism.env.SlotEnvRunner`, ``gym_env_vectorize_mode="vector_entry_point"``)
   over `freeform_reconfig.vector_env`, one slot per robot, one RLModule
   (``DEFAULT_MODULE_ID``). The robot id comes from the slot's ``module_index`` info.
@@ -193,7 +193,7 @@ class NeighbourPPOConfig(PPOConfig):
 
         Args:
             vector_sampling: True: sample through `freeform_reconfig.vector_env` with RLlib's
-                `SingleAgentEnvRunner` (one slot per robot; the default, MFPPO excepted);
+                `SingleAgentEnvRunner` (one slot per robot; the default);
                 False: through the ``MultiAgentEnv`` with RLlib's `MultiAgentEnvRunner`. On
                 both, ``num_envs_per_env_runner`` counts worlds (see the module docstring).
 
@@ -416,10 +416,13 @@ class NeighbourPPOConfig(PPOConfig):
             )
         if not isinstance(self.vector_sampling, bool):
             raise ValueError(f"vector_sampling must be True or False, got {self.vector_sampling!r}")
-        if self.vector_sampling and self.critic_sees_neighbours:
+        if self.vector_sampling and self.critic_sees_neighbours and self.num_learners > 1:
+            # Learners get shards of the batch's episodes; on the vector path a world's slots
+            # are separate episodes and a shard would miss some robots' neighbours.
             raise ValueError(
-                f"{type(self).__name__}'s critic reads each robot's neighbours, which the vector "
-                "env does not report: use env_runners(vector_sampling=False)"
+                f"{type(self).__name__}'s critic reads the other slots of each robot's world, "
+                f"which num_learners={self.num_learners} would shard apart on the vector path: "
+                "use one Learner or env_runners(vector_sampling=False)"
             )
         if self.critic_sees_neighbours and self.model_config.get("vf_share_layers"):
             raise ValueError("a neighbour-aware critic needs vf_share_layers=False, got True")

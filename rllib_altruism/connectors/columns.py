@@ -13,6 +13,9 @@ INFO_GLOBAL_REWARD = "global_reward"
 INFO_NEIGHBOURS = "neighbours"
 
 INFO_MODULE_INDEX = "module_index"  # the vector env's slot -> robot id (b * N + i -> i)
+# The vector env's id of a world's episode, the same in all its slots: groups the slots'
+# episode chunks into one world's chunk (MFPPO's critic reads the neighbours' slots).
+INFO_WORLD_EPISODE_ID = "world_episode_id"
 
 # Index of the done flag in freeform_reconfig's observation vector: 1 when the robot was done
 # before the step, so the env ignored the row's action.
@@ -25,7 +28,8 @@ MEAN_FIELD_REWARDS = "mean_field_rewards"
 GLOBAL_REWARDS = "global_rewards"
 # Integer id of the robot the row belongs to (agent "module_7" -> 7); indexes alpha.
 ROBOT_INDEX = "robot_index"
-# MFPPO only: [mean neighbour observation, mean neighbour action] at the row's timestep.
+# MFPPO only: [mean neighbour observation, mean neighbour action] at the row's timestep
+# (`neighbour_signals.neighbour_mean_obs_actions` says which neighbours and actions).
 NEIGHBOUR_MEAN_OBS_ACTIONS = "neighbour_mean_obs_actions"
 
 # ---- columns added by NeighbourAdvantages (in place of RLlib's GAE piece) ----

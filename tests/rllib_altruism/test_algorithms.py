@@ -93,6 +93,7 @@ def train(algo, iterations=2):
         (AltruismPPOConfig, True, False),
         (IPPOConfig, False, True),
         (IPPOConfig, False, False),
+        (MFPPOConfig, False, True),
         (MFPPOConfig, False, False),
         (CoPOConfig, True, True),
         (CoPOConfig, True, False),
@@ -120,8 +121,8 @@ def test_each_algorithm_trains_two_iterations(
         algo.stop()
 
 
-def test_the_vector_path_is_the_default_but_for_mfppo():
-    for config_class in (AltruismPPOConfig, IPPOConfig, CoPOConfig):
+def test_the_vector_path_is_the_default():
+    for config_class in (AltruismPPOConfig, IPPOConfig, MFPPOConfig, CoPOConfig):
         config = config_class()
         assert config.vector_sampling and not config.is_multi_agent
         assert config.env_runner_cls is SlotEnvRunner
@@ -129,9 +130,9 @@ def test_the_vector_path_is_the_default_but_for_mfppo():
         config.env_runners(vector_sampling=False)
         assert config.is_multi_agent and config.env_runner_cls is None
         assert config.module_id == SHARED_POLICY_ID
-    assert not MFPPOConfig().vector_sampling
+    # MFPPO's critic reads a world's other slots, which Learner shards could split
     with pytest.raises(ValueError, match="vector_sampling=False"):
-        validated(MFPPOConfig().env_runners(vector_sampling=True))
+        validated(MFPPOConfig().learners(num_learners=2))
 
 
 @pytest.mark.parametrize("worlds", [1, 3])

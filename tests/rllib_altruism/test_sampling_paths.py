@@ -20,8 +20,13 @@ from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 from ray.rllib.evaluation.postprocessing import Postprocessing
 
 import freeform_reconfig
-from rllib_altruism import AltruismPPOConfig, CoPOConfig
-from rllib_altruism.connectors.columns import ACTED, LCF_RADIANS, ROBOT_INDEX
+from rllib_altruism import AltruismPPOConfig, CoPOConfig, MFPPOConfig
+from rllib_altruism.connectors.columns import (
+    ACTED,
+    LCF_RADIANS,
+    NEIGHBOUR_MEAN_OBS_ACTIONS,
+    ROBOT_INDEX,
+)
 from rllib_altruism.connectors.lcf_observation import with_lcf_entry
 from rllib_altruism.env import make_env
 from rllib_altruism.neighbour_ppo import SHARED_POLICY_ID
@@ -89,7 +94,10 @@ def multi_agent_episode(steps) -> MultiAgentEpisode:
         return dict(zip(agents, values, strict=True))
 
     def multi_agent_info(info):
-        return {k: v for k, v in info.items() if k != "module_index"}
+        # the parallel env's form: neighbours as a tuple of ids, no slot bookkeeping
+        info = {k: v for k, v in info.items() if k not in ("module_index", "world_episode_id")}
+        info["neighbours"] = tuple(int(j) for j in info["neighbours"] if j >= 0)
+        return info
 
     terminated, truncated = steps[-1]["terminated"], steps[-1]["truncated"]
     return MultiAgentEpisode(
@@ -173,3 +181,30 @@ def test_one_recorded_batch_gives_the_same_mixed_advantages_on_both_paths(config
         expected = LCF[from_slots[ROBOT_INDEX]] * np.pi / 2
         np.testing.assert_allclose(from_slots[LCF_RADIANS], expected, rtol=1e-6)
         np.testing.assert_allclose(from_agents[LCF_RADIANS], expected, rtol=1e-6)
+
+
+def test_one_recorded_batch_gives_mfppo_the_same_neighbour_means_on_both_paths():
+    steps = record()
+    assert steps[-1]["truncated"], "the bootstrap row must matter: a truncated episode"
+    vector, multi_agent = learner_for(MFPPOConfig, True), learner_for(MFPPOConfig, False)
+    shared = vector.module[vector.config.module_id].unwrapped()
+    multi_agent.module[SHARED_POLICY_ID].unwrapped().set_state(shared.get_state())
+
+    from_slots = train_batch(vector, slot_episodes(steps))
+    from_agents = train_batch(multi_agent, [multi_agent_episode(steps)])
+    by_robot = np.argsort(from_agents[ROBOT_INDEX], kind="stable")
+    from_agents = {k: v[by_robot] for k, v in from_agents.items()}
+    np.testing.assert_array_equal(from_slots[ROBOT_INDEX], from_agents[ROBOT_INDEX])
+    features = from_slots[NEIGHBOUR_MEAN_OBS_ACTIONS]
+    assert np.abs(features).sum(axis=1).min() > 0, "every robot of the start line has neighbours"
+    # the neighbours' mean actions (and observations) row by row; the value targets also carry
+    # the bootstrap rows' critic input (the policy's mean actions at the final observation)
+    for key in (
+        NEIGHBOUR_MEAN_OBS_ACTIONS,
+        Postprocessing.VALUE_TARGETS,
+        Postprocessing.ADVANTAGES,
+    ):
+        np.testing.assert_allclose(from_slots[key], from_agents[key], atol=1e-6, err_msg=key)
+    # row 0 of robot 0: its reset neighbours' first actions (the record's own arrays)
+    first = [j for j in steps[0]["infos"][0]["neighbours"] if j >= 0]
+    np.testing.assert_allclose(features[0, -3:], steps[1]["actions"][first].mean(axis=0), rtol=1e-6)
