@@ -106,9 +106,16 @@ def _ray(*arguments: str) -> None:
 
 
 def _stop_cluster() -> None:
-    # Only this cluster's processes: their command lines name its temp dir.
-    subprocess.run(["pkill", "-f", CLUSTER_TEMP_DIR], check=False)
-    time.sleep(2)
+    # Only this cluster's processes (`ray stop` would stop every Ray on the machine): their
+    # command lines name its temp dir. Its GCS outlives a SIGTERM for minutes: then SIGKILL.
+    subprocess.run(["pkill", "-TERM", "-f", CLUSTER_TEMP_DIR], check=False)
+    for _ in range(20):
+        if subprocess.run(["pgrep", "-f", CLUSTER_TEMP_DIR], capture_output=True).returncode:
+            break
+        time.sleep(0.5)
+    else:
+        subprocess.run(["pkill", "-KILL", "-f", CLUSTER_TEMP_DIR], check=False)
+        time.sleep(1)
     shutil.rmtree(CLUSTER_TEMP_DIR, ignore_errors=True)
 
 
