@@ -87,6 +87,8 @@ def test_slot_infos_are_gymnasiums_dict_info_to_list_in_python_values():
         for key, value in expected.items():
             if isinstance(value, dict):
                 check(value, got[key])
+            elif key == "world_episode_id":  # drawn unseeded by each env: only its form
+                assert isinstance(got[key], int)
             else:
                 np.testing.assert_allclose(got[key], value, err_msg=key)
                 assert not isinstance(got[key], np.generic), f"{key} is a numpy scalar"
