@@ -16,8 +16,11 @@
 name: comparison
 out_dir: ../benchmarks/results/comparison   # relative to this file, as held_out_pairs_file
 algorithms:
-  # TODO(meta loop): the regime the meta loop chooses (meta_step, meta_lr, initial_alpha).
-  AltruismPPO: {config: {meta_step: true}}
+  # AltruismPPO's regime: the gradient meta step with alpha in the observation, the best
+  # single-run regime of benchmarks/meta_alpha.py when this run started (its first seed on
+  # line_to_U; populations cost P times the steps and could not fit this budget).
+  AltruismPPO: {config: {meta_step: true, alpha_in_observation: true}}
+  # CoPO as in its reference: LCF meta-learned, drawn per robot and episode, observed.
   CoPO: {config: {meta_step: true}}
   MFPPO: {}
   IPPO: {}
