@@ -134,6 +134,17 @@ MAX_PLACEMENT_FINALISTS = 16
 # most promising hypotheses, a lower bound (~0.2 s at N = 48), flagged in ``congruence_exact``.
 # freeform_reconfig.congruence(...) without a budget gives the optimum for evaluation.
 EPISODE_CONGRUENCE_REFINEMENTS = 1024
+# Slot re-sharing skips the solver when the current sharing provably is its unique optimum
+# (see holds_unique_optimal_sharing): any other sharing must cost more by this much per
+# changed slot, far above the rounding of a sum of distances, far below any real difference.
+SHARING_MARGIN = 1e-9
+# Bellman-Ford rounds the certificate spends before it leaves a sharing to the solver: after
+# one step the cheaper sharings, if any, are short cycles of the modules that moved.
+SHARING_ROUNDS = 16
+# The second certificate pays up to this many modules: with 12 it skips the solver in some 9
+# of 10 worlds a step (random actions); from 48 on nearly every world holds a cheaper cycle,
+# and the search cost more than the solves it saved (measured, vector env, 384 slots).
+SHARING_CERTIFICATE_MAX_MODULES = 24
 TERMINATIONS = ("distributed", "congruence")
 ACTION_SIZE = 3  # (vx, vy, go)
 
@@ -536,13 +547,67 @@ def holds_nearest_free_slots(distances: np.ndarray, free: np.ndarray) -> np.ndar
     return np.all(~free | (own <= nearest), axis=-1)
 
 
+def holds_unique_optimal_sharing(distances: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """(...) bool: the free modules' current sharing of their slots is the one optimum, by a
+    margin, so ``linear_sum_assignment`` would return it unchanged and can be skipped.
+
+    ``distances`` as in :func:`holds_nearest_free_slots`. Another sharing of the free slots
+    differs from the current one by cycles (i takes j's slot, j takes k's, ..., back to i);
+    each changes the total by the sum of ``distances[i, j] - distances[j, j]`` along it. So
+    the current sharing is the unique optimum when no cycle of that graph weighs at most
+    ``SHARING_MARGIN`` per arc: a Bellman-Ford search on the weights less that margin,
+    batched over the leading axes, whose potentials settle within ``SHARING_ROUNDS``
+    rounds. A sharing it cannot certify (a cheaper or tied sharing, or no settling in
+    time) goes to the solver as before, so the assignment never differs from the solver's:
+    a certified sharing beats every other by more than the solver's rounding.
+    """
+    own = np.diagonal(distances, axis1=-2, axis2=-1)
+    both = free[..., :, None] & free[..., None, :]
+    # into[..., j, i]: the weight of the arc i -> j (i takes j's slot), rows reduced fastest
+    into = np.where(both, distances - own[..., None, :] - SHARING_MARGIN, np.inf).swapaxes(-1, -2)
+    n = distances.shape[-1]
+    diagonal = np.arange(n)
+    into[..., diagonal, diagonal] = np.inf
+    lead = free.shape[:-1]
+    into, free = into.reshape(-1, n, n), free.reshape(-1, n)
+    # a cheaper swap of two slots is the common cycle: those graphs fail at once
+    certified = ~np.any(into + into.swapaxes(-1, -2) < 0, axis=(-2, -1))
+    # Bellman-Ford from a virtual source, each round on the graphs still unsettled: a graph
+    # none of whose potentials drop has feasible potentials, so no negative cycle
+    open_ = np.flatnonzero(certified)
+    into = into[open_]
+    potentials = np.zeros((len(open_), n))
+    for _ in range(min(n, SHARING_ROUNDS)):
+        relaxed = np.minimum(potentials, (potentials[:, None, :] + into).min(axis=-1))
+        unsettled = np.any(relaxed < potentials, axis=-1)
+        open_, into, potentials = open_[unsettled], into[unsettled], relaxed[unsettled]
+        if not len(open_):
+            break
+    certified[open_] = False  # not settled in time: left to the solver
+    return certified.reshape(lead)
+
+
+def sharing_is_optimal(distances: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """(...) bool: the solver would keep the free modules' current sharing of their slots.
+
+    Either certificate: :func:`holds_nearest_free_slots` (which also keeps a sharing tied
+    with another, on every path) or, up to ``SHARING_CERTIFICATE_MAX_MODULES``,
+    :func:`holds_unique_optimal_sharing`, run only on the graphs the first leaves open.
+    """
+    optimal = np.array(holds_nearest_free_slots(distances, free))
+    open_ = ~optimal & free.any(axis=-1)
+    if distances.shape[-1] <= SHARING_CERTIFICATE_MAX_MODULES and open_.any():
+        optimal[open_] = holds_unique_optimal_sharing(distances[open_], free[open_])
+    return optimal
+
+
 def reassign_free_slots(positions: np.ndarray, slots: np.ndarray, assignment: np.ndarray, free):
     """The optimal sharing of the free modules' slots among them (a new assignment array), or
-    None when the current one is optimal already (see :func:`holds_nearest_free_slots`)."""
+    None when the current one is optimal already (see :func:`sharing_is_optimal`)."""
     free_modules = np.flatnonzero(free)
     free_slots = assignment[free_modules]
     costs = cdist(positions[free_modules], slots[free_slots])
-    if holds_nearest_free_slots(costs, np.ones(len(free_modules), dtype=bool)):
+    if sharing_is_optimal(costs, np.ones(len(free_modules), dtype=bool)):
         return None
     _, columns = linear_sum_assignment(costs)
     if np.all(columns == np.arange(len(free_modules))):

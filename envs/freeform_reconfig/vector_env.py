@@ -65,8 +65,8 @@ from .env import (
     _place_target,
     _require_int,
     episode_metrics,
-    holds_nearest_free_slots,
     real_array,
+    sharing_is_optimal,
 )
 from .observations import observe
 from .rewards import mean_field_rewards, module_rewards, target_bond_share
@@ -285,7 +285,8 @@ class FreeformReconfigVectorEnv(VectorEnv):
         distances = np.sqrt(np.einsum("bijk,bijk->bij", gaps, gaps))
         # as reassign_free_slots: the solver runs only where the certificate fails, and the
         # sharing changes only where it found another optimum
-        unsettled = worlds & free.any(axis=-1) & ~holds_nearest_free_slots(distances, free)
+        unsettled = worlds & free.any(axis=-1)
+        unsettled &= ~sharing_is_optimal(distances, free & unsettled[:, None])
         for b in np.flatnonzero(unsettled):
             free_modules = np.flatnonzero(free[b])
             _, columns = linear_sum_assignment(distances[b][np.ix_(free_modules, free_modules)])
