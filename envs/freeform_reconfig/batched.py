@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 import pymunk
 import pymunk.batch
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .configuration import BOND_DISTANCE, MIN_CENTRE_DISTANCE, MODULE_RADIUS
 from .world import (
@@ -43,6 +45,10 @@ from .world import (
 # connected structure of N unit disks spans at most N, and a start sits near its origin, so
 # 4N leaves room for every world to drift during an episode without meeting the next one.
 WORLD_SPACING_PER_MODULE = 4.0
+# Connectivity by the dense closure up to this many modules, by sparse components beyond
+# (measured: the closure takes 30 us for 32 worlds of 12, 160 us for 8 of 48 and 1.1 ms for 4
+# of 96; the sparse call 50, 80 and 110 us: they break even near 24 modules).
+DENSE_CONNECTIVITY_MAX_MODULES = 24
 
 
 @dataclass
@@ -57,13 +63,73 @@ class BatchedStepOutcome:
 
 
 def reachability(adjacency: np.ndarray) -> np.ndarray:
-    """Boolean (..., N, N): j is connected to i through bonds (i reaches itself)."""
+    """Boolean (..., N, N): j is connected to i through bonds (i reaches itself).
+
+    The plain closure by repeated squaring, O(N^3 log N) per graph: the reference that the
+    tests hold :func:`component_labels` to.
+    """
     n = adjacency.shape[-1]
     reach = adjacency.astype(np.float32)
     reach[..., np.arange(n), np.arange(n)] = 1.0
     for _ in range(max(1, int(np.ceil(np.log2(max(n, 2)))))):
         reach = np.minimum(reach @ reach, 1.0)
     return reach > 0
+
+
+def component_labels(adjacency: np.ndarray) -> np.ndarray:
+    """(..., N) int: the connected component of each module, one label per component.
+
+    j is reachable from i exactly when ``labels[..., i] == labels[..., j]``; labels are unique
+    across the graphs of the leading axes too. Up to ``DENSE_CONNECTIVITY_MAX_MODULES`` the
+    closure (:func:`reachability`) is cheapest; beyond, its N^3 loses to one
+    ``scipy.sparse.csgraph.connected_components`` call on all graphs as the blocks of one
+    block-diagonal sparse graph (linear in the bonds, some 50 us of fixed cost).
+    """
+    lead, n = adjacency.shape[:-2], adjacency.shape[-1]
+    flat = adjacency.reshape(-1, n, n)
+    if n <= DENSE_CONNECTIVITY_MAX_MODULES:
+        # a component's label: its first module, offset by the graph's
+        first = np.argmax(reachability(flat), axis=-1)
+        return (first + n * np.arange(len(flat))[:, None]).reshape(*lead, n)
+    # the rows of all graphs stacked: row g * N + i holds module i of graph g, its columns
+    # offset by g * N; np.nonzero lists them in row order, as CSR wants them
+    rows, columns = np.nonzero(flat.reshape(-1, n))
+    size = len(flat) * n
+    indptr = np.zeros(size + 1, dtype=np.int32)
+    np.cumsum(np.bincount(rows, minlength=size), out=indptr[1:])
+    indices = (columns + rows // n * n).astype(np.int32)
+    graph = csr_matrix((np.ones(len(rows)), indices, indptr), shape=(size, size))
+    # bonds are symmetric, so the strong components are the components, and the strong
+    # search needs no transposed copy (the undirected one builds it)
+    _, labels = connected_components(graph, directed=True, connection="strong")
+    return labels.reshape(*lead, n)
+
+
+def is_whole(labels: np.ndarray) -> np.ndarray:
+    """(...) bool: every module of the graph lies in one component (labels of
+    :func:`component_labels`)."""
+    return np.all(labels == labels[..., :1], axis=-1)
+
+
+def _triangle_held(adjacency: np.ndarray, worlds, us, vs) -> np.ndarray:
+    """Per pair (worlds, us, vs): u and v share a bonded neighbour, so they are connected
+    through it whatever becomes of a bond between them.
+
+    It lets the connectivity checks skip the closure: a bond graph that was whole stays
+    whole when every bond it lost is held so (any old path reroutes through the neighbour),
+    and a new bond so held closes a cycle. The env keeps every world's bond graph whole
+    between steps (valid starts; breaks undone; settling only where it stays whole).
+    """
+    return np.any(adjacency[worlds, us] & adjacency[worlds, vs], axis=-1)
+
+
+def _geometry(positions: np.ndarray):
+    """Offsets, distances (inf diagonal) and bond graph of worlds' positions (W, N, 2)."""
+    offsets = positions[:, None, :, :] - positions[:, :, None, :]
+    distances = np.sqrt(np.einsum("bijk,bijk->bij", offsets, offsets))
+    diagonal = np.arange(positions.shape[1])
+    distances[:, diagonal, diagonal] = np.inf
+    return offsets, distances, distances <= BOND_DISTANCE
 
 
 class BatchedWorld:
@@ -125,15 +191,41 @@ class BatchedWorld:
         """Start world ``world`` anew from ``positions`` (N x 2)."""
         self.positions[world] = positions
         self.target_adjacency[world] = target_adjacency
-        self._update_geometry()
+        self._update_geometry(np.arange(self.num_worlds) == world)
 
-    def _update_geometry(self) -> None:
-        """``offsets[b, i, j]`` = p_j - p_i, ``distances`` (inf diagonal), ``adjacency``."""
-        self.offsets = self.positions[:, None, :, :] - self.positions[:, :, None, :]
-        self.distances = np.sqrt(np.einsum("bijk,bijk->bij", self.offsets, self.offsets))
-        diagonal = np.arange(self.num_modules)
-        self.distances[:, diagonal, diagonal] = np.inf
-        self.adjacency = self.distances <= BOND_DISTANCE
+    def _update_geometry(self, worlds: np.ndarray | None = None) -> None:
+        """``offsets[b, i, j]`` = p_j - p_i, ``distances`` (inf diagonal), ``adjacency``.
+
+        All worlds into new arrays (``step`` keeps the old bond graph), or only the worlds of
+        a mask in place (the others did not move).
+        """
+        if worlds is None:
+            self.offsets, self.distances, self.adjacency = _geometry(self.positions)
+            return
+        (index,) = np.nonzero(worlds)
+        if len(index):
+            offsets, distances, adjacency = _geometry(self.positions[index])
+            self.offsets[index], self.distances[index] = offsets, distances
+            self.adjacency[index] = adjacency
+
+    def _update_modules(self, worlds: np.ndarray, modules: np.ndarray) -> None:
+        """The geometry of the modules that moved (flat lists of (world, module)), in place.
+
+        Their rows and columns only, each entry computed as ``_geometry`` computes it (p_i - p_j
+        is exactly -(p_j - p_i) in floating point, but for the sign of a zero: so the columns
+        are subtracted anew), so distances stay symmetric bit for bit.
+        """
+        if not len(modules):
+            return
+        others, moved = self.positions[worlds], self.positions[worlds, modules][:, None, :]
+        offsets = others - moved
+        distances = np.sqrt(np.einsum("mjk,mjk->mj", offsets, offsets))
+        distances[np.arange(len(modules)), modules] = np.inf
+        adjacency = distances <= BOND_DISTANCE
+        self.offsets[worlds, modules] = offsets
+        self.offsets[worlds, :, modules] = moved - others
+        self.distances[worlds, modules] = self.distances[worlds, :, modules] = distances
+        self.adjacency[worlds, modules] = self.adjacency[worlds, :, modules] = adjacency
 
     # --- motion ----------------------------------------------------------------------------
 
@@ -163,8 +255,9 @@ class BatchedWorld:
         start_positions = self.positions.copy()
         old_adjacency = self.adjacency
         if len(movers):
+            old_adjacency = self.adjacency.copy()
             self._roll(worlds, movers, pivots[worlds, movers], speeds[worlds, movers], collisions)
-            self._update_geometry()
+            self._update_modules(worlds, movers)
             self._undo_breaks(worlds, movers, start_positions, old_adjacency, breaks)
         moving = np.zeros(shape, dtype=bool)
         moving[worlds, movers] = np.any(
@@ -227,19 +320,28 @@ class BatchedWorld:
         """Put blocked movers back and stop them; then any rolling mover of the same world that
         landed on a stopped one, until none does (as :meth:`World._stop`)."""
         positions = np.where(rolling[:, None], goal, current)
+        # the movers of a world side by side in one row of a grid (worlds come sorted):
+        # mover k sits in column rank[k], so pairs are only ever formed within a world
+        rank = np.arange(len(worlds)) - np.searchsorted(worlds, worlds)
+        width = int(rank.max()) + 1
         while blocked.any():
             rolling &= ~blocked
             np.add.at(collisions, (worlds[blocked], movers[blocked]), 1)
             positions[blocked] = current[blocked]
             # only the movers of worlds with a new stop are checked (World's loop runs on only
-            # those worlds), pairwise within each world
+            # those worlds)
             concerned = np.zeros(self.num_worlds, dtype=bool)
             concerned[worlds[blocked]] = True
             (checked,) = np.nonzero(concerned[worlds])
-            gaps = positions[checked][:, None, :] - positions[checked][None, :, :]
-            near = np.einsum("ijk,ijk->ij", gaps, gaps) < PENETRATION_DISTANCE**2
-            near &= worlds[checked][:, None] == worlds[checked][None, :]
-            landed = (near & ~rolling[checked][None, :]).any(axis=1)
+            row = (np.cumsum(concerned) - 1)[worlds[checked]]
+            column = rank[checked]
+            grid = np.zeros((int(concerned.sum()), width, 2))
+            grid[row, column] = positions[checked]
+            stopped = np.zeros(grid.shape[:2], dtype=bool)
+            stopped[row, column] = ~rolling[checked]
+            gaps = grid[:, :, None, :] - grid[:, None, :, :]
+            near = np.einsum("bijk,bijk->bij", gaps, gaps) < PENETRATION_DISTANCE**2
+            landed = (near & stopped[:, None, :]).any(axis=-1)[row, column]
             blocked = np.zeros_like(blocked)
             blocked[checked] = rolling[checked] & landed
 
@@ -253,12 +355,17 @@ class BatchedWorld:
             lost = old_adjacency & ~self.adjacency
             split_world = np.zeros(self.num_worlds, dtype=bool)
             splitters = np.zeros_like(is_mover)
-            lost_any = lost.any(axis=(1, 2))
-            # a graph that lost no bond is as connected as before: skip the closure
-            if lost_any.any():
-                reach = reachability(self.adjacency[lost_any])
-                split_world[lost_any] = ~reach.all(axis=(1, 2))
-                splitters[lost_any] = (lost[lost_any] & ~reach).any(axis=-1)
+            # a graph that lost no bond is as connected as before, and so is one whose lost
+            # bonds each have a common neighbour left (see _triangle_held): skip the closure
+            doubtful = np.zeros(self.num_worlds, dtype=bool)
+            lost_worlds, lost_us, lost_vs = np.nonzero(lost)
+            held = _triangle_held(self.adjacency, lost_worlds, lost_us, lost_vs)
+            doubtful[lost_worlds[~held]] = True
+            if doubtful.any():
+                labels = component_labels(self.adjacency[doubtful])
+                split_world[doubtful] = ~is_whole(labels)
+                apart = labels[:, :, None] != labels[:, None, :]
+                splitters[doubtful] = (lost[doubtful] & apart).any(axis=-1)
                 splitters &= is_mover & ~undone
             # (cannot happen, see World._undo_breaks; never loop forever)
             nobody = split_world & ~splitters.any(axis=-1)
@@ -271,7 +378,7 @@ class BatchedWorld:
             breaks[split_world[:, None] & culprits] += 1
             undone |= culprits
             self.positions[culprits] = start_positions[culprits]
-            self._update_geometry()
+            self._update_modules(*np.nonzero(culprits))
 
     def _count_loops(self, old_adjacency: np.ndarray, moving: np.ndarray) -> np.ndarray:
         """Per mover, the new non-target bonds it made that close a cycle (as ``World``)."""
@@ -280,10 +387,17 @@ class BatchedWorld:
         if not gained.any():
             return loops
         worlds, us, vs = np.nonzero(gained)
-        without = self.adjacency[worlds].copy()
-        edges = np.arange(len(worlds))
-        without[edges, us, vs] = without[edges, vs, us] = False
-        closes = reachability(without)[edges, us, vs]
+        # a bond whose ends share a neighbour closes a triangle; only the others need the
+        # connectivity of the graph without them
+        closes = _triangle_held(self.adjacency, worlds, us, vs)
+        (doubtful,) = np.nonzero(~closes)
+        if len(doubtful):
+            without = self.adjacency[worlds[doubtful]]  # a copy (fancy indexing)
+            edges = np.arange(len(doubtful))
+            u, v = us[doubtful], vs[doubtful]
+            without[edges, u, v] = without[edges, v, u] = False
+            labels = component_labels(without)
+            closes[doubtful] = labels[edges, u] == labels[edges, v]
         np.add.at(loops, (worlds[closes], us[closes]), moving[worlds[closes], us[closes]])
         np.add.at(loops, (worlds[closes], vs[closes]), moving[worlds[closes], vs[closes]])
         return loops
@@ -310,12 +424,19 @@ class BatchedWorld:
                 continue
             adjacency = self.adjacency[worlds]
             rows = np.arange(len(worlds))
-            adjacency[rows, modules, :] = adjacency[rows, :, modules] = gaps <= BOND_DISTANCE
-            whole = reachability(adjacency).all(axis=(1, 2))
+            bonds = gaps <= BOND_DISTANCE
+            # the world was whole: it stays whole when each bond the module gives up leads to
+            # a module bonded to one of its new neighbours (or when it gives up none)
+            lost = adjacency[rows, modules] & ~bonds
+            relinked = np.einsum("mij,mj->mi", adjacency.astype(np.uint8), bonds.astype(np.uint8))
+            whole = bonds.any(axis=-1) & ~np.any(lost & (relinked == 0), axis=-1)
+            adjacency[rows, modules, :] = adjacency[rows, :, modules] = bonds
+            (doubtful,) = np.nonzero(~whole)
+            if len(doubtful):
+                whole[doubtful] = is_whole(component_labels(adjacency[doubtful]))
             worlds, modules = worlds[whole], modules[whole]
             self.positions[worlds, modules] = goals[whole]
             self.adjacency[worlds] = adjacency[whole]  # the next round sees these bonds
             settled[worlds, modules] = True
-        if arrivals.any():
-            self._update_geometry()
+        self._update_modules(*np.nonzero(settled))
         return settled
