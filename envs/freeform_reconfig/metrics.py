@@ -194,8 +194,12 @@ def _assignment(points: np.ndarray, placed: np.ndarray, tolerance: float) -> np.
 
 
 def _rotations(angles: np.ndarray) -> np.ndarray:
+    """(..., 2, 2) rotation matrices, filled in place (no stacking: it is a hot path)."""
     c, s = np.cos(angles), np.sin(angles)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)  # (..., 2, 2)
+    rotations = np.empty((*np.shape(angles), 2, 2))
+    rotations[..., 0, 0], rotations[..., 0, 1] = c, -s
+    rotations[..., 1, 0], rotations[..., 1, 1] = s, c
+    return rotations
 
 
 def _inverse_apply(rotations: np.ndarray, translations: np.ndarray, points: np.ndarray):
