@@ -1,0 +1,171 @@
+"""The simulator's fast paths against the plain computations they replace.
+
+* slot re-sharing: the certificate that skips ``linear_sum_assignment`` says yes only when the
+  solver would keep the current sharing (and, for small problems, whenever the current sharing
+  is the unique optimum by a clear margin, checked against every permutation);
+* connectivity: component labels (dense closure or sparse components, by size) agree with the
+  plain reachability closure;
+* the batched world's collision stops (a grid per world), its in-place geometry of the modules
+  that moved and its triangle shortcuts past the connectivity checks against ``World``, in
+  crowded scenes.
+"""
+
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as npst
+from scipy.optimize import linear_sum_assignment
+
+from freeform_reconfig.batched import (
+    DENSE_CONNECTIVITY_MAX_MODULES,
+    BatchedWorld,
+    component_labels,
+    is_whole,
+    reachability,
+)
+from freeform_reconfig.env import (
+    SHARING_MARGIN,
+    holds_nearest_free_slots,
+    holds_unique_optimal_sharing,
+    sharing_is_optimal,
+)
+from freeform_reconfig.library import random_configuration
+from freeform_reconfig.world import World
+
+FAST = settings(max_examples=200, deadline=None)
+
+
+def _cost_matrices(max_size: int):
+    """Square cost matrices: continuous, or small integers (ties galore), as batches."""
+    size = st.integers(1, max_size)
+    batch = st.integers(1, 4)
+
+    def build(shape, integers):
+        elements = (
+            st.integers(0, 3).map(float)
+            if integers
+            else st.floats(0, 10, allow_nan=False, allow_infinity=False)
+        )
+        return npst.arrays(np.float64, shape, elements=elements)
+
+    return st.tuples(batch, size, st.booleans()).flatmap(
+        lambda t: st.tuples(build((t[0], t[1], t[1]), t[2]), npst.arrays(bool, (t[0], t[1])))
+    )
+
+
+def _solver_keeps(costs: np.ndarray, free: np.ndarray) -> bool:
+    """The plain path: the solver on the free rows and columns returns the identity."""
+    modules = np.flatnonzero(free)
+    if not len(modules):
+        return True
+    _, columns = linear_sum_assignment(costs[np.ix_(modules, modules)])
+    return bool(np.all(columns == np.arange(len(modules))))
+
+
+@FAST
+@given(problem=_cost_matrices(6))
+def test_sharing_certificate_only_skips_what_the_solver_would_keep(problem):
+    costs, free = problem
+    certified = sharing_is_optimal(costs, free)
+    assert certified.shape == free.shape[:1]
+    for b in range(len(costs)):
+        if certified[b]:
+            assert _solver_keeps(costs[b], free[b]), (costs[b], free[b])
+        unique = holds_unique_optimal_sharing(costs[b][None], free[b][None])[0]
+        modules = np.flatnonzero(free[b])
+        sub = costs[b][np.ix_(modules, modules)]
+        identity = np.trace(sub)
+        others = [
+            sum(sub[i, p] for i, p in enumerate(perm))
+            for perm in itertools.permutations(range(len(modules)))
+            if list(perm) != list(range(len(modules)))
+        ]
+        if unique:  # the identity beats every other sharing
+            assert all(other > identity for other in others)
+        elif not others or min(others) > identity + 1e3 * SHARING_MARGIN:
+            pytest.fail(f"a clear unique optimum was not certified: {sub}")  # pragma: no cover
+
+
+@FAST
+@given(problem=_cost_matrices(6))
+def test_sharing_certificate_includes_the_nearest_slot_certificate(problem):
+    costs, free = problem
+    nearest = holds_nearest_free_slots(costs, free)
+    assert np.all(sharing_is_optimal(costs, free)[nearest])
+
+
+def test_sharing_certificate_on_a_single_matrix_and_a_long_cycle():
+    # a three-cycle is cheaper (0.6 < 0.9) but no swap is: the search must find it
+    costs = np.array([[0.3, 0.2, 9.0], [9.0, 0.3, 0.2], [0.2, 9.0, 0.3]])
+    assert not sharing_is_optimal(costs, np.ones(3, dtype=bool))
+    assert not _solver_keeps(costs, np.ones(3, dtype=bool))
+    # not the nearest for module 0, yet the unique optimum
+    costs = np.array([[0.3, 0.2, 9.0], [9.0, 0.3, 9.0], [9.0, 9.0, 0.3]])
+    assert not holds_nearest_free_slots(costs, np.ones(3, dtype=bool))
+    assert sharing_is_optimal(costs, np.ones(3, dtype=bool))
+
+
+def _adjacencies():
+    sizes = st.sampled_from([1, 2, 5, 12, DENSE_CONNECTIVITY_MAX_MODULES + 1, 70])
+    return st.tuples(st.integers(1, 3), sizes, st.floats(0.0, 0.2)).flatmap(
+        lambda t: st.integers(0, 2**32 - 1).map(lambda seed: _random_graphs(*t, seed))
+    )
+
+
+def _random_graphs(batch, n, density, seed):
+    rng = np.random.default_rng(seed)
+    upper = np.triu(rng.random((batch, n, n)) < density, k=1)
+    return upper | upper.swapaxes(-1, -2)
+
+
+@settings(max_examples=60, deadline=None)
+@given(adjacency=_adjacencies())
+def test_component_labels_match_the_reachability_closure(adjacency):
+    labels = component_labels(adjacency)
+    assert labels.shape == adjacency.shape[:-1]
+    same = labels[..., :, None] == labels[..., None, :]
+    assert np.array_equal(same, reachability(adjacency))
+    assert np.array_equal(is_whole(labels), reachability(adjacency).all(axis=(-2, -1)))
+    # unique across graphs: no label is shared by two graphs of the batch
+    for b in range(1, len(adjacency)):
+        assert not set(labels[b].tolist()) & set(labels[:b].ravel().tolist())
+
+
+@pytest.mark.parametrize("num_modules", [12, 60])
+def test_crowded_batched_steps_match_world(num_modules):
+    """Every module pushes toward the centre of mass: many collisions, stops and landings in
+    one substep, world by world as ``World`` resolves them."""
+    rng = np.random.default_rng(3)
+    num_worlds = 3
+    batch = BatchedWorld(num_worlds, num_modules)
+    worlds = []
+    for b in range(num_worlds):
+        positions = random_configuration(num_modules, rng).positions
+        target = np.zeros((num_modules, num_modules), dtype=bool)
+        batch.set_world(b, positions, target)
+        worlds.append(World(positions, target))
+    conflicts = np.zeros(3, dtype=np.int64)  # collisions, loops, breaks
+    for step in range(30):
+        velocities = np.empty((num_worlds, num_modules, 2))
+        for b, world in enumerate(worlds):
+            toward = world.positions.mean(axis=0) - world.positions
+            toward += rng.normal(scale=0.3, size=toward.shape)
+            velocities[b] = toward / np.maximum(np.linalg.norm(toward, axis=1, keepdims=True), 1)
+        wants = rng.random((num_worlds, num_modules)) < 0.7
+        outcome = batch.step(velocities, wants)
+        for b, world in enumerate(worlds):
+            expected = world.step(velocities[b], wants[b])
+            where = f"N={num_modules} world {b} step {step}"
+            for field in ("moving", "pivots", "collisions", "loops", "breaks"):
+                assert np.array_equal(getattr(outcome, field)[b], getattr(expected, field)), (
+                    field,
+                    where,
+                )
+            assert np.allclose(batch.positions[b], world.positions, rtol=0, atol=1e-12), where
+            assert np.array_equal(batch.adjacency[b], world.adjacency), where
+        conflicts += [outcome.collisions.sum(), outcome.loops.sum(), outcome.breaks.sum()]
+    # stops, the loop count's and the break check's closures (beside their triangle shortcuts)
+    assert (conflicts > 0).all(), f"the scene must exercise every conflict rule: {conflicts}"
