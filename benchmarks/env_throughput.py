@@ -7,9 +7,18 @@ episode, at its end.
 
     python benchmarks/env_throughput.py [--seconds 3] [--sizes 12 24 48 96] [--slots 384]
         [--out FILE] [--congruence-sizes 12 48 96] [--congruence-calls 3] [--exact-up-to 24]
+        [--baseline DIR] [--rounds 3]
 
 Runs on one core (affinity pinned where the OS allows). Prints a table and writes JSON
-(default ``benchmarks/results/env_throughput.json``).
+(default ``benchmarks/results/env_throughput.json``). The vector env is timed by the wall clock
+and by the process's CPU time (on a loaded machine the CPU time is the fairer figure: it leaves
+out the time other jobs held the core).
+
+``--baseline DIR`` times the vector env of another source tree as well, for a before/after
+ratio measured side by side: DIR is a checkout of the repository (for an older commit,
+``git worktree add /tmp/env_old <commit>``), whose ``envs/`` package a subprocess imports; its
+runs alternate with this tree's (also in subprocesses, so both pay the same) for ``--rounds``
+rounds, and the table reports the medians and their ratio.
 """
 
 from __future__ import annotations
@@ -18,6 +27,9 @@ import argparse
 import json
 import os
 import platform
+import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -68,12 +80,53 @@ def measure_vector_env(num_modules: int, num_worlds: int, seconds: float, seed: 
     env.action_space.seed(seed)
     actions = [env.action_space.sample() for _ in range(ACTION_BANK // 8)]
     calls = 0
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     while time.perf_counter() - start < seconds:
         for _ in range(10):
             env.step(actions[calls % len(actions)])
             calls += 1
-    return {"world_steps": calls * num_worlds, "seconds": time.perf_counter() - start}
+    return {
+        "world_steps": calls * num_worlds,
+        "seconds": time.perf_counter() - start,
+        "cpu_seconds": time.process_time() - cpu_start,
+    }
+
+
+def measure_vector_env_of(tree: Path, num_modules: int, num_worlds: int, seconds: float) -> dict:
+    """:func:`measure_vector_env` in a subprocess that imports ``freeform_reconfig`` from the
+    source tree ``tree`` (its ``envs/`` folder), on the core this process is pinned to."""
+    environment = {**os.environ, "PYTHONPATH": str(Path(tree).resolve() / "envs")}
+    command = [sys.executable, str(Path(__file__).resolve()), "--_vector-only"]
+    command += [str(num_modules), str(num_worlds), str(seconds)]
+    # run outside the repository, so that only PYTHONPATH decides which package is imported
+    done = subprocess.run(
+        command, env=environment, cwd="/", capture_output=True, text=True, check=True
+    )
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def compare_with_baseline(baseline: Path, sizes, slots: int, seconds: float, rounds: int):
+    """Rows of this tree's vs the baseline tree's vector env, alternating per round."""
+    here = Path(__file__).resolve().parent.parent
+    rows = []
+    for n in sizes:
+        worlds = max(1, slots // n)
+        runs = {"new": [], "old": []}
+        for _ in range(rounds):
+            for name, tree in (("old", baseline), ("new", here)):
+                runs[name].append(measure_vector_env_of(tree, n, worlds, seconds))
+        row = {"num_modules": n, "num_worlds": worlds, "rounds": rounds}
+        for name, measured in runs.items():
+            for clock, key in (("wall", "seconds"), ("cpu", "cpu_seconds")):
+                rates = [m["world_steps"] / m[key] for m in measured]
+                row[f"{name}_world_steps_per_s_{clock}"] = statistics.median(rates)
+                row[f"{name}_world_steps_per_s_{clock}_runs"] = rates
+        for clock in ("wall", "cpu"):
+            row[f"speedup_{clock}"] = (
+                row[f"new_world_steps_per_s_{clock}"] / row[f"old_world_steps_per_s_{clock}"]
+            )
+        rows.append(row)
+    return rows
 
 
 def measure_bare_pymunk(num_modules: int, seconds: float, seed: int = 0) -> dict:
@@ -147,6 +200,11 @@ def measure_congruence(num_modules: int, calls: int, exact: bool, seed: int = 0)
 
 
 def main(argv=None) -> dict:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["--_vector-only"]:  # the subprocess of measure_vector_env_of
+        n, worlds, seconds = int(argv[1]), int(argv[2]), float(argv[3])
+        print(json.dumps(measure_vector_env(n, worlds, seconds)))
+        return {}
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=3.0, help="timing budget per size")
     parser.add_argument("--sizes", type=int, nargs="+", default=[12, 24, 48, 96])
@@ -163,6 +221,13 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--exact-up-to", type=int, default=24, help="also time the unbudgeted optimum up to N"
     )
+    parser.add_argument(
+        "--baseline",
+        type=Path,
+        default=None,
+        help="a source tree (e.g. a git worktree of an older commit) to time side by side",
+    )
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per tree")
     args = parser.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
@@ -179,6 +244,7 @@ def main(argv=None) -> dict:
                 "num_modules": n,
                 "num_worlds": worlds,
                 "world_steps_per_s": world_steps_per_s,
+                "world_steps_per_s_cpu": vector["world_steps"] / vector["cpu_seconds"],
                 "agent_steps_per_s": n * world_steps_per_s,
                 "us_per_agent_step": 1e6 / (n * world_steps_per_s),
                 "vs_parallel_env": world_steps_per_s / (env["steps"] / env["seconds"]),
@@ -228,6 +294,27 @@ def main(argv=None) -> dict:
             f"{r['vs_parallel_env']:>15.1f} {r['agent_step_cost_vs_first']:>11.2f}"
         )
 
+    baseline_rows = []
+    if args.baseline is not None:
+        baseline_rows = compare_with_baseline(
+            args.baseline, args.sizes, args.slots, args.seconds, args.rounds
+        )
+        print(
+            f"\nvector env world-steps/s, this tree vs --baseline {args.baseline} "
+            f"(medians of {args.rounds} alternating runs)"
+        )
+        print(
+            f"{'N':>4} {'worlds':>7} {'old wall':>10} {'new wall':>10} {'x':>6} "
+            f"{'old cpu':>10} {'new cpu':>10} {'x':>6}"
+        )
+        for r in baseline_rows:
+            figures = " ".join(
+                f"{r[f'old_world_steps_per_s_{clock}']:>10.0f} "
+                f"{r[f'new_world_steps_per_s_{clock}']:>10.0f} {r[f'speedup_{clock}']:>6.2f}"
+                for clock in ("wall", "cpu")
+            )
+            print(f"{r['num_modules']:>4} {r['num_worlds']:>7} {figures}")
+
     congruence_rows = [
         measure_congruence(n, args.congruence_calls, exact=n <= args.exact_up_to)
         for n in args.congruence_sizes
@@ -256,6 +343,9 @@ def main(argv=None) -> dict:
         "rows": rows,
         "vector_slots": args.slots,
         "vector_rows": vector_rows,
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "baseline": None if args.baseline is None else str(args.baseline),
+        "baseline_rows": baseline_rows,
         "congruence_displaced_modules": CONGRUENCE_DISPLACED,
         "congruence_rows": congruence_rows,
     }
