@@ -61,8 +61,6 @@ def build(algorithm: str, path: str, *, multi_agent_worlds: int, seed: int):
     config = tuned_config(algorithm).debugging(seed=seed)
     if path == MULTI_AGENT:
         config.env_runners(vector_sampling=False, num_envs_per_env_runner=multi_agent_worlds)
-    elif not config.vector_sampling:
-        return None  # MFPPO has no vector path
     return config.build_algo()
 
 
@@ -138,9 +136,8 @@ def main(argv=None) -> dict:
     algorithms = {}
     for name, path in variants:
         algo = build(name, path, multi_agent_worlds=args.multi_agent_worlds, seed=args.seed)
-        if algo is not None:
-            algo.learner_group.update = stopwatch.wrap(algo.learner_group.update, "learning")
-            algorithms[(name, path)] = algo
+        algo.learner_group.update = stopwatch.wrap(algo.learner_group.update, "learning")
+        algorithms[(name, path)] = algo
     settings = {}
     try:
         totals = train_interleaved(algorithms, args.rounds, stopwatch)
