@@ -105,6 +105,17 @@ def measure_vector_env_of(tree: Path, num_modules: int, num_worlds: int, seconds
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
+def _commit_of(tree: Path) -> str | None:
+    """The checked-out commit of a source tree (``git rev-parse HEAD``), None without git."""
+    try:
+        done = subprocess.run(
+            ["git", "-C", str(tree), "rev-parse", "HEAD"], capture_output=True, text=True
+        )
+    except OSError:
+        return None
+    return done.stdout.strip() or None
+
+
 def compare_with_baseline(baseline: Path, sizes, slots: int, seconds: float, rounds: int):
     """Rows of this tree's vs the baseline tree's vector env, alternating per round."""
     here = Path(__file__).resolve().parent.parent
@@ -345,6 +356,8 @@ def main(argv=None) -> dict:
         "vector_rows": vector_rows,
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         "baseline": None if args.baseline is None else str(args.baseline),
+        "baseline_commit": None if args.baseline is None else _commit_of(args.baseline),
+        "commit": _commit_of(Path(__file__).resolve().parent.parent),
         "baseline_rows": baseline_rows,
         "congruence_displaced_modules": CONGRUENCE_DISPLACED,
         "congruence_rows": congruence_rows,
