@@ -17,6 +17,13 @@ shapes' diameter, the test pymunk's circle-circle narrow phase makes.
 The resolution loops of ``World`` (stopping colliders, undoing breaks) repeat until nothing
 changes; here each round acts on all worlds at once, and a world with nothing left to resolve
 is unchanged by further rounds, so each world ends exactly where ``World`` would.
+
+Cheaper than ``World`` where it can be, with the same outcome bit for bit (the tests hold each
+shortcut to the plain computation): the pairwise geometry is recomputed only in the rows and
+columns of the modules that moved; connectivity is one labelling of all worlds' bond graphs
+(:func:`component_labels`), skipped where every bond in question has a common neighbour left
+(:func:`_triangle_held`: a graph that was whole stays whole); collision stops pair movers
+within a world only.
 """
 
 from __future__ import annotations
