@@ -16,63 +16,61 @@ from the agent id (multi-agent path) or the slot's ``module_index`` info (vector
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from ray.rllib.connectors.connector_v2 import ConnectorV2
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
 from ray.rllib.utils.annotations import override
 
 from rllib_altruism.connectors.neighbour_signals import episode_robot_index
+from rllib_altruism.connectors.observation_entry import AppendEntryToObservation, space_with_entry
 
 # alpha_i lies in (-1, 1): the appended entry's bounds.
 ALPHA_OBSERVATION_BOUNDS = (-1.0, 1.0)
+# Episodes whose robot is remembered (a slot's robot is read from its first info once).
+_ROBOT_INDEX_CACHE_SIZE = 1 << 16
 
 
 def with_alpha_entry(space: gym.Space) -> gym.Space:
     """A robot's observation space (a flat Box) with one more entry for alpha; a Dict of
     them (the multi-agent path) agent by agent."""
-    if isinstance(space, gym.spaces.Dict):
-        return gym.spaces.Dict({key: with_alpha_entry(sub) for key, sub in space.spaces.items()})
-    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-        raise ValueError(f"alpha_in_observation needs a flat Box observation space, got {space}")
-    low, high = ALPHA_OBSERVATION_BOUNDS
-    return gym.spaces.Box(
-        np.append(space.low, low).astype(space.dtype),
-        np.append(space.high, high).astype(space.dtype),
-        dtype=space.dtype,
-    )
+    return space_with_entry(space, ALPHA_OBSERVATION_BOUNDS, "alpha_in_observation's alpha")
 
 
-class AppendAlphaToObservation(ConnectorV2):
+class AppendAlphaToObservation(AppendEntryToObservation):
     """Env-to-module piece: ``obs_i -> [obs_i, alpha_i]`` (see the module docstring)."""
 
-    @override(ConnectorV2)
-    def recompute_output_observation_space(
-        self, input_observation_space: gym.Space, input_action_space: gym.Space
-    ) -> gym.Space:
-        return with_alpha_entry(input_observation_space)
+    ENTRY_BOUNDS = ALPHA_OBSERVATION_BOUNDS
+    ENTRY_NAME = "alpha_in_observation's alpha"
 
-    @override(ConnectorV2)
-    def __call__(self, *, rl_module, batch, episodes, explore=None, shared_data=None, **kwargs):
-        for sa_episode in self.single_agent_episode_iterator(episodes):
-            observation = np.asarray(sa_episode.get_observations(-1))
-            space = self._space_of(self.observation_space, sa_episode)
-            if observation.shape == space.shape:
-                continue  # already carries alpha (this step was processed before)
-            alpha = _alpha_of(rl_module, sa_episode)[episode_robot_index(sa_episode)]
-            new_observation = np.append(observation, observation.dtype.type(alpha))
-            sa_episode.set_observations(at_indices=-1, new_data=new_observation)
-            sa_episode.observation_space = space
-        return batch
+    def __init__(self, input_observation_space=None, input_action_space=None, **kwargs):
+        super().__init__(input_observation_space, input_action_space, **kwargs)
+        self._robot_of_episode: dict[str, int] = {}
 
-    @staticmethod
-    def _space_of(space: gym.Space, sa_episode: Any) -> gym.Space:
-        if isinstance(space, gym.spaces.Dict):
-            return space[sa_episode.agent_id]
-        return space
+    @override(AppendEntryToObservation)
+    def entries(
+        self, rl_module: Any, sa_episodes: Sequence[Any], spaces: Sequence[gym.Space]
+    ) -> np.ndarray:
+        alphas: dict[Any, np.ndarray] = {}  # each acting module's alpha vector, read once
+        values = np.empty(len(sa_episodes))
+        for k, sa_episode in enumerate(sa_episodes):
+            if sa_episode.module_id not in alphas:
+                alphas[sa_episode.module_id] = _alpha_of(rl_module, sa_episode)
+            values[k] = alphas[sa_episode.module_id][self._robot_index(sa_episode)]
+        return values
+
+    def _robot_index(self, sa_episode: Any) -> int:
+        if sa_episode.agent_id is not None:  # the multi-agent path: the agent id says it
+            return episode_robot_index(sa_episode)
+        robot = self._robot_of_episode.get(sa_episode.id_)
+        if robot is None:
+            if len(self._robot_of_episode) >= _ROBOT_INDEX_CACHE_SIZE:
+                self._robot_of_episode.clear()
+            robot = self._robot_of_episode[sa_episode.id_] = episode_robot_index(sa_episode)
+        return robot
 
 
 def _alpha_of(rl_module: Any, sa_episode: Any) -> np.ndarray:

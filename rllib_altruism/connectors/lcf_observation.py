@@ -36,14 +36,16 @@ repeat, and EnvRunners do not draw the same sequence).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from ray.rllib.connectors.connector_v2 import ConnectorV2
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
 from ray.rllib.utils.annotations import override
+
+from rllib_altruism.connectors.observation_entry import AppendEntryToObservation, space_with_entry
 
 # phi lies in [-1, 1] (units of pi/2): the appended entry's bounds and the clip of a draw.
 LCF_BOUNDS = (-1.0, 1.0)
@@ -56,16 +58,7 @@ _SEED_RANGE = 2**63 - 1
 def with_lcf_entry(space: gym.Space) -> gym.Space:
     """A robot's observation space (a flat Box) with one more entry for phi; a Dict of them
     (the multi-agent path) agent by agent."""
-    if isinstance(space, gym.spaces.Dict):
-        return gym.spaces.Dict({key: with_lcf_entry(sub) for key, sub in space.spaces.items()})
-    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-        raise ValueError(f"CoPO appends the LCF to a flat Box observation space, got {space}")
-    low, high = LCF_BOUNDS
-    return gym.spaces.Box(
-        np.append(space.low, low).astype(space.dtype),
-        np.append(space.high, high).astype(space.dtype),
-        dtype=space.dtype,
-    )
+    return space_with_entry(space, LCF_BOUNDS, "CoPO's LCF")
 
 
 def draw_lcf(rng: np.random.Generator, mean: float, std: float, size=None) -> np.ndarray:
@@ -73,38 +66,31 @@ def draw_lcf(rng: np.random.Generator, mean: float, std: float, size=None) -> np
     return np.clip(rng.normal(mean, std, size=size), *LCF_BOUNDS)
 
 
-class AppendLCFToObservation(ConnectorV2):
+class AppendLCFToObservation(AppendEntryToObservation):
     """Env-to-module piece: ``obs_i -> [obs_i, phi_i]``, phi_i drawn once per episode (see
     the module docstring)."""
+
+    ENTRY_BOUNDS = LCF_BOUNDS
+    ENTRY_NAME = "CoPO's LCF"
 
     def __init__(self, input_observation_space=None, input_action_space=None, **kwargs):
         super().__init__(input_observation_space, input_action_space, **kwargs)
         self._rng: np.random.Generator | None = None
 
-    @override(ConnectorV2)
-    def recompute_output_observation_space(
-        self, input_observation_space: gym.Space, input_action_space: gym.Space
-    ) -> gym.Space:
-        return with_lcf_entry(input_observation_space)
-
-    @override(ConnectorV2)
-    def __call__(self, *, rl_module, batch, episodes, explore=None, shared_data=None, **kwargs):
-        distribution = None
-        for sa_episode in self.single_agent_episode_iterator(episodes):
-            observation = np.asarray(sa_episode.get_observations(-1))
-            space = self._space_of(self.observation_space, sa_episode)
-            if observation.shape == space.shape:
-                continue  # already carries phi (this step was processed before)
-            if sa_episode.t_started == 0 and len(sa_episode) == 0:
-                if distribution is None:
-                    distribution = _lcf_distribution(rl_module, sa_episode)
-                phi = draw_lcf(self._generator(), *distribution)
+    @override(AppendEntryToObservation)
+    def entries(
+        self, rl_module: Any, sa_episodes: Sequence[Any], spaces: Sequence[gym.Space]
+    ) -> np.ndarray:
+        values = np.empty(len(sa_episodes))
+        distributions: dict[Any, tuple[float, float]] = {}  # per acting module, read once
+        for k, (sa_episode, space) in enumerate(zip(sa_episodes, spaces, strict=True)):
+            if sa_episode.t_started == 0 and len(sa_episode) == 0:  # a new episode: draw
+                if sa_episode.module_id not in distributions:
+                    distributions[sa_episode.module_id] = _lcf_distribution(rl_module, sa_episode)
+                values[k] = draw_lcf(self._generator(), *distributions[sa_episode.module_id])
             else:
-                phi = self._previous_lcf(sa_episode, space)
-            new_observation = np.append(observation, observation.dtype.type(phi))
-            sa_episode.set_observations(at_indices=-1, new_data=new_observation)
-            sa_episode.observation_space = space
-        return batch
+                values[k] = self._previous_lcf(sa_episode, space)
+        return values
 
     def _generator(self) -> np.random.Generator:
         if self._rng is None:
@@ -121,12 +107,6 @@ class AppendLCFToObservation(ConnectorV2):
                 "piece must process every observation of the episode"
             )
         return float(previous[LCF_OBSERVATION_INDEX])
-
-    @staticmethod
-    def _space_of(space: gym.Space, sa_episode: Any) -> gym.Space:
-        if isinstance(space, gym.spaces.Dict):
-            return space[sa_episode.agent_id]
-        return space
 
 
 def _lcf_distribution(rl_module: Any, sa_episode: Any) -> tuple[float, float]:

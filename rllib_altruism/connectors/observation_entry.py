@@ -1,0 +1,93 @@
+"""The shared machinery of the env-to-module pieces that append one entry to each robot's
+observation: AltruismPPO's alpha_i (`alpha_observation`) and CoPO's LCF phi_i
+(`lcf_observation`).
+
+On every env-to-module call a piece finds the episodes whose latest observation does not yet
+carry the entry, asks its subclass for all their entries at once (`entries`), and writes
+``[obs, entry]`` back into each episode as its latest observation, so the episode itself
+stores what the policy saw and the learner reads it from the observation column. The env and
+its spaces stay as they are; the RLModule's observation space is the env's with one more
+entry. The per-episode work is the least RLlib's episode API allows (one read, one write per
+episode and step; everything else once per call), since it runs for every robot of every
+world on every step.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from ray.rllib.connectors.connector_v2 import ConnectorV2
+from ray.rllib.utils.annotations import override
+
+
+def space_with_entry(space: gym.Space, bounds: tuple[float, float], what: str) -> gym.Space:
+    """A robot's observation space (a flat Box) with one more entry in ``bounds``; a Dict of
+    them (the multi-agent path) agent by agent. ``what`` names the entry in the error."""
+    if isinstance(space, gym.spaces.Dict):
+        return gym.spaces.Dict(
+            {key: space_with_entry(sub, bounds, what) for key, sub in space.spaces.items()}
+        )
+    if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
+        raise ValueError(f"{what} is appended to a flat Box observation space, got {space}")
+    low, high = bounds
+    return gym.spaces.Box(
+        np.append(space.low, low).astype(space.dtype),
+        np.append(space.high, high).astype(space.dtype),
+        dtype=space.dtype,
+    )
+
+
+class AppendEntryToObservation(ConnectorV2):
+    """Env-to-module piece: ``obs_i -> [obs_i, entry_i]`` for every episode's latest
+    observation not yet extended; subclasses give the entries (`entries`)."""
+
+    #: The appended entry's bounds, and its name in errors.
+    ENTRY_BOUNDS: tuple[float, float] = (-1.0, 1.0)
+    ENTRY_NAME: str = "the entry"
+
+    @override(ConnectorV2)
+    def recompute_output_observation_space(
+        self, input_observation_space: gym.Space, input_action_space: gym.Space
+    ) -> gym.Space:
+        return space_with_entry(input_observation_space, self.ENTRY_BOUNDS, self.ENTRY_NAME)
+
+    def entries(
+        self, rl_module: Any, sa_episodes: Sequence[Any], spaces: Sequence[gym.Space]
+    ) -> np.ndarray:
+        """The entry of each episode's latest observation (``spaces``: each episode's
+        extended observation space)."""
+        raise NotImplementedError
+
+    @override(ConnectorV2)
+    def __call__(self, *, rl_module, batch, episodes, explore=None, shared_data=None, **kwargs):
+        pending, observations, spaces = [], [], []
+        for sa_episode in self.single_agent_episode_iterator(episodes):
+            observation = np.asarray(sa_episode.get_observations(-1))
+            space = self._space_of(self.observation_space, sa_episode)
+            if observation.shape == space.shape:
+                continue  # already carries the entry (this step was processed before)
+            pending.append(sa_episode)
+            observations.append(observation)
+            spaces.append(space)
+        if not pending:
+            return batch
+        values = self.entries(rl_module, pending, spaces)
+        for sa_episode, observation, space, value in zip(
+            pending, observations, spaces, values, strict=True
+        ):
+            extended = np.empty(observation.shape[0] + 1, dtype=observation.dtype)
+            extended[:-1] = observation
+            extended[-1] = value
+            sa_episode.set_observations(at_indices=-1, new_data=extended)
+            if sa_episode.observation_space is not space:
+                sa_episode.observation_space = space
+        return batch
+
+    @staticmethod
+    def _space_of(space: gym.Space, sa_episode: Any) -> gym.Space:
+        if isinstance(space, gym.spaces.Dict):
+            return space[sa_episode.agent_id]
+        return space
