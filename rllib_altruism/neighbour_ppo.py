@@ -428,6 +428,20 @@ class NeighbourPPOConfig(PPOConfig):
             raise ValueError("a neighbour-aware critic needs vf_share_layers=False, got True")
 
     @override(PPOConfig)
+    def build_module_to_env_connector(self, env=None, spaces=None):
+        from ray.rllib.connectors.module_to_env import UnBatchToIndividualItems
+
+        from rllib_altruism.connectors.unbatch import FastUnBatchToIndividualItems
+
+        pipeline = super().build_module_to_env_connector(env=env, spaces=spaces)
+        # RLlib's piece unbatches every slot's row item by item through dm-tree; ours takes
+        # plain array rows directly (the same output, tested against it).
+        if any(type(piece) is UnBatchToIndividualItems for piece in pipeline.connectors):
+            pipeline.insert_before(UnBatchToIndividualItems, FastUnBatchToIndividualItems())
+            pipeline.remove(UnBatchToIndividualItems)
+        return pipeline
+
+    @override(PPOConfig)
     def get_default_rl_module_spec(self) -> RLModuleSpec:
         from rllib_altruism.rl_module import NeighbourPPOTorchRLModule
 
