@@ -32,6 +32,7 @@ import os
 import socket
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import yaml
@@ -189,6 +190,9 @@ def experiment_path(experiment: Experiment) -> str:
     return os.path.join(experiment.storage_path or DEFAULT_STORAGE_PATH, experiment.name)
 
 
+# Tune's experiment state files (TuneController.CKPT_FILE_TMPL); the newest name is the one
+# a restore reads.
+TUNE_EXPERIMENT_STATE_GLOB = "experiment_state-*.json"
 # Options that would change a run: Tuner.restore continues it with the ones it started with.
 _RUN_CHANGING_OPTIONS = ("stop", "config", "num_samples", "population_size")
 
@@ -216,12 +220,24 @@ def _not_resumable_fault(experiment: Experiment) -> str | None:
     from ray.tune import Tuner
 
     path = experiment_path(experiment)
-    if Tuner.can_restore(path):
-        return None
-    return (
-        f"{experiment.source}: {experiment.name}: nothing to resume at {path} (no Tune "
-        "experiment state there); run without --resume, or give its --storage-path"
-    )
+    if not Tuner.can_restore(path):
+        return (
+            f"{experiment.source}: {experiment.name}: nothing to resume at {path} (no Tune "
+            "experiment state there); run without --resume, or give its --storage-path"
+        )
+    # Tune writes its state file in place: a run killed mid-write leaves it truncated, and
+    # Tune's restore would then silently start the experiment over.
+    states = sorted(Path(path).glob(TUNE_EXPERIMENT_STATE_GLOB)) if os.path.isdir(path) else []
+    if states:
+        try:
+            json.loads(states[-1].read_text())
+        except (OSError, ValueError):
+            return (
+                f"{experiment.source}: {experiment.name}: {states[-1]} is unreadable (the run "
+                "was killed while Tune wrote it), so a resume would start the experiment over; "
+                f"its checkpoints stay under {path}; run without --resume to start over"
+            )
+    return None
 
 
 def run_script(

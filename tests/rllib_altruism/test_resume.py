@@ -42,6 +42,17 @@ WORLD_STEPS = NUM_WORLD_STEPS_SAMPLED_LIFETIME
 START_TIMEOUT_S = 150
 
 
+def recorded_after_iteration(state_text: str, iteration: int) -> str | None:
+    """Tune's experiment state, if it reads whole and its trial's last result is at least
+    ``iteration`` (so it names that iteration's checkpoint); else None."""
+    try:
+        (trial,) = json.loads(state_text)["trial_data"]
+        last_result = json.loads(trial[1])["last_result"]
+    except (ValueError, KeyError, TypeError):
+        return None
+    return state_text if last_result.get("training_iteration", 0) >= iteration else None
+
+
 def iterations(trial: Path) -> list[int]:
     lines = (trial / "result.json").read_text().splitlines()
     return [json.loads(line)["training_iteration"] for line in lines if line.strip()]
@@ -68,12 +79,15 @@ def test_resume_continues_a_killed_experiment_from_its_last_checkpoint(
     try:
         deadline = time.monotonic() + START_TIMEOUT_S
         second = None
-        while second is None or not second.is_dir():
+        last_whole_state = None
+        while last_whole_state is None:
             assert run.poll() is None, "the run ended before its second checkpoint"
             assert time.monotonic() < deadline, "no second checkpoint in time"
             time.sleep(0.2)
             second = next(results.glob("tiny_resume/AltruismPPO_*/checkpoint_000001"), None)
-        time.sleep(0.3)  # let Tune record it
+            states = sorted(results.glob("tiny_resume/experiment_state-*.json"))
+            if second is not None and second.is_dir() and states:
+                last_whole_state = recorded_after_iteration(states[-1].read_text(), 2)
         os.kill(run.pid, signal.SIGKILL)
         run.wait(timeout=30)
     finally:
@@ -83,6 +97,15 @@ def test_resume_continues_a_killed_experiment_from_its_last_checkpoint(
         with_pgid = subprocess.run(["pgrep", "-g", str(run.pid)], capture_output=True, text=True)
         for pid in with_pgid.stdout.split():
             os.kill(int(pid), signal.SIGKILL)
+    # Tune writes its state file in place; a kill that lands mid-write truncates it (the
+    # case `test_resume_refuses_a_state_file_tune_left_truncated` covers). Here the kill is
+    # only the test's way to stop the run: such a kill counts as one a moment earlier, when
+    # the state last read whole.
+    state_file = max(results.glob("tiny_resume/experiment_state-*.json"))
+    try:
+        json.loads(state_file.read_text())
+    except ValueError:
+        state_file.write_text(last_whole_state)
     trial = second.parent
     before = iterations(trial)
     assert before[-1] < NUM_ITERATIONS, "killed too late to test a resume"
@@ -110,6 +133,26 @@ def test_resume_with_nothing_to_resume_is_one_line_and_exit_2(tmp_path, capsys):
     assert exit_code == EXIT_USAGE
     assert error.count("\n") == 1, error
     assert f"tiny_resume: nothing to resume at {results / 'tiny_resume'}" in error
+
+
+def test_resume_refuses_a_state_file_tune_left_truncated(tmp_path, capsys):
+    # Tune writes experiment_state-*.json in place; killed mid-write, it is left empty, and
+    # Tune's restore would silently start the experiment over.
+    experiment_file = tmp_path / "tiny.yaml"
+    experiment_file.write_text(TINY_ALTRUISM_PPO)
+    results = tmp_path / "results"
+    saved = results / "tiny_resume"
+    saved.mkdir(parents=True)
+    (saved / "tuner.pkl").write_bytes(b"")  # what Tuner.can_restore looks for
+    (saved / "experiment_state-2026-12-14_00-00-00.json").write_text("")
+    exit_code = main(
+        ["train", "file", str(experiment_file), "--storage-path", str(results), "--resume"]
+    )
+    error = capsys.readouterr().err
+    assert exit_code == EXIT_USAGE
+    assert error.count("\n") == 1, error
+    assert "experiment_state-2026-12-14_00-00-00.json is unreadable" in error
+    assert "a resume would start the experiment over" in error
 
 
 # ---- what a restore brings back (Tune's path: Trainable.save, then Trainable.restore) ------
