@@ -21,12 +21,14 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from ray.rllib.core import DEFAULT_MODULE_ID
-from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
 from ray.rllib.utils.annotations import override
 
 from rllib_altruism.connectors.neighbour_signals import episode_robot_index
-from rllib_altruism.connectors.observation_entry import AppendEntryToObservation, space_with_entry
+from rllib_altruism.connectors.observation_entry import (
+    AppendEntryToObservation,
+    acting_module,
+    space_with_entry,
+)
 
 # alpha_i lies in (-1, 1): the appended entry's bounds.
 ALPHA_OBSERVATION_BOUNDS = (-1.0, 1.0)
@@ -58,7 +60,7 @@ class AppendAlphaToObservation(AppendEntryToObservation):
         values = np.empty(len(sa_episodes))
         for k, sa_episode in enumerate(sa_episodes):
             if sa_episode.module_id not in alphas:
-                alphas[sa_episode.module_id] = _alpha_of(rl_module, sa_episode)
+                alphas[sa_episode.module_id] = acting_module(rl_module, sa_episode).get_alpha()
             values[k] = alphas[sa_episode.module_id][self._robot_index(sa_episode)]
         return values
 
@@ -71,15 +73,3 @@ class AppendAlphaToObservation(AppendEntryToObservation):
                 self._robot_of_episode.clear()
             robot = self._robot_of_episode[sa_episode.id_] = episode_robot_index(sa_episode)
         return robot
-
-
-def _alpha_of(rl_module: Any, sa_episode: Any) -> np.ndarray:
-    """The acting RLModule's alpha vector (a MultiRLModule: the episode's module)."""
-    if isinstance(rl_module, MultiRLModule):
-        module_id = sa_episode.module_id
-        if module_id is None or module_id not in rl_module:
-            module_id = (
-                DEFAULT_MODULE_ID if DEFAULT_MODULE_ID in rl_module else next(iter(rl_module))
-            )
-        rl_module = rl_module[module_id]
-    return rl_module.unwrapped().get_alpha()

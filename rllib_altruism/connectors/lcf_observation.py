@@ -41,11 +41,13 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from ray.rllib.core import DEFAULT_MODULE_ID
-from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
 from ray.rllib.utils.annotations import override
 
-from rllib_altruism.connectors.observation_entry import AppendEntryToObservation, space_with_entry
+from rllib_altruism.connectors.observation_entry import (
+    AppendEntryToObservation,
+    acting_module,
+    space_with_entry,
+)
 
 # phi lies in [-1, 1] (units of pi/2): the appended entry's bounds and the clip of a draw.
 LCF_BOUNDS = (-1.0, 1.0)
@@ -110,13 +112,6 @@ class AppendLCFToObservation(AppendEntryToObservation):
 
 
 def _lcf_distribution(rl_module: Any, sa_episode: Any) -> tuple[float, float]:
-    """The acting RLModule's LCF (mean, std) (a MultiRLModule: the episode's module)."""
-    if isinstance(rl_module, MultiRLModule):
-        module_id = sa_episode.module_id
-        if module_id is None or module_id not in rl_module:
-            module_id = (
-                DEFAULT_MODULE_ID if DEFAULT_MODULE_ID in rl_module else next(iter(rl_module))
-            )
-        rl_module = rl_module[module_id]
-    mean, std = rl_module.unwrapped().lcf_mean_std()
+    """The acting RLModule's LCF (mean, std)."""
+    mean, std = acting_module(rl_module, sa_episode).lcf_mean_std()
     return float(mean), float(std)

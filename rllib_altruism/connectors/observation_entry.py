@@ -20,6 +20,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from ray.rllib.connectors.connector_v2 import ConnectorV2
+from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
 from ray.rllib.utils.annotations import override
 
 
@@ -38,6 +40,19 @@ def space_with_entry(space: gym.Space, bounds: tuple[float, float], what: str) -
         np.append(space.high, high).astype(space.dtype),
         dtype=space.dtype,
     )
+
+
+def acting_module(rl_module: Any, sa_episode: Any) -> Any:
+    """The (unwrapped) RLModule that acts for ``sa_episode``: ``rl_module`` itself, or in a
+    MultiRLModule the episode's module (else the default one)."""
+    if isinstance(rl_module, MultiRLModule):
+        module_id = sa_episode.module_id
+        if module_id is None or module_id not in rl_module:
+            module_id = (
+                DEFAULT_MODULE_ID if DEFAULT_MODULE_ID in rl_module else next(iter(rl_module))
+            )
+        rl_module = rl_module[module_id]
+    return rl_module.unwrapped()
 
 
 class AppendEntryToObservation(ConnectorV2):
