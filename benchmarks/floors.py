@@ -20,9 +20,6 @@ import platform
 import time
 from pathlib import Path
 
-import numpy as np
-from scipy import stats
-
 import freeform_reconfig
 from freeform_reconfig.policies import (
     RandomPolicy,
@@ -30,6 +27,7 @@ from freeform_reconfig.policies import (
     hold_still_policy,
     scripted_policy,
 )
+from rllib_altruism.evaluation import mean_and_ci  # the project's one 95% CI
 
 POLICIES = ("hold_still", "random", "scripted", "greedy")
 METRICS = (
@@ -47,15 +45,6 @@ DEFAULT_MAX_STEPS = 200
 
 def max_steps_of(pair: str) -> int:
     return MAX_STEPS.get(pair, DEFAULT_MAX_STEPS)
-
-
-def mean_and_ci(values) -> tuple[float, float]:
-    """Mean and half-width of its 95% confidence interval (t distribution; 0 for one value)."""
-    values = np.asarray(values, dtype=float)
-    mean = float(values.mean())
-    if len(values) < 2 or np.all(values == values[0]):
-        return mean, 0.0
-    return mean, float(stats.t.ppf(0.975, len(values) - 1) * stats.sem(values))
 
 
 def _policy(name: str, seed: int):

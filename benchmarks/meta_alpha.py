@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 import ray
 import torch
-from floors import max_steps_of, mean_and_ci  # benchmarks/floors.py, beside this script
+from floors import max_steps_of  # benchmarks/floors.py, beside this script
 
 import rllib_altruism
 from rllib_altruism import AltruismPPOConfig
@@ -67,6 +67,7 @@ from rllib_altruism.callbacks import (
     SUCCESS,
 )
 from rllib_altruism.cli import start_local_ray
+from rllib_altruism.evaluation import mean_and_ci
 from rllib_altruism.meta import GLOBAL_RETURN_METRIC, MetaSettings, run_population
 
 NUM_MODULES = 12  # the library pairs' size
@@ -314,6 +315,10 @@ def _order(regime: str) -> int:
     return regime_names(REGIMES).index(regime) if regime in regime_names(REGIMES) else 99
 
 
+def _half_width(half: float) -> str:
+    return "n/a" if half != half else f"{half:.3f}"  # NaN: one seed, no interval
+
+
 def print_table(rows: list[dict], title: str) -> None:
     print(f"\n{title}")
     header = f"{'pair':>15} {'regime':>24} {'n':>2} {'steps':>8}"
@@ -323,7 +328,7 @@ def print_table(rows: list[dict], title: str) -> None:
         line = f"{row['pair']:>15} {row['regime']:>24} {row['seeds']:>2} {row['env_steps']:>8.0f}"
         for metric, _ in TABLE_METRICS:
             mean, half = row[metric]
-            line += f" {mean:>8.3f}±{half:<6.3f}"
+            line += f" {mean:>8.3f}±{_half_width(half):<6}"
         print(line)
 
 
@@ -456,7 +461,7 @@ def markdown(runs: list[dict], result: dict) -> str:
         lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         for row in result[which]:
             cells = [row["pair"], row["regime"], str(row["seeds"]), f"{row['env_steps']:.0f}"]
-            cells += ["{:.3f} ± {:.3f}".format(*row[m]) for m, _ in TABLE_METRICS]
+            cells += [f"{row[m][0]:.3f} ± {_half_width(row[m][1])}" for m, _ in TABLE_METRICS]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)

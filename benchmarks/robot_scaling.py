@@ -5,7 +5,8 @@
 
 For each size N: the algorithm's tuned example (``tuned_examples/<algorithm>/line_to_L.py``)
 on ``pair="random"`` with N robots, its 4000 world steps per iteration (so N x 4000 rows, in
-minibatches of the same 2000 rows) and the same slots per EnvRunner (20 worlds x 12 = 240: ``240 / N`` worlds).
+minibatches of the same 2000 rows) and the same slots per EnvRunner (20 worlds x 12 = 240:
+``240 / N`` worlds).
 Warmed up by one iteration each, then trained in interleaved rounds. Prints agent-steps
 (robot rows) per second of ``train()``, each size's sampling / learning seconds per iteration
 and its cost per robot-step relative to the first size; writes JSON (default

@@ -734,6 +734,8 @@ def _cell(value: dict | None) -> str:
     if not value or value.get("mean") is None or value["mean"] != value["mean"]:
         return "–"
     digits = 1 if abs(value["mean"]) >= 10 else 3
+    if value["ci95"] != value["ci95"]:  # NaN: one seed, no interval
+        return f"{value['mean']:.{digits}f} ± n/a"
     return f"{value['mean']:.{digits}f} ± {value['ci95']:.{digits}f}"
 
 

@@ -78,15 +78,17 @@ class EvaluationError(ValueError):
 
 
 def mean_and_ci(values: Iterable[float], confidence: float = CONFIDENCE) -> tuple[float, float]:
-    """Mean and half-width of its confidence interval (Student's t; 0 for one value or none
-    spread). NaN for no values."""
+    """Mean and half-width of its confidence interval (Student's t; 0 for values without
+    spread). The half-width of one value is NaN (undefined, not 0); both are NaN for none."""
     from scipy import stats
 
     values = np.asarray(list(values), dtype=float)
     if not len(values):
         return float("nan"), float("nan")
     mean = float(values.mean())
-    if len(values) < 2 or np.all(values == values[0]):
+    if len(values) < 2:
+        return mean, float("nan")
+    if np.all(values == values[0]):
         return mean, 0.0
     t = stats.t.ppf(0.5 + confidence / 2, len(values) - 1)
     return mean, float(t * stats.sem(values))
@@ -523,6 +525,8 @@ _SHORT_NAMES = {
 
 def _mean_pm(mean: float, half_width: float, metric: str) -> str:
     digits = 1 if metric.endswith(("_count", "_time")) else 3
+    if half_width != half_width:  # NaN: one value, no interval
+        return f"{mean:.{digits}f}±n/a"
     return f"{mean:.{digits}f}±{half_width:.{digits}f}"
 
 

@@ -258,7 +258,8 @@ def test_check_env_names_the_sizes(tiny_trial):
 
 
 def test_mean_and_ci():
-    assert mean_and_ci([0.5]) == (0.5, 0.0)
+    mean, half_width = mean_and_ci([0.5])
+    assert mean == 0.5 and np.isnan(half_width)  # one value: no interval, not a zero one
     assert mean_and_ci([1.0, 1.0, 1.0]) == (1.0, 0.0)
     mean, half_width = mean_and_ci([0.0, 1.0])
     # t(0.975, 1) = 12.706, standard error 0.5
