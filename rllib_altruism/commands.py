@@ -15,6 +15,7 @@ any episode or training runs.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -291,6 +292,12 @@ def _add_compare(commands) -> None:
         action="store_true",
         help="discard the trials in the results folder and run all of them again",
     )
+    resume.add_argument(
+        "--report",
+        action="store_true",
+        help="write the table and plots from the finished trials in the results folder and "
+        "train nothing (the table names the trials still missing)",
+    )
     parser.add_argument(
         "--num-cpus", type=_positive_int, metavar="N", help="CPUs of the local Ray (default: all)"
     )
@@ -306,13 +313,17 @@ def _compare(args: argparse.Namespace) -> int:
 
     try:
         spec = comparison.load_comparison_file(args.comparison_file)
-        plan = comparison.plan(spec, out_dir=args.out_dir, resume=args.resume, restart=args.restart)
+        plan = comparison.plan(
+            spec, out_dir=args.out_dir, resume=args.resume or args.report, restart=args.restart
+        )
     except (comparison.ComparisonFileError, EvaluationError) as error:
         _print_error(str(error))
         return EXIT_USAGE
     print(plan.describe())
     if args.dry_run:
         return EXIT_OK
+    if args.report:
+        plan = dataclasses.replace(plan, to_run=[])
     return comparison.run(plan, num_cpus=args.num_cpus)
 
 

@@ -642,10 +642,13 @@ def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) ->
         name: {set_name: summary[_overall_summary(summary)] for set_name, summary in sets.items()}
         for name, sets in floors.items()
     }
+    planned = [trial.name for trial in comparison.trials]
     return {
         "comparison": comparison.name,
         "source": comparison.source,
         "settings": spec.model_dump(),
+        "planned_trials": planned,
+        "missing_trials": [name for name in planned if name not in records],
         "training_modules": comparison.training_modules,
         "algorithms": algorithms,
         "floors": floor_sets,
@@ -703,6 +706,14 @@ def markdown_table(results: dict) -> str:
     for label, entry in settings["algorithms"].items():
         if entry.get("config"):
             lines.append(f"- {label}: `{json.dumps(entry['config'], sort_keys=True)}`")
+    missing = results.get("missing_trials") or []
+    if missing:
+        planned = len(results.get("planned_trials") or [])
+        lines += [
+            "",
+            f"**Partial: {planned - len(missing)} of {planned} trials finished**; missing: "
+            f"{', '.join(missing)}. Rows average over the seeds each algorithm has so far.",
+        ]
     if results.get("command"):
         lines += ["", f"Command: `{results['command']}`"]
     if results.get("seconds_this_run") is not None:

@@ -83,6 +83,18 @@ def test_an_interrupted_comparison_resumes_without_the_finished_trials(
     trained.clear()
     monkeypatch.setattr(comparison, "run_trial", lambda trial, *a, **k: trained.append(
         trial.name) or real_run_trial(trial, *a, **k))  # fmt: skip
+
+    # --report: the tables of the finished trials, saying what is missing; nothing trains.
+    exit_code, _, _ = run(capsys, "compare", file, "--out-dir", out, "--report")
+    assert exit_code == EXIT_OK and trained == []
+    partial = json.loads((out / "comparison.json").read_text())
+    assert partial["missing_trials"] == ["IPPO_seed2"]
+    assert len(partial["algorithms"]["IPPO"]["sets"]["training"]["congruence"]["per_seed"]) == 2
+    assert (
+        "**Partial: 2 of 3 trials finished**; missing: IPPO_seed2"
+        in (out / "comparison.md").read_text()
+    )
+
     exit_code, printed, _ = run(capsys, "compare", file, "--out-dir", out, "--resume")
     assert exit_code == EXIT_OK
     assert trained == ["IPPO_seed2"]
@@ -100,6 +112,7 @@ def test_an_interrupted_comparison_resumes_without_the_finished_trials(
                  "reconfiguration_time.png", "learning_curves.png"):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
     assert "| IPPO |" in (out / "comparison.md").read_text()
+    assert "Partial" not in (out / "comparison.md").read_text()
 
     # Everything finished: a resumed run trains nothing.
     trained.clear()
