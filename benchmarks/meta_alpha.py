@@ -219,8 +219,13 @@ def run_members(args, pair: str, regime: str, seed: int, storage: Path) -> list[
 
 
 def level(curve: list[dict], max_env_steps: float | None = None) -> dict | None:
-    """Mean of the last `FINAL_ITERATIONS` records (at most ``max_env_steps`` world steps)."""
-    points = [p for p in curve if max_env_steps is None or p["env_steps"] <= max_env_steps + 1e-9]
+    """Mean of the last `FINAL_ITERATIONS` records up to the first that reaches
+    ``max_env_steps`` world steps: the rule by which a population member stops, so a single
+    run cut at a member's budget has trained as many steps as the member."""
+    points = curve
+    if max_env_steps is not None:
+        reached = [k for k, p in enumerate(curve) if p["env_steps"] >= max_env_steps - 1e-9]
+        points = curve[: reached[0] + 1] if reached else curve
     if not points:
         return None
     last = points[-FINAL_ITERATIONS:]
@@ -425,6 +430,8 @@ def main(argv=None) -> dict:
 def write_summary(out_dir: Path, runs_dir: Path) -> dict:
     """``meta_alpha.json`` and the alpha plot, from every run file so far."""
     runs = [json.loads(p.read_text()) for p in sorted(runs_dir.glob("*.json"))]
+    for run in runs:  # from the curves, by this version's rules
+        run["summary"] = summarise_run(run, run["settings"]["population_size"])
     result = {
         "benchmark": "meta_alpha",
         "python": platform.python_version(),
