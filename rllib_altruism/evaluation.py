@@ -23,12 +23,13 @@ Summaries are means with 95% confidence intervals (`mean_and_ci`, t distribution
 
 Observations: a robot's observation is the env's, as the policy saw it in training; for an
 AltruismPPO checkpoint trained with ``alpha_in_observation`` it is ``[obs_i, alpha_i]`` with
-robot i's alpha from the module's state (so such a policy serves at most as many robots as it
-holds alphas for); for a CoPO checkpoint (trained since its LCF is observed) it is
-``[obs_i, phi]`` with phi the mean of the module's LCF distribution for every robot (training
-drew phi per robot and episode from that distribution; evaluation runs the policy at its
-centre, deterministically, in both action modes). Any other layout (another connector,
-another ``max_neighbours``) is refused by its size.
+robot i's alpha from the module's state, and for a robot beyond those it holds alphas for (a
+larger swarm than it trained on) the mean of its alphas: robot ids are labels, and an
+unseen robot gets the population's mean altruism; for a CoPO checkpoint (trained since its
+LCF is observed) it is ``[obs_i, phi]`` with phi the mean of the module's LCF distribution
+for every robot (training drew phi per robot and episode from that distribution; evaluation
+runs the policy at its centre, deterministically, in both action modes). Any other layout
+(another connector, another ``max_neighbours``) is refused by its size.
 """
 
 from __future__ import annotations
@@ -207,8 +208,7 @@ class TrainedPolicy:
         rows = np.stack([observations[a] for a in agents])
         if self.alpha_observed:  # agent "module_<i>" is robot i
             robots = [int(agent.rsplit("_", 1)[1]) for agent in agents]
-            alpha = self.module.get_alpha()[robots].astype(rows.dtype)
-            rows = np.concatenate([rows, alpha[:, None]], axis=1)
+            rows = np.concatenate([rows, self.observed_alphas(robots)[:, None]], axis=1)
         if self.lcf_observed:
             mean, _ = self.module.lcf_mean_std()
             rows = np.concatenate([rows, np.full((len(rows), 1), float(mean), rows.dtype)], axis=1)
@@ -229,6 +229,14 @@ class TrainedPolicy:
         actions = np.clip(actions.numpy(), space.low, space.high).astype(np.float32)
         return dict(zip(agents, actions, strict=True))
 
+    def observed_alphas(self, robots: list[int]) -> np.ndarray:
+        """Each robot's alpha as the policy observes it: its own, or beyond the robots the
+        module holds alphas for, the mean of those (see the module docstring)."""
+        alpha = self.module.get_alpha()
+        known = np.asarray(robots) < len(alpha)
+        mean = float(alpha.mean())
+        return np.where(known, alpha[np.minimum(robots, len(alpha) - 1)], mean).astype(np.float32)
+
     def check_env(self, env, where: str) -> None:
         """Refuses an env whose observations the policy was not trained on (one line)."""
         env_size = int(np.prod(env.observation_space(env.possible_agents[0]).shape))
@@ -240,11 +248,6 @@ class TrainedPolicy:
                 f"{where}: the policy expects observations of {self.observation_size} entries "
                 f"but the env gives {env_size}{appended} (max_neighbours={env.max_neighbours}): "
                 "it was trained on another observation layout, which evaluate does not rebuild"
-            )
-        if self.alpha_observed and env.num_modules > len(self.module.get_alpha()):
-            raise EvaluationError(
-                f"{where}: the policy observes each robot's alpha and holds alphas for "
-                f"{len(self.module.get_alpha())} robots; it cannot serve {env.num_modules}"
             )
 
 

@@ -355,11 +355,19 @@ def test_a_policy_that_observes_alpha_gets_each_robots_alpha():
     np.testing.assert_allclose(after["module_3"], before["module_3"], rtol=1e-5, atol=1e-6)
 
 
-def test_a_policy_that_observes_alpha_cannot_serve_more_robots_than_it_has_alphas():
+def test_robots_beyond_the_trained_ones_observe_the_mean_alpha():
+    # A 12-robot policy on a 16-robot swarm (the comparison's generalisation sets): robots
+    # 12-15 have no alpha of their own and observe the mean of the 12.
     policy = _alpha_observing_policy(num_robots=12)
     env = freeform_reconfig.parallel_env(num_modules=16)
-    with pytest.raises(EvaluationError, match="holds alphas for 12 robots; it cannot serve 16"):
-        policy.check_env(env, "random pairs with 16 modules")
+    policy.check_env(env, "random pairs with 16 modules")
+    alpha = np.linspace(-0.5, 0.6, 12)
+    policy.module.set_alpha(alpha)
+    observed = policy.observed_alphas(list(range(16)))
+    np.testing.assert_allclose(observed[:12], alpha, rtol=1e-6)
+    np.testing.assert_allclose(observed[12:], alpha.mean(), rtol=1e-6)
+    observations, _ = env.reset(seed=0)
+    assert set(policy(observations)) == set(observations)
     with pytest.raises(EvaluationError, match="expects observations of 44 entries but the env "
                        "gives 31 plus alpha"):  # fmt: skip
         policy.check_env(freeform_reconfig.parallel_env(max_neighbours=4), "here")
