@@ -78,6 +78,8 @@ _CURVE_COLUMNS = {
 # Points of the mean learning curve (the trials' curves interpolated onto one grid).
 CURVE_POINTS = 50
 TRIAL_FORMAT = 1  # version of the trial JSON; a trial of another version is run again
+# In a trial's Tune folder: the fingerprint of the trial it trains (see `run_trial`).
+TRIAL_FINGERPRINT_FILE = "comparison_trial_fingerprint.txt"
 
 FILE_DOC = """\
 Train every algorithm of COMPARISON_FILE with every seed on the same env-step budget, network
@@ -485,37 +487,59 @@ def run(plan: Plan, *, num_cpus: int | None = None) -> int:
 
 
 def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> dict | None:
-    """Trains one trial through Tune, evaluates its last checkpoint and saves the record."""
-    from rllib_altruism.cli import run_experiment
+    """Trains one trial through Tune, evaluates its last checkpoint and saves the record.
+
+    A trial's Tune folder carries the trial's fingerprint (`TRIAL_FINGERPRINT_FILE`): a
+    rerun finds an interrupted trial of the same settings there and continues it from its
+    last checkpoint (Tune's restore; a trial trained to its budget but not evaluated is only
+    evaluated); a folder of other settings, or one Tune cannot restore, starts again.
+    """
+    from rllib_altruism.cli import _not_resumable_fault, run_experiment
 
     experiment = dataclasses.replace(trial.experiment, storage_path=str(out_dir / "tune"))
-    print(f"\n== {trial.name}: training ({comparison.spec.env_steps} env steps)")
-    started = time.perf_counter()
     experiment_path = Path(experiment.storage_path) / experiment.name
-    if experiment_path.exists():
-        shutil.rmtree(experiment_path)  # an interrupted trial: its budget starts again
-    results = run_experiment(experiment)
+    stamp = experiment_path / TRIAL_FINGERPRINT_FILE
+    resume = (
+        stamp.is_file()
+        and stamp.read_text() == trial.fingerprint
+        and _not_resumable_fault(experiment) is None
+    )
+    how = "continuing its interrupted training" if resume else "training"
+    print(f"\n== {trial.name}: {how} ({comparison.spec.env_steps} env steps)")
+    started = time.perf_counter()
+    if experiment_path.exists() and not resume:
+        shutil.rmtree(experiment_path)  # other settings, or nothing Tune can restore
+    experiment_path.mkdir(parents=True, exist_ok=True)
+    stamp.write_text(trial.fingerprint)
+    results = run_experiment(experiment, resume=resume)
     (result,) = list(results)
-    train_seconds = time.perf_counter() - started
+    # Tune's training time of the trial, over its restores too; else this run's wall time.
+    train_seconds = float((result.metrics or {}).get("time_total_s", 0.0)) or (
+        time.perf_counter() - started
+    )
     if result.error is not None or result.checkpoint is None:
         print(f"{trial.name}: FAILED: {_first_line(result.error or 'no checkpoint')}")
         return None
     curve = learning_curve(result.metrics_dataframe)
     print(f"== {trial.name}: evaluating {result.checkpoint.path}")
-    policy = load_policy(result.checkpoint.path, stochastic=comparison.spec.stochastic)
-    evaluations = {}
-    for set_name, tasks in sets.items():
-        episodes = evaluate(
-            policy,
-            tasks,
-            episodes=comparison.spec.evaluation_episodes,
-            seed=comparison.spec.evaluation_seed,
-            check=policy.check_env,
-        )
-        evaluations[set_name] = {
-            "summary": summarise(episodes),
-            "episodes": [episode.to_json() for episode in episodes],
-        }
+    try:
+        policy = load_policy(result.checkpoint.path, stochastic=comparison.spec.stochastic)
+        evaluations = {}
+        for set_name, tasks in sets.items():
+            episodes = evaluate(
+                policy,
+                tasks,
+                episodes=comparison.spec.evaluation_episodes,
+                seed=comparison.spec.evaluation_seed,
+                check=policy.check_env,
+            )
+            evaluations[set_name] = {
+                "summary": summarise(episodes),
+                "episodes": [episode.to_json() for episode in episodes],
+            }
+    except EvaluationError as error:  # its training stays, to be evaluated by a rerun
+        print(f"{trial.name}: FAILED to evaluate: {error}")
+        return None
     record = {
         "format": TRIAL_FORMAT,
         "fingerprint": trial.fingerprint,

@@ -125,6 +125,42 @@ def test_an_interrupted_comparison_resumes_without_the_finished_trials(
     assert exit_code == EXIT_USAGE and "made with other settings" in error
 
 
+def test_a_trained_but_unevaluated_trial_is_evaluated_not_retrained(
+    ray_session, tmp_path, capsys, monkeypatch
+):
+    # Its evaluation fails (or the run is killed after training): the rerun continues the
+    # trial's Tune run, which has nothing left to train, and only evaluates it.
+    file, out = write(tmp_path), tmp_path / "r"
+    real_load_policy = comparison.load_policy
+
+    def failing(*args, **kwargs):
+        raise comparison.EvaluationError("evaluation broke")
+
+    monkeypatch.setattr(comparison, "load_policy", failing)
+    exit_code, printed, error = run(capsys, "compare", file, "--out-dir", out)
+    assert exit_code == 1, error
+    assert "IPPO_seed0: FAILED to evaluate: evaluation broke" in printed
+    assert not (out / "trials" / "IPPO" / "seed_0.json").exists()
+    (trial,) = (out / "tune" / "IPPO_seed0").glob("IPPO_*")
+    rows_before = (trial / "result.json").read_text()
+
+    monkeypatch.setattr(comparison, "load_policy", real_load_policy)
+    exit_code, printed, _ = run(capsys, "compare", file, "--out-dir", out)
+    assert exit_code == EXIT_OK, printed
+    assert printed.count(": continuing its interrupted training") == 3
+    assert (trial / "result.json").read_text() == rows_before  # no iteration trained again
+    record = json.loads((out / "trials" / "IPPO" / "seed_0.json").read_text())
+    assert record["curve"] and record["evaluations"]["training"]["summary"]
+
+    # Other settings: the Tune folder no longer answers the trial, which starts again.
+    stamp = out / "tune" / "IPPO_seed0" / comparison.TRIAL_FINGERPRINT_FILE
+    stamp.write_text("another trial")
+    (out / "trials" / "IPPO" / "seed_0.json").unlink()
+    exit_code, printed, _ = run(capsys, "compare", file, "--out-dir", out, "--resume")
+    assert exit_code == EXIT_OK and "IPPO_seed0: training (" in printed
+    assert not trial.exists()
+
+
 def test_resume_with_nothing_to_resume_is_refused(tmp_path, capsys):
     exit_code, _, error = run(capsys, "compare", write(tmp_path), "--out-dir", tmp_path / "r",
                               "--resume")  # fmt: skip
