@@ -173,7 +173,8 @@ class TrialSpec:
     label: str
     seed: int
     experiment: Any  # rllib_altruism.experiment.Experiment
-    fingerprint: str
+    fingerprint: str  # of what it trains and how it is evaluated (the trial file's)
+    training_fingerprint: str = ""  # of what it trains only (its Tune folder's)
 
     @property
     def name(self) -> str:
@@ -300,7 +301,8 @@ def load_comparison_file(path: str | os.PathLike) -> Comparison:
                 config=first.experiment.config | {"seed": seed},
             )
             fingerprint = _fingerprint([first.fingerprint, seed, held_out_digest])
-            trials.append(TrialSpec(label, seed, experiment, fingerprint))
+            training = _fingerprint([first.training_fingerprint, seed])
+            trials.append(TrialSpec(label, seed, experiment, fingerprint, training))
     return Comparison(source, spec, name, trials, env_config, held_out, training_modules)
 
 
@@ -335,7 +337,8 @@ def _trial(checker, spec: ComparisonFile, label, entry, seed, env_config, lines)
         }  # fmt: skip
     )
     fingerprint = _fingerprint({"format": TRIAL_FORMAT, "train": raw, "evaluate": evaluation})
-    return TrialSpec(label, seed, experiment, fingerprint)  # the seed is set by the caller
+    training = _fingerprint({"format": TRIAL_FORMAT, "train": raw})
+    return TrialSpec(label, seed, experiment, fingerprint, training)  # seed set by the caller
 
 
 def _in_comparison_file(error: ExperimentFileError, label: str, entry, lines) -> Exception:
@@ -435,12 +438,15 @@ def plan(
     finished = {}
     if resume:
         for name, (trial, record) in saved.items():
-            if record.get("fingerprint") != trial.fingerprint:
+            if record.get("fingerprint") == trial.fingerprint:
+                finished[name] = record
+            elif record.get("training_fingerprint") != trial.training_fingerprint:
                 raise EvaluationError(
                     f"{trial_path(folder, trial)}: made with other settings than "
                     f"{comparison.source} gives {trial.name} now; --restart or another --out-dir"
                 )
-            finished[name] = record
+            # else trained alike, evaluated otherwise: run_trial evaluates it again from
+            # its Tune folder (training again only if that folder is gone)
     to_run = [trial for trial in comparison.trials if trial.name not in finished]
     return Plan(comparison, folder.resolve(), finished, to_run)
 
@@ -499,9 +505,10 @@ def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> 
     experiment = dataclasses.replace(trial.experiment, storage_path=str(out_dir / "tune"))
     experiment_path = Path(experiment.storage_path) / experiment.name
     stamp = experiment_path / TRIAL_FINGERPRINT_FILE
+    # (A stamp of the full fingerprint, as the first version wrote, answers too.)
     resume = (
         stamp.is_file()
-        and stamp.read_text() == trial.fingerprint
+        and stamp.read_text() in (trial.training_fingerprint, trial.fingerprint)
         and _not_resumable_fault(experiment) is None
     )
     how = "continuing its interrupted training" if resume else "training"
@@ -510,7 +517,7 @@ def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> 
     if experiment_path.exists() and not resume:
         shutil.rmtree(experiment_path)  # other settings, or nothing Tune can restore
     experiment_path.mkdir(parents=True, exist_ok=True)
-    stamp.write_text(trial.fingerprint)
+    stamp.write_text(trial.training_fingerprint)
     results = run_experiment(experiment, resume=resume)
     (result,) = list(results)
     # Tune's training time of the trial, over its restores too; else this run's wall time.
@@ -543,6 +550,7 @@ def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> 
     record = {
         "format": TRIAL_FORMAT,
         "fingerprint": trial.fingerprint,
+        "training_fingerprint": trial.training_fingerprint,
         "label": trial.label,
         "run": trial.experiment.run,
         "seed": trial.seed,

@@ -119,8 +119,19 @@ def test_an_interrupted_comparison_resumes_without_the_finished_trials(
     exit_code, _, _ = run(capsys, "compare", file, "--out-dir", out, "--resume")
     assert exit_code == EXIT_OK and trained == []
 
-    # Other settings: the saved trials no longer answer the file.
+    # Other evaluation settings: the trials are evaluated again, not trained again.
+    (trial,) = (out / "tune" / "IPPO_seed0").glob("IPPO_*")
+    rows_before = (trial / "result.json").read_text()
     write(tmp_path, TINY.replace("evaluation_episodes: 1", "evaluation_episodes: 2"))
+    exit_code, printed, _ = run(capsys, "compare", file, "--out-dir", out, "--resume")
+    assert exit_code == EXIT_OK
+    assert printed.count(": continuing its interrupted training") == 3
+    assert (trial / "result.json").read_text() == rows_before
+    record = json.loads((saved / "seed_0.json").read_text())
+    assert len(record["evaluations"]["training"]["episodes"]) == 2
+
+    # Other training settings: the saved trials no longer answer the file.
+    write(tmp_path, TINY.replace("env_steps: 30", "env_steps: 60"))
     exit_code, _, error = run(capsys, "compare", file, "--out-dir", out, "--resume")
     assert exit_code == EXIT_USAGE and "made with other settings" in error
 
