@@ -1,13 +1,15 @@
 """Render the README's picture, docs/reconfiguration.gif.
 
-    python docs/make_readme_picture.py CHECKPOINT [--pair line_to_L]
+    python docs/make_readme_picture.py CHECKPOINT [--pair zigzag_to_line] [--seed S]
         # a trained policy completing a pair the scripted floor does not: the same as
-        # rllib-altruism render CHECKPOINT --pair line_to_L --out docs/reconfiguration.gif
+        # rllib-altruism render CHECKPOINT --pair zigzag_to_line --stochastic --seed S \
+        #     --out docs/reconfiguration.gif
     python docs/make_readme_picture.py
-        # until such a checkpoint is committed: the scripted floor on line_to_T
+        # without a checkpoint: the scripted floor on line_to_T
 
-The scripted floor stalls at 0.75 on line_to_L (its rolling end wedges beside its neighbour),
-so a trained policy that completes line_to_L shows what learning adds.
+The scripted floor reaches 0.58 on zigzag_to_line and never completes it, so a trained policy
+that completes it shows what learning adds. The policy acts as PPO trained it, with sampled
+actions (its mode stalls; see tuned_examples/comparison.yaml).
 """
 
 import argparse
@@ -42,7 +44,7 @@ def scripted_picture(path=PICTURE):
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint", nargs="?", help="a trial or checkpoint folder")
-    parser.add_argument("--pair", default="line_to_L")
+    parser.add_argument("--pair", default="zigzag_to_line")
     parser.add_argument("--seed", default="0")
     args = parser.parse_args(argv)
     if args.checkpoint is None:
@@ -50,7 +52,7 @@ def main(argv=None) -> int:
         return 0
     from rllib_altruism.cli import main as cli
 
-    render = ["render", args.checkpoint, "--pair", args.pair, "--seed", args.seed]
+    render = ["render", args.checkpoint, "--pair", args.pair, "--seed", args.seed, "--stochastic"]
     return cli([*render, "--out", str(PICTURE)])
 
 
