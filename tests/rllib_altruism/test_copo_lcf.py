@@ -7,7 +7,6 @@ the file (conftest's `ray_session`).
 
 from __future__ import annotations
 
-import copy
 from collections import defaultdict
 
 import numpy as np
@@ -15,6 +14,7 @@ import pytest
 import torch
 from ray.rllib.core.columns import Columns
 from ray.rllib.evaluation.postprocessing import Postprocessing
+from test_sampling_paths import train_batch
 
 import rllib_altruism
 from rllib_altruism import CoPOConfig
@@ -123,15 +123,7 @@ def test_the_learner_mixes_each_row_with_the_lcf_the_policy_observed(ray_session
         for _, robot, sa_episode in robot_chunks(episodes):
             drawn.setdefault(robot, set()).add(float(sa_episode.get_observations(0)[-1]))
 
-        learner = algo.learner_group._learner
-        batch = learner._learner_connector(
-            rl_module=learner.module,
-            batch={},
-            episodes=copy.deepcopy(episodes),
-            shared_data={},
-        )
-        (module_batch,) = batch.values()
-        rows = {k: v.numpy() for k, v in module_batch.items() if isinstance(v, torch.Tensor)}
+        rows = train_batch(algo.learner_group._learner, episodes)
 
         phi = rows[Columns.OBS][:, -1].astype(np.float64)  # the LCF each row's policy saw
         np.testing.assert_allclose(rows[LCF_RADIANS], phi * np.pi / 2, rtol=1e-6)
