@@ -47,7 +47,7 @@ from rllib_altruism.callbacks import NUM_WORLD_STEPS_SAMPLED_LIFETIME
 from rllib_altruism.cli import start_local_ray
 
 CLUSTER_TEMP_DIR = "/tmp/ray_env_runner_scaling"  # short: Ray's socket paths have a limit
-MAIN_JOB_FILE = REPO / "tuned_examples" / "altruism_ppo" / "line_to_L.yaml"
+MAIN_JOB_FILE = REPO / "tuned_examples" / "altruism_ppo" / "zigzag_to_line.yaml"
 
 
 def build(algorithm: str, num_env_runners: int, seed: int):

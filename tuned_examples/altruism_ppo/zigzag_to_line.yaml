@@ -1,0 +1,42 @@
+# The README's main job: AltruismPPO on 12 modules reconfiguring a zigzag into a line
+# (`zigzag_to_line`). Holding still scores 0.50 here (six modules must move, past each other)
+# and the scripted floor 0.58 without ever completing it, so a first run shows the swarm
+# coordinating; line_to_L.yaml beside it is the easy reference (hold still 0.75). The Python
+# twin is zigzag_to_line.py; a test checks that both build the same config.
+#
+#   rllib-altruism train file tuned_examples/altruism_ppo/zigzag_to_line.yaml
+#
+# Stops at a mean episode congruence of 0.9 or after one hour of training. Expected, from
+# benchmarks/meta_alpha.py's `gradient` runs (these PPO settings and meta step, 8 worlds
+# sampled in the driver, 2 seeds): 0.91 ± 0.05 mean congruence after 100k world steps, about
+# 25 iterations, a few minutes on a quiet 2-core machine.
+altruism_ppo_zigzag_to_line:
+  run: AltruismPPO
+  env: FreeformReconfig-v0
+  stop:
+    env_runners/congruence: 0.9
+    time_total_s: 3600
+  config:
+    env_config:
+      num_modules: 12
+      pair: zigzag_to_line
+      max_steps: 200                  # the floors' episode length for this pair
+    num_env_runners: 1                # one CPU samples, the other learns
+    num_envs_per_env_runner: 20       # worlds stepped together (vector env)
+    train_batch_size_per_learner: 4000  # env steps per iteration (x 12 modules = rows)
+    minibatch_size: 2000
+    num_epochs: 6
+    lr: 0.0003
+    gamma: 0.99
+    lambda: 0.95
+    model_config: {fcnet_hiddens: [128, 128]}
+    # AltruismPPO: each module starts half-way altruistic; one meta step per iteration moves
+    # its alpha toward a higher global return, never beyond (-0.95, 0.95).
+    initial_alpha: 0.5
+    alpha_bounds: [-0.95, 0.95]
+    neighbour_signal: mean_field
+    meta_step: true
+    meta_lr: 0.01
+  checkpoint_config:
+    checkpoint_frequency: 10
+    num_to_keep: 3
