@@ -6,10 +6,10 @@
 #
 #   rllib-altruism train file tuned_examples/altruism_ppo/zigzag_to_line.yaml
 #
-# Stops at a mean episode congruence of 0.9 or after one hour of training. Expected, from
-# benchmarks/meta_alpha.py's `gradient` runs (these PPO settings and meta step, 8 worlds
-# sampled in the driver, 2 seeds): 0.91 ± 0.05 mean congruence after 100k world steps, about
-# 25 iterations, a few minutes on a quiet 2-core machine.
+# Stops at a mean episode congruence of 0.9 or after one hour of training. One run (load 3
+# on 2 cores) stopped after 12 iterations, 48k world steps, 81 s of training, at 0.93
+# mean congruence and 55% of episodes completed; benchmarks/meta_alpha.py's `gradient` runs
+# (the same PPO settings and meta step) reach 0.91 ± 0.05 at 100k world steps (2 seeds).
 altruism_ppo_zigzag_to_line:
   run: AltruismPPO
   env: FreeformReconfig-v0
