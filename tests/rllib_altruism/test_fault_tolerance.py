@@ -3,6 +3,7 @@ and training goes on (the family's `fault_tolerance` defaults, README "Reliabili
 
 import os
 import signal
+import time
 
 from rllib_altruism import IPPOConfig
 from rllib_altruism.neighbour_ppo import (
@@ -12,8 +13,10 @@ from rllib_altruism.neighbour_ppo import (
 
 ENV_CONFIG = {"num_modules": 4, "max_steps": 20}
 ENV_STEPS = "num_env_steps_sampled_lifetime"
-# Iterations after the kill within which the runner group must be whole again.
-MAX_ITERATIONS = 5
+# Seconds after the kill within which the runner group must be whole again: RLlib waits
+# delay_between_env_runner_restarts_s (5 s by default) and a new actor starts, slowly on a
+# loaded 2-core machine.
+RESTART_TIMEOUT_S = 90
 
 
 def test_the_family_restarts_failed_env_runners_by_default():
@@ -43,8 +46,11 @@ def test_training_goes_on_after_an_env_runner_process_is_killed(ray_session):
 
         # The iteration that meets the dead runner does not fail (it finds no samples); the
         # next iterations' health probe takes the restarted actor back into service.
+        # Waited for by time, not iterations: on a loaded machine the restart (its delay
+        # plus a new actor's start) outlasts many tiny iterations.
         results = [algo.train()]
-        while runners.num_healthy_remote_env_runners() < 1 and len(results) < MAX_ITERATIONS:
+        deadline = time.monotonic() + RESTART_TIMEOUT_S
+        while runners.num_healthy_remote_env_runners() < 1 and time.monotonic() < deadline:
             results.append(algo.train())
 
         assert runners.num_healthy_remote_env_runners() == 1, f"{len(results)} iterations"

@@ -174,6 +174,9 @@ def test_two_trials_through_one_perturbation(ray_session, tmp_path):
         perturbation_factors=[4.0],  # most scaled alphas leave the bounds: clipped
         initial_alphas="uniform",
         seed=7,
+        # Both members report iteration 1 before PBT decides: asynchronous PBT could exploit
+        # on the first report alone, an order that depends on the machine's load.
+        synch=True,
     )
     results = run_population(
         config,
