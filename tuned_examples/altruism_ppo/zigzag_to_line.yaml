@@ -9,7 +9,7 @@
 # Stops at a mean episode congruence of 0.9 or after one hour of training. One run (load 3
 # on 2 cores) stopped after 12 iterations, 48k world steps, 81 s of training, at 0.93
 # mean congruence and 55% of episodes completed; benchmarks/meta_alpha.py's `gradient` runs
-# (the same PPO settings and meta step) reach 0.91 ± 0.05 at 100k world steps (2 seeds).
+# (the same PPO settings and meta step) reach 0.90 ± 0.04 at 100k world steps (3 seeds).
 altruism_ppo_zigzag_to_line:
   run: AltruismPPO
   env: FreeformReconfig-v0
