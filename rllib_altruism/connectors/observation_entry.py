@@ -14,6 +14,7 @@ world on every step.
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Sequence
 from typing import Any
 
@@ -69,12 +70,12 @@ class AppendEntryToObservation(ConnectorV2):
     ) -> gym.Space:
         return space_with_entry(input_observation_space, self.ENTRY_BOUNDS, self.ENTRY_NAME)
 
+    @abc.abstractmethod
     def entries(
         self, rl_module: Any, sa_episodes: Sequence[Any], spaces: Sequence[gym.Space]
     ) -> np.ndarray:
         """The entry of each episode's latest observation (``spaces``: each episode's
         extended observation space)."""
-        raise NotImplementedError
 
     @override(ConnectorV2)
     def __call__(self, *, rl_module, batch, episodes, explore=None, shared_data=None, **kwargs):
