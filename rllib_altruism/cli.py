@@ -210,13 +210,13 @@ def resume_fault(args: argparse.Namespace, experiments: Sequence[Experiment]) ->
                 "it started with (drop the option, or start a new run without --resume)"
             )
     for experiment in experiments:
-        fault = _not_resumable_fault(experiment)
+        fault = not_resumable_fault(experiment)
         if fault:
             return fault
     return None
 
 
-def _not_resumable_fault(experiment: Experiment) -> str | None:
+def not_resumable_fault(experiment: Experiment) -> str | None:
     from ray.tune import Tuner
 
     path = experiment_path(experiment)

@@ -500,7 +500,7 @@ def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> 
     last checkpoint (Tune's restore; a trial trained to its budget but not evaluated is only
     evaluated); a folder of other settings, or one Tune cannot restore, starts again.
     """
-    from rllib_altruism.cli import _not_resumable_fault, run_experiment
+    from rllib_altruism.cli import not_resumable_fault, run_experiment
 
     experiment = dataclasses.replace(trial.experiment, storage_path=str(out_dir / "tune"))
     experiment_path = Path(experiment.storage_path) / experiment.name
@@ -509,7 +509,7 @@ def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> 
     resume = (
         stamp.is_file()
         and stamp.read_text() in (trial.training_fingerprint, trial.fingerprint)
-        and _not_resumable_fault(experiment) is None
+        and not_resumable_fault(experiment) is None
     )
     how = "continuing its interrupted training" if resume else "training"
     print(f"\n== {trial.name}: {how} ({comparison.spec.env_steps} env steps)")
