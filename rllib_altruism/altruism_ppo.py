@@ -125,11 +125,10 @@ class AltruismPPOConfig(NeighbourPPOConfig):
     def build_env_to_module_connector(self, env=None, spaces=None, device=None):
         pipeline = super().build_env_to_module_connector(env=env, spaces=spaces, device=device)
         if self.alpha_in_observation:
-            from ray.rllib.connectors.env_to_module import AddObservationsFromEpisodesToBatch
-
             from rllib_altruism.connectors.alpha_observation import AppendAlphaToObservation
+            from rllib_altruism.connectors.observation_batch import LatestObservationsToBatch
 
-            pipeline.insert_before(AddObservationsFromEpisodesToBatch, AppendAlphaToObservation())
+            pipeline.insert_before(LatestObservationsToBatch, AppendAlphaToObservation())
         return pipeline
 
     def _validated_alpha_bounds(self) -> tuple[float, float]:

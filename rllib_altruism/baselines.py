@@ -141,12 +141,11 @@ class CoPOConfig(NeighbourPPOConfig):
     def build_env_to_module_connector(self, env=None, spaces=None, device=None):
         # Each robot's LCF, drawn once per episode, appended to its observation (the module
         # docstring); the RLModule's observation space follows from this pipeline's output.
-        from ray.rllib.connectors.env_to_module import AddObservationsFromEpisodesToBatch
-
         from rllib_altruism.connectors.lcf_observation import AppendLCFToObservation
+        from rllib_altruism.connectors.observation_batch import LatestObservationsToBatch
 
         pipeline = super().build_env_to_module_connector(env=env, spaces=spaces, device=device)
-        pipeline.insert_before(AddObservationsFromEpisodesToBatch, AppendLCFToObservation())
+        pipeline.insert_before(LatestObservationsToBatch, AppendLCFToObservation())
         return pipeline
 
     @override(NeighbourPPOConfig)

@@ -428,18 +428,24 @@ class NeighbourPPOConfig(PPOConfig):
             raise ValueError("a neighbour-aware critic needs vf_share_layers=False, got True")
 
     @override(PPOConfig)
+    def build_env_to_module_connector(self, env=None, spaces=None, device=None):
+        from rllib_altruism.connectors.observation_batch import fast_env_to_module_piece
+
+        # RLlib's pieces read every slot's latest observation through the episode's general
+        # indexing and stack them item by item; ours stack them at once (the same batch,
+        # tested against them). Subclasses insert their pieces before LatestObservationsToBatch.
+        pipeline = super().build_env_to_module_connector(env=env, spaces=spaces, device=device)
+        return _with_fast_twins(pipeline, fast_env_to_module_piece)
+
+    @override(PPOConfig)
     def build_module_to_env_connector(self, env=None, spaces=None):
-        from ray.rllib.connectors.module_to_env import UnBatchToIndividualItems
+        from rllib_altruism.connectors.unbatch import fast_module_to_env_piece
 
-        from rllib_altruism.connectors.unbatch import FastUnBatchToIndividualItems
-
+        # RLlib's pieces split every slot's row into items through dm-tree and stack them
+        # back for the vector env; ours leave the arrays whole where the rows are the
+        # episodes in order (the same output, tested against them).
         pipeline = super().build_module_to_env_connector(env=env, spaces=spaces)
-        # RLlib's piece unbatches every slot's row item by item through dm-tree; ours takes
-        # plain array rows directly (the same output, tested against it).
-        if any(type(piece) is UnBatchToIndividualItems for piece in pipeline.connectors):
-            pipeline.insert_before(UnBatchToIndividualItems, FastUnBatchToIndividualItems())
-            pipeline.remove(UnBatchToIndividualItems)
-        return pipeline
+        return _with_fast_twins(pipeline, fast_module_to_env_piece)
 
     @override(PPOConfig)
     def get_default_rl_module_spec(self) -> RLModuleSpec:
@@ -502,3 +508,13 @@ class NeighbourPPO(PPO):
         for group in (self.env_runner_group, getattr(self, "eval_env_runner_group", None)):
             if group is not None:
                 group.sync_weights(from_worker_or_learner_group=self.learner_group)
+
+
+def _with_fast_twins(pipeline, fast_twin):
+    """The pipeline with each piece that has a fast twin (``fast_twin(piece)``) replaced."""
+    for piece in list(pipeline.connectors):
+        twin = fast_twin(piece)
+        if twin is not None:
+            pipeline.insert_before(type(piece), twin)
+            pipeline.remove(type(piece))
+    return pipeline
