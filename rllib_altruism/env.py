@@ -20,9 +20,12 @@ neighbours of observation t (MFPPO's critic) then finds them for t = 0 too, on b
 
 from __future__ import annotations
 
+import functools
+
 import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers.vector import DictInfoToList
+from ray.rllib.callbacks.callbacks import RLlibCallback
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 from ray.rllib.utils.annotations import override
@@ -137,6 +140,23 @@ class SlotEnvRunner(SingleAgentEnvRunner):
             self.config.num_envs_per_env_runner = worlds
         if isinstance(self.env, DictInfoToList):
             self.env = SlotInfoList(self.env.env)
+
+    @override(SingleAgentEnvRunner)
+    def _make_on_episode_callback(self, which: str, idx: int, episodes) -> None:
+        # RLlib makes the on_episode_step call for every slot at every step (every robot of
+        # every world): with no callback defining it, 48k calls of a no-op per 4000 world
+        # steps, 6% of a sample() call. Skipped then; every other callback as RLlib makes it.
+        if which == "on_episode_step" and not self._on_episode_step_defined:
+            return
+        super()._make_on_episode_callback(which, idx, episodes)
+
+    @functools.cached_property
+    def _on_episode_step_defined(self) -> bool:
+        """Whether a configured callback (object or function) defines on_episode_step."""
+        return bool(self.config.callbacks_on_episode_step) or any(
+            type(callback).on_episode_step is not RLlibCallback.on_episode_step
+            for callback in self._callbacks
+        )
 
 
 class SlotInfoList(gym.vector.VectorWrapper):

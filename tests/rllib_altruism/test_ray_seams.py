@@ -1,4 +1,4 @@
-"""The two places where this package relies on Ray's private API, checked against the installed
+"""The places where this package relies on Ray's private API, checked against the installed
 Ray: if Ray changes underneath, these fail and say which seam needs a new way in."""
 
 from __future__ import annotations
@@ -144,3 +144,29 @@ def test_ray_takes_the_loopback_address_while_it_believes_clusters_unsupported()
     assert outcome["switch"] == cli._RAY_CLUSTER_SWITCH, f"{broken}: the switch is now {outcome}"
     assert outcome["inside"] in cli.LOOPBACK_ADDRESSES, f"{broken}: the node took {outcome}"
     assert outcome["restored"], "the switch and the constant must be restored on exit"
+
+
+def test_the_sampling_fast_paths_find_the_rllib_internals_they_read():
+    """`SlotEnvRunner._make_on_episode_callback` overrides RLlib's per-episode callback
+    method (and reads its ``_callbacks``); the connector fast paths read an episode's running
+    observation list and the attributes RLlib's own pieces keep their settings in. The
+    fast-path tests compare against RLlib's code end to end; this names the seam that moved."""
+    import inspect
+
+    from ray.rllib.connectors.common import BatchIndividualItems
+    from ray.rllib.connectors.env_to_module import AddObservationsFromEpisodesToBatch
+    from ray.rllib.connectors.module_to_env import NormalizeAndClipActions
+    from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
+    from ray.rllib.env.single_agent_episode import SingleAgentEpisode
+
+    method = SingleAgentEnvRunner._make_on_episode_callback
+    assert list(inspect.signature(method).parameters) == ["self", "which", "idx", "episodes"]
+    assert "self._callbacks" in inspect.getsource(SingleAgentEnvRunner.__init__)
+    episode = SingleAgentEpisode()
+    episode.add_env_reset(observation=np.ones(3))
+    assert isinstance(episode.observations.data, list) and episode.observations.data[-1][0] == 1
+    assert hasattr(AddObservationsFromEpisodesToBatch(), "_as_learner_connector")
+    assert hasattr(BatchIndividualItems(), "_multi_agent")
+    clip = NormalizeAndClipActions(normalize_actions=True, clip_actions=False)
+    clip.input_action_space = ACTIONS
+    assert clip._action_space_struct == ACTIONS
