@@ -50,6 +50,7 @@ bounds prune little and every hypothesis of a big lens is refined). See
 
 from __future__ import annotations
 
+import collections
 from dataclasses import dataclass
 
 import numpy as np
@@ -263,6 +264,26 @@ class _SlotRaster:
         return np.where(inside, self.cell_lower[flat], self.margin)
 
 
+# Rasters of recent targets: a training run scores every episode end against the same few
+# target configurations, and building the raster was 40% of a congruence call.
+_RASTER_CACHE: collections.OrderedDict = collections.OrderedDict()
+_RASTER_CACHE_SIZE = 64
+
+
+def _slot_raster(slots: np.ndarray, margin: float) -> _SlotRaster:
+    """`_SlotRaster(slots, margin)`, shared between calls with the same slots and margin."""
+    key = (slots.shape, slots.dtype.str, slots.tobytes(), float(margin))
+    raster = _RASTER_CACHE.get(key)
+    if raster is None:
+        raster = _SlotRaster(slots.copy(), margin)  # a copy: the caller may change its array
+        _RASTER_CACHE[key] = raster
+        if len(_RASTER_CACHE) > _RASTER_CACHE_SIZE:
+            _RASTER_CACHE.popitem(last=False)
+    else:
+        _RASTER_CACHE.move_to_end(key)
+    return raster
+
+
 class _Search:
     """Best-first search over pair hypotheses, pruned by upper bounds (module docstring)."""
 
@@ -271,7 +292,7 @@ class _Search:
         self.n = len(points)
         self.refinements_left = np.inf if max_refinements is None else max_refinements
         self.exhausted = False  # the budget stopped the search before the bounds did
-        self.raster = _SlotRaster(slots, margin=REFINE_CAPS[0] * tolerance + 1.0)
+        self.raster = _slot_raster(slots, margin=REFINE_CAPS[0] * tolerance + 1.0)
         self.best_count = 0
         self.best_motion = (np.eye(2), np.zeros(2))
 

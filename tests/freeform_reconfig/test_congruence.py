@@ -375,3 +375,29 @@ def test_a_refinement_budget_gives_a_flagged_lower_bound():
     assert congruence(start, target, max_refinements=10**9).congruence == exact.congruence
     with pytest.raises(ValueError, match="max_refinements"):
         congruence(start, target, max_refinements=0)
+
+
+def test_a_cached_target_raster_gives_the_cold_search_result():
+    """Rasters are shared between calls with the same target (`metrics._slot_raster`): a
+    warm call, after other targets and after the caller changed its array, scores as a cold
+    one does, motion and assignment included."""
+    from freeform_reconfig import metrics
+
+    rng = np.random.default_rng(5)
+    pairs = (
+        [c.positions for c in library.random_pair(12, rng)],
+        [c.positions for c in library.random_pair(12, rng)],
+    )
+    cold = []
+    for start, target in pairs:
+        metrics._RASTER_CACHE.clear()
+        cold.append(congruence(start, target))
+    for (start, target), expected in zip(pairs * 2, cold * 2, strict=True):
+        given = target.copy()
+        warm = congruence(start, given)
+        given += 100.0  # the cached raster holds its own copy
+        assert warm.congruence == expected.congruence
+        np.testing.assert_array_equal(warm.rotation, expected.rotation)
+        np.testing.assert_array_equal(warm.translation, expected.translation)
+        np.testing.assert_array_equal(warm.assignment, expected.assignment)
+    assert 1 <= len(metrics._RASTER_CACHE) <= metrics._RASTER_CACHE_SIZE
