@@ -583,6 +583,14 @@ def learning_curve(frame) -> list[dict[str, float]]:
     return rows
 
 
+def _portable_env_kwargs(env_kwargs: dict) -> dict:
+    """Env kwargs with a pairs file named by its content, not by the path it was reached by
+    (the same comparison file given by another path keeps its cached floors)."""
+    if env_kwargs.get("pairs_file") is None:
+        return env_kwargs
+    return env_kwargs | {"pairs_file": _fingerprint(Path(env_kwargs["pairs_file"]).read_text())}
+
+
 def floor_results(comparison: Comparison, sets: dict[str, list[Task]], out_dir: Path) -> dict:
     """Each floor's summary on each evaluation set (the same episodes as the policies'),
     cached in ``floors.json`` for the same settings."""
@@ -598,7 +606,10 @@ def floor_results(comparison: Comparison, sets: dict[str, list[Task]], out_dir: 
         {
             "floors": spec.floors,
             "env_config": comparison.env_config,
-            "sets": {name: [t.env_kwargs for t in tasks] for name, tasks in sets.items()},
+            "sets": {
+                name: [_portable_env_kwargs(t.env_kwargs) for t in tasks]
+                for name, tasks in sets.items()
+            },
             "episodes": spec.evaluation_episodes,
             "seed": spec.evaluation_seed,
         }

@@ -258,3 +258,23 @@ def test_a_held_out_pair_named_as_a_training_pair_is_refused(tmp_path, capsys):
     exit_code, _, error = run(capsys, "compare", file, "--dry-run")
     assert exit_code == EXIT_USAGE
     assert "tiny.yaml:7: held_out_pairs_file: pair 'line_to_L' is a training pair" in error
+
+
+def test_the_floors_cache_names_a_pairs_file_by_its_content(tmp_path):
+    """The same held-out file reached by another path keeps the cached floors; another
+    content does not."""
+    (tmp_path / "sub").mkdir()
+    path = tmp_path / "held_out.yaml"
+    path.write_text(HELD_OUT)
+    kwargs = {"pairs_file": str(path), "pair": "L_to_line", "num_modules": 12}
+    other_spelling = kwargs | {"pairs_file": str(tmp_path / "sub" / ".." / "held_out.yaml")}
+    assert comparison._portable_env_kwargs(kwargs) == comparison._portable_env_kwargs(
+        other_spelling
+    )
+    assert comparison._portable_env_kwargs(kwargs)["pair"] == "L_to_line"
+    changed = tmp_path / "changed.yaml"
+    changed.write_text(HELD_OUT.replace("[11, 0]", "[10, 1]"))
+    assert comparison._portable_env_kwargs(kwargs) != comparison._portable_env_kwargs(
+        kwargs | {"pairs_file": str(changed)}
+    )
+    assert comparison._portable_env_kwargs({"pair": "line_to_L"}) == {"pair": "line_to_L"}
