@@ -32,6 +32,7 @@ from ray.rllib.utils.annotations import override
 
 import freeform_reconfig
 from rllib_altruism.connectors.columns import INFO_NEIGHBOURS
+from rllib_altruism.garbage_collection import fewer_collections
 
 ENV_NAME = freeform_reconfig.ENV_NAME
 
@@ -140,6 +141,13 @@ class SlotEnvRunner(SingleAgentEnvRunner):
             self.config.num_envs_per_env_runner = worlds
         if isinstance(self.env, DictInfoToList):
             self.env = SlotInfoList(self.env.env)
+
+    @override(SingleAgentEnvRunner)
+    def sample(self, *args, **kwargs):
+        # every slot's info dict and episode item per step: fewer collector passes over
+        # them (`rllib_altruism.garbage_collection`)
+        with fewer_collections():
+            return super().sample(*args, **kwargs)
 
     @override(SingleAgentEnvRunner)
     def _make_on_episode_callback(self, which: str, idx: int, episodes) -> None:

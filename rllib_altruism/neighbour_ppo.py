@@ -69,6 +69,7 @@ from rllib_altruism.connectors.neighbour_advantages import (
     SIGNAL_MEAN_FIELD,
 )
 from rllib_altruism.env import SlotEnvRunner
+from rllib_altruism.garbage_collection import fewer_collections
 from rllib_altruism.mixing import MIXES
 from rllib_altruism.rl_module import (
     DEFAULT_NUM_ROBOTS,
@@ -492,6 +493,14 @@ class NeighbourPPO(PPO):
     @override(PPO)
     def get_default_config(cls) -> AlgorithmConfig:
         return NeighbourPPOConfig()
+
+    @override(PPO)
+    def training_step(self) -> None:
+        # Receiving the sampled episodes and batching them allocates hundreds of thousands
+        # of small objects; the collector's default passes over them cost more than the
+        # batching (`rllib_altruism.garbage_collection`).
+        with fewer_collections():
+            return super().training_step()
 
     @override(PPO)
     def restore_from_path(self, path, *args, component=None, **kwargs) -> None:
