@@ -143,6 +143,9 @@ def plot(runs: list[dict], path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
+
+    thousands = FuncFormatter(lambda x, _: f"{x / 1000:g}k")
 
     learning_rates = sorted({r["meta_lr"] for r in runs})
     first_seed = min(r["seed"] for r in runs)
@@ -160,6 +163,7 @@ def plot(runs: list[dict], path: Path) -> None:
             for robot in range(alphas.shape[1]):
                 ax.plot(steps, alphas[:, robot], color=plt.cm.tab20(robot % 20), linewidth=0.9)
         ax.set_ylim(*DEFAULT_ALPHA_BOUNDS)
+        ax.xaxis.set_major_formatter(thousands)
         ax.set_title(
             f"meta_lr {meta_lr:g}" + (" (no meta step)" if meta_lr == 0 else ""), fontsize=9
         )
@@ -174,6 +178,7 @@ def plot(runs: list[dict], path: Path) -> None:
                 label=f"seed {run['seed']}",
             )
         ax.set_ylim(0.4, 1.0)
+        ax.xaxis.set_major_formatter(thousands)
         ax.set_xlabel("world steps")
         ax.set_ylabel("congruence")
         ax.legend(fontsize=7)
