@@ -399,6 +399,14 @@ def trial_path(out_dir: Path, trial: TrialSpec) -> Path:
     return out_dir / "trials" / trial.label / f"seed_{trial.seed}.json"
 
 
+def _interrupted(out_dir: Path, trial: TrialSpec) -> bool:
+    """Whether the trial's Tune folder holds a run of it to continue: its stamp (see
+    `run_trial`) names the trial's training (or, as the first version wrote, its full
+    fingerprint)."""
+    stamp = out_dir / "tune" / trial.experiment.name / TRIAL_FINGERPRINT_FILE
+    return stamp.is_file() and stamp.read_text() in (trial.training_fingerprint, trial.fingerprint)
+
+
 def plan(
     comparison: Comparison,
     *,
@@ -433,8 +441,8 @@ def plan(
             f"{folder}: holds {len(saved)} finished trial(s) of a comparison; --resume keeps "
             "them and runs the rest, --restart runs all again"
         )
-    if resume and not saved:
-        raise EvaluationError(f"{folder}: --resume, but it holds no finished trial")
+    if resume and not saved and not any(_interrupted(folder, t) for t in comparison.trials):
+        raise EvaluationError(f"{folder}: --resume, but it holds no finished or interrupted trial")
     finished = {}
     if resume:
         for name, (trial, record) in saved.items():
@@ -458,7 +466,7 @@ def plan(
 
 def run(plan: Plan, *, num_cpus: int | None = None) -> int:
     """Trains and evaluates the plan's trials, then writes the results; returns the exit code
-    (0, or 1 if a trial failed)."""
+    (0; 1 if a trial failed; `EXIT_INTERRUPTED` if one was interrupted, which ends the run)."""
     import ray
 
     from rllib_altruism.cli import start_local_ray
@@ -475,7 +483,12 @@ def run(plan: Plan, *, num_cpus: int | None = None) -> int:
         start_local_ray(num_cpus=num_cpus)
     try:
         for trial in plan.to_run:
-            record = run_trial(trial, comparison, sets, out_dir)
+            try:
+                record = run_trial(trial, comparison, sets, out_dir)
+            except TrialInterrupted as interrupted:
+                print(interrupted)
+                exit_code = EXIT_INTERRUPTED
+                break  # the user stopped the comparison: write what is finished, stop
             if record is None:
                 exit_code = 1
                 continue
@@ -492,6 +505,14 @@ def run(plan: Plan, *, num_cpus: int | None = None) -> int:
     return exit_code
 
 
+# The shell's code for a run stopped by Ctrl-C (128 + SIGINT).
+EXIT_INTERRUPTED = 130
+
+
+class TrialInterrupted(Exception):
+    """A trial's Tune run returned before its budget without an error: it was interrupted."""
+
+
 def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> dict | None:
     """Trains one trial through Tune, evaluates its last checkpoint and saves the record.
 
@@ -505,12 +526,7 @@ def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> 
     experiment = dataclasses.replace(trial.experiment, storage_path=str(out_dir / "tune"))
     experiment_path = Path(experiment.storage_path) / experiment.name
     stamp = experiment_path / TRIAL_FINGERPRINT_FILE
-    # (A stamp of the full fingerprint, as the first version wrote, answers too.)
-    resume = (
-        stamp.is_file()
-        and stamp.read_text() in (trial.training_fingerprint, trial.fingerprint)
-        and not_resumable_fault(experiment) is None
-    )
+    resume = _interrupted(out_dir, trial) and not_resumable_fault(experiment) is None
     how = "continuing its interrupted training" if resume else "training"
     print(f"\n== {trial.name}: {how} ({comparison.spec.env_steps} env steps)")
     started = time.perf_counter()
@@ -527,6 +543,12 @@ def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> 
     if result.error is not None or result.checkpoint is None:
         print(f"{trial.name}: FAILED: {_first_line(result.error or 'no checkpoint')}")
         return None
+    trained = float((result.metrics or {}).get(NUM_WORLD_STEPS_SAMPLED_LIFETIME, 0.0))
+    if trained < comparison.spec.env_steps:  # Tune returns early when interrupted (Ctrl-C)
+        raise TrialInterrupted(
+            f"{trial.name}: interrupted at {trained:.0f} of {comparison.spec.env_steps} env "
+            "steps, not evaluated; rerun with --resume to continue it from its last checkpoint"
+        )
     curve = learning_curve(result.metrics_dataframe)
     print(f"== {trial.name}: evaluating {result.checkpoint.path}")
     try:

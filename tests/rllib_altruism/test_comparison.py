@@ -2,6 +2,7 @@
 resumed without retraining the finished trials, the results written; every bad key of a
 comparison file is one line naming file, line and key, exit code 2."""
 
+import dataclasses
 import json
 import textwrap
 
@@ -175,7 +176,8 @@ def test_a_trained_but_unevaluated_trial_is_evaluated_not_retrained(
 def test_resume_with_nothing_to_resume_is_refused(tmp_path, capsys):
     exit_code, _, error = run(capsys, "compare", write(tmp_path), "--out-dir", tmp_path / "r",
                               "--resume")  # fmt: skip
-    assert exit_code == EXIT_USAGE and "--resume, but it holds no finished trial" in error
+    assert exit_code == EXIT_USAGE
+    assert "--resume, but it holds no finished or interrupted trial" in error
 
 
 def test_dry_run_lists_the_trials(tmp_path, capsys):
@@ -278,3 +280,34 @@ def test_the_floors_cache_names_a_pairs_file_by_its_content(tmp_path):
         kwargs | {"pairs_file": str(changed)}
     )
     assert comparison._portable_env_kwargs({"pair": "line_to_L"}) == {"pair": "line_to_L"}
+
+
+def test_an_interrupted_trial_is_not_evaluated_and_resume_takes_it_up(
+    ray_session, tmp_path, capsys, monkeypatch
+):
+    """Tune returns normally when a run is interrupted (Ctrl-C): the trial stopped short of
+    its budget must not be evaluated and saved as if finished, and --resume must take it up
+    although no trial finished. (Here the interruption is a stop after one iteration, which
+    Tune keeps with the run; that Tune continues a truly interrupted run from its last
+    checkpoint is `test_resume.py`'s subject.)"""
+    from rllib_altruism import cli
+
+    file = write(tmp_path, TINY.replace("env_steps: 30", "env_steps: 60"))
+    out = tmp_path / "results"
+    real_run_experiment = cli.run_experiment
+
+    def stopped_after_one_iteration(experiment, **kwargs):
+        return real_run_experiment(
+            dataclasses.replace(experiment, stop={"training_iteration": 1}), **kwargs
+        )
+
+    monkeypatch.setattr(cli, "run_experiment", stopped_after_one_iteration)
+    exit_code, printed, _ = run(capsys, "compare", file, "--out-dir", out)
+    assert exit_code == comparison.EXIT_INTERRUPTED
+    assert "IPPO_seed0: interrupted at 30 of 60 env steps, not evaluated" in printed
+    assert "IPPO_seed1" not in printed.split("interrupted at")[1]  # the run stopped there
+    assert not (out / "trials").exists()
+
+    exit_code, printed, error = run(capsys, "compare", file, "--out-dir", out, "--resume")
+    assert "IPPO_seed0: continuing its interrupted training" in printed, error
+    assert exit_code == comparison.EXIT_INTERRUPTED and not (out / "trials").exists()
