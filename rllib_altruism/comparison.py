@@ -859,8 +859,7 @@ def plot_results(results: dict, out_dir: Path) -> None:
     bars(left, CONGRUENCE, "mean congruence (95% CI over seeds)")
     left.set_ylim(0, 1.05)
     bars(right, CONFLICT_RATE, "conflict rate (95% CI over seeds)")
-    right.legend(fontsize=8, loc="upper right")
-    figure.tight_layout()
+    _legend_below(figure, right)
     figure.savefig(out_dir / "figure1.png", dpi=110)
     plt.close(figure)
 
@@ -868,8 +867,7 @@ def plot_results(results: dict, out_dir: Path) -> None:
     figure, axes = plt.subplots(1, len(kinds), figsize=(4 * len(kinds), 3.8), squeeze=False)
     for axis, kind in zip(axes[0], kinds, strict=True):
         bars(axis, f"{kind}_count", f"{kind}s per episode")
-    axes[0][-1].legend(fontsize=8)
-    figure.tight_layout()
+    _legend_below(figure, axes[0][-1])
     figure.savefig(out_dir / "conflicts_per_kind.png", dpi=110)
     plt.close(figure)
 
@@ -900,6 +898,13 @@ def plot_results(results: dict, out_dir: Path) -> None:
     figure.tight_layout()
     figure.savefig(out_dir / "learning_curves.png", dpi=110)
     plt.close(figure)
+
+
+def _legend_below(figure, axis) -> None:
+    """The axis's legend in one row under the figure's panels (over them it hides bars)."""
+    handles, labels = axis.get_legend_handles_labels()
+    figure.legend(handles, labels, loc="lower center", ncol=len(handles), fontsize=8)
+    figure.tight_layout(rect=(0, 0.08, 1, 1))
 
 
 def mean_curve(curves: dict[str, list[dict]]):
