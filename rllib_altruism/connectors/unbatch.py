@@ -40,10 +40,11 @@ from ray.rllib.core.columns import Columns
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.spaces.space_utils import clip_action, unsquash_action
 
+from rllib_altruism.connectors.observation_batch import MAP_STRUCTURE_KEY
+
 # shared_data: the batch's rows are the EnvRunner's episodes in order, as arrays
 ROWS_ARE_EPISODES_KEY = "rllib_altruism_rows_are_episodes"
-# RLlib's shared-data keys: each row's episode id, and whether a time rank was added
-MAP_STRUCTURE_KEY = "memorized_map_structure"
+# RLlib's shared-data key: whether a time rank was added (stateful modules)
 TIME_RANK_KEY = "_added_single_ts_time_rank"
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import pytest
 import ray.rllib.env.single_agent_env_runner as rllib_runner_module
 from ray.rllib.callbacks.callbacks import RLlibCallback
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
@@ -77,7 +76,6 @@ def test_a_callback_function_for_it_is_called():
     assert sorted(set(steps)) == list(range(24))
 
 
-@pytest.mark.parametrize("callback", [RLlibCallback, NeighbourPPOMetricsCallback])
-def test_the_library_callbacks_leave_it_undefined(callback):
-    # our metrics callback must not define it, or the skip above never happens
-    assert callback.on_episode_step is RLlibCallback.on_episode_step
+def test_our_metrics_callback_leaves_it_undefined():
+    # if it defined one, the skip above would never happen
+    assert NeighbourPPOMetricsCallback.on_episode_step is RLlibCallback.on_episode_step
