@@ -779,8 +779,14 @@ def markdown_table(results: dict) -> str:
             f"**Partial: {planned - len(missing)} of {planned} trials finished**; missing: "
             f"{', '.join(missing)}. Rows average over the seeds each algorithm has so far.",
         ]
-    if results.get("command"):
-        lines += ["", f"Command: `{results['command']}`"]
+    # The command that trains and evaluates every trial, whichever run wrote this report (a
+    # `--report` run only re-reads the trials).
+    lines += [
+        "",
+        f"Command: `rllib-altruism compare {Path(results['source']).name}` (`--resume` "
+        "continues an interrupted run)"
+        + (f"; this report: `{results['command']}`." if results.get("command") else "."),
+    ]
     if results.get("seconds_this_run") is not None:
         trained = sum(
             sum(a["train_seconds"]) for a in results["algorithms"].values()

@@ -95,6 +95,8 @@ def test_an_interrupted_comparison_resumes_without_the_finished_trials(
         "**Partial: 2 of 3 trials finished**; missing: IPPO_seed2"
         in (out / "comparison.md").read_text()
     )
+    # The report names the command that trains the trials, not only the one that re-read them.
+    assert f"Command: `rllib-altruism compare {file.name}`" in (out / "comparison.md").read_text()
 
     exit_code, printed, _ = run(capsys, "compare", file, "--out-dir", out, "--resume")
     assert exit_code == EXIT_OK
