@@ -707,6 +707,10 @@ def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) ->
         name: {set_name: summary[_overall_summary(summary)] for set_name, summary in sets.items()}
         for name, sets in floors.items()
     }
+    per_pair = {
+        set_name: per_pair_congruence(spec.algorithms, records, floors, set_name)
+        for set_name in PER_PAIR_SETS
+    }
     planned = [trial.name for trial in comparison.trials]
     return {
         "comparison": comparison.name,
@@ -717,8 +721,63 @@ def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) ->
         "training_modules": comparison.training_modules,
         "algorithms": algorithms,
         "floors": floor_sets,
+        "per_pair": {name: pairs for name, pairs in per_pair.items() if pairs["pairs"]},
         "trials": {name: _without_episodes(record) for name, record in records.items()},
     }
+
+
+# The evaluation sets of named 12-module pairs, scored pair by pair too (the N=16 and N=24 sets
+# draw fresh random pairs, whose names say nothing).
+PER_PAIR_SETS = (TRAINING_SET, HELD_OUT_SET)
+
+
+def per_pair_congruence(labels, records: dict[str, dict], floors: dict, set_name: str) -> dict:
+    """Mean congruence on each pair of an evaluation set: per algorithm the mean over seeds of
+    each trial's mean on that pair, ± 95% CI over seeds; per floor its mean over episodes.
+    Which pairs an algorithm wins matters where the set's overall means overlap."""
+    pairs: list[str] = []
+    for record in records.values():
+        for task in record["evaluations"].get(set_name, {}).get("summary", {}):
+            if task != "all" and task not in pairs:
+                pairs.append(task)
+    algorithms = {}
+    for label in labels:
+        summaries = [
+            r["evaluations"][set_name]["summary"]
+            for r in records.values()
+            if r["label"] == label and set_name in r["evaluations"]
+        ]
+        algorithms[label] = {}
+        for task in pairs:
+            values = [s[task][CONGRUENCE]["mean"] for s in summaries if task in s]
+            mean, half_width = mean_and_ci(values) if values else (float("nan"), float("nan"))
+            algorithms[label][task] = {"mean": mean, "ci95": half_width, "per_seed": values}
+    floor_means = {
+        name: {
+            task: sets[set_name][task][CONGRUENCE]["mean"]
+            for task in pairs
+            if task in sets.get(set_name, {})
+        }
+        for name, sets in floors.items()
+    }
+    return {"pairs": pairs, "algorithms": algorithms, "floors": floor_means}
+
+
+def pairs_won(per_pair: dict) -> dict[str, int]:
+    """How many of the set's pairs each algorithm has the highest mean congruence on (ties
+    count for each algorithm tied)."""
+    won = {label: 0 for label in per_pair["algorithms"]}
+    for task in per_pair["pairs"]:
+        means = {
+            label: cells[task]["mean"]
+            for label, cells in per_pair["algorithms"].items()
+            if cells[task]["mean"] == cells[task]["mean"]  # not NaN
+        }
+        if means:
+            best = max(means.values())
+            for label, mean in means.items():
+                won[label] += mean == best
+    return won
 
 
 def _overall(trial: dict, set_name: str) -> str:
@@ -809,6 +868,27 @@ def markdown_table(results: dict) -> str:
         for name, floor in results["floors"].items():
             cells = [_cell(floor.get(set_name, {}).get(metric)) for set_name in set_names]
             lines.append(f"| *{name} floor* | " + " | ".join(cells) + " |")
+    for set_name, per_pair in results.get("per_pair", {}).items():
+        labels, floor_names = list(per_pair["algorithms"]), list(per_pair["floors"])
+        won = pairs_won(per_pair)
+        lines += [
+            "",
+            f"## Mean congruence per pair ({set_name} pairs)",
+            "",
+            "Highest mean on how many pairs: "
+            + ", ".join(f"{label} {won[label]}" for label in labels)
+            + f" of {len(per_pair['pairs'])}.",
+            "",
+            "| pair | " + " | ".join(labels + [f"*{n} floor*" for n in floor_names]) + " |",
+            "|---" * (len(labels) + len(floor_names) + 1) + "|",
+        ]
+        for task in per_pair["pairs"]:
+            cells = [_cell(per_pair["algorithms"][label][task]) for label in labels]
+            cells += [
+                f"{per_pair['floors'][n][task]:.3f}" if task in per_pair["floors"][n] else "–"
+                for n in floor_names
+            ]
+            lines.append(f"| {task} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -831,7 +911,8 @@ FLOOR_STYLES = {"hold_still": ":", "random": "--", "scripted": "-", "greedy": "-
 
 
 def plot_results(results: dict, out_dir: Path) -> None:
-    """figure1.png, conflicts_per_kind.png, reconfiguration_time.png, learning_curves.png."""
+    """figure1.png, conflicts_per_kind.png, reconfiguration_time.png, per_pair.png (if there
+    are named pairs), learning_curves.png."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -884,6 +965,17 @@ def plot_results(results: dict, out_dir: Path) -> None:
     figure.savefig(out_dir / "reconfiguration_time.png", dpi=110)
     plt.close(figure)
 
+    per_pair_sets = results.get("per_pair", {})
+    if per_pair_sets:
+        figure, axes = plt.subplots(len(per_pair_sets), 1, figsize=(11, 3.6 * len(per_pair_sets)),
+                                    squeeze=False)  # fmt: skip
+        for axis, (set_name, per_pair) in zip(axes[:, 0], per_pair_sets.items(), strict=True):
+            _per_pair_bars(axis, per_pair, f"mean congruence per {set_name} pair "
+                           "(95% CI over seeds)")  # fmt: skip
+        _legend_below(figure, axes[0][0])
+        figure.savefig(out_dir / "per_pair.png", dpi=110)
+        plt.close(figure)
+
     figure, axis = plt.subplots(figsize=(7, 4.2))
     for label in labels:
         grid, mean, half_width = mean_curve(results["algorithms"][label]["curves"])
@@ -904,6 +996,27 @@ def plot_results(results: dict, out_dir: Path) -> None:
     figure.tight_layout()
     figure.savefig(out_dir / "learning_curves.png", dpi=110)
     plt.close(figure)
+
+
+def _per_pair_bars(axis, per_pair: dict, title: str) -> None:
+    """Grouped bars, one group per pair, with each floor's level on that pair as a line."""
+    labels, tasks = list(per_pair["algorithms"]), per_pair["pairs"]
+    width = 0.8 / max(len(labels), 1)
+    x = np.arange(len(tasks))
+    for k, label in enumerate(labels):
+        cells = per_pair["algorithms"][label]
+        axis.bar(x + (k - (len(labels) - 1) / 2) * width, [cells[t]["mean"] for t in tasks],
+                 width, yerr=[cells[t]["ci95"] for t in tasks], capsize=2,
+                 label=label)  # fmt: skip
+    for name, levels in per_pair["floors"].items():
+        for i, task in enumerate(tasks):
+            if task in levels:
+                axis.hlines(levels[task], i - 0.45, i + 0.45, colors="0.3",
+                            linestyles=FLOOR_STYLES.get(name, "-"),
+                            label=f"{name} floor" if i == 0 else None)  # fmt: skip
+    axis.set_xticks(x, [task.rsplit("@", 1)[0] for task in tasks], fontsize=8)
+    axis.set_ylim(0, 1.05)
+    axis.set_title(title)
 
 
 def _legend_below(figure, axis) -> None:

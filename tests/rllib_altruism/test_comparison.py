@@ -112,10 +112,13 @@ def test_an_interrupted_comparison_resumes_without_the_finished_trials(
     assert set(results["floors"]["hold_still"]) == {"training", "held_out", "N=16"}
     assert all(curve and curve[-1]["env_steps"] >= 30 for curve in ippo["curves"].values())
     for name in ("comparison.md", "figure1.png", "conflicts_per_kind.png",
-                 "reconfiguration_time.png", "learning_curves.png"):  # fmt: skip
+                 "reconfiguration_time.png", "per_pair.png", "learning_curves.png"):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
     assert "| IPPO |" in (out / "comparison.md").read_text()
     assert "Partial" not in (out / "comparison.md").read_text()
+    assert results["per_pair"]["training"]["pairs"] == ["line_to_L@12"]
+    assert results["per_pair"]["held_out"]["pairs"] == ["L_to_line@12"]
+    assert "| L_to_line@12 | " in (out / "comparison.md").read_text()
 
     # Everything finished: a resumed run trains nothing.
     trained.clear()
@@ -313,3 +316,34 @@ def test_an_interrupted_trial_is_not_evaluated_and_resume_takes_it_up(
     exit_code, printed, error = run(capsys, "compare", file, "--out-dir", out, "--resume")
     assert "IPPO_seed0: continuing its interrupted training" in printed, error
     assert exit_code == comparison.EXIT_INTERRUPTED and not (out / "trials").exists()
+
+
+def _trial(label, seed, congruence_by_pair):
+    summary = {pair: {"congruence": {"mean": value, "ci95": 0.0}}
+               for pair, value in congruence_by_pair.items()}  # fmt: skip
+    return {"label": label, "seed": seed, "evaluations": {"training": {"summary": summary}}}
+
+
+def test_per_pair_congruence_is_the_mean_over_seeds_of_each_trials_pair_mean():
+    # Binary fractions, so that ties are exact.
+    records = {
+        "A_seed0": _trial("A", 0, {"p@12": 0.5, "q@12": 1.0, "all": 0.75}),
+        "A_seed1": _trial("A", 1, {"p@12": 0.75, "q@12": 0.5, "all": 0.625}),
+        "B_seed0": _trial("B", 0, {"p@12": 0.625, "q@12": 0.75, "all": 0.6875}),
+        "B_seed1": _trial("B", 1, {"p@12": 0.625, "all": 0.625}),  # no q: one seed has it
+    }
+    floors = {"hold_still": {"training": {"p@12": {"congruence": {"mean": 0.25}},
+                                          "all": {"congruence": {"mean": 0.3}}}}}  # fmt: skip
+    per_pair = comparison.per_pair_congruence(["A", "B"], records, floors, "training")
+
+    assert per_pair["pairs"] == ["p@12", "q@12"]  # the overall row is not a pair
+    a_p, b_q = per_pair["algorithms"]["A"]["p@12"], per_pair["algorithms"]["B"]["q@12"]
+    assert a_p["mean"] == 0.625 and a_p["per_seed"] == [0.5, 0.75]
+    assert a_p["ci95"] == pytest.approx(comparison.mean_and_ci([0.5, 0.75])[1])
+    assert b_q["mean"] == 0.75 and b_q["per_seed"] == [0.75]
+    assert per_pair["floors"] == {"hold_still": {"p@12": 0.25}}
+    # A and B tie on both pairs (p: 0.625 each, q: 0.75 each); a tie counts for each.
+    assert comparison.pairs_won(per_pair) == {"A": 2, "B": 2}
+    records["A_seed1"] = _trial("A", 1, {"p@12": 1.0, "q@12": 1.0, "all": 1.0})
+    per_pair = comparison.per_pair_congruence(["A", "B"], records, floors, "training")
+    assert comparison.pairs_won(per_pair) == {"A": 2, "B": 0}
