@@ -35,6 +35,7 @@ from typing import Any, Literal
 
 import numpy as np
 from pydantic import ConfigDict, Field, field_validator
+from scipy.ndimage import uniform_filter1d
 
 import freeform_reconfig
 from rllib_altruism.callbacks import (
@@ -77,6 +78,10 @@ _CURVE_COLUMNS = {
 }
 # Points of the mean learning curve (the trials' curves interpolated onto one grid).
 CURVE_POINTS = 50
+# Iterations in the centred moving average that smooths each trial's curve before the seeds are
+# averaged: one iteration's episodes are few (4000 world steps, 20-40 episodes over seven pairs),
+# so its mean jumps by 0.1 from one iteration to the next.
+CURVE_SMOOTHING = 5
 TRIAL_FORMAT = 1  # version of the trial JSON; a trial of another version is run again
 # In a trial's Tune folder: the fingerprint of the trial it trains (see `run_trial`).
 TRIAL_FINGERPRINT_FILE = "comparison_trial_fingerprint.txt"
@@ -990,7 +995,7 @@ def plot_results(results: dict, out_dir: Path) -> None:
             axis.axhline(level, color="0.3", linestyle=FLOOR_STYLES.get(name, "-"),
                          label=f"{name} floor (training pairs)")  # fmt: skip
     axis.set_xlabel("env steps (world steps)")
-    axis.set_ylabel("mean congruence of the iteration's episodes")
+    axis.set_ylabel(f"mean congruence of the episodes\n(moving average, {CURVE_SMOOTHING} iterations)")
     axis.set_ylim(0, 1.05)
     axis.legend(fontsize=8)
     figure.tight_layout()
@@ -1027,14 +1032,17 @@ def _legend_below(figure, axis) -> None:
 
 
 def mean_curve(curves: dict[str, list[dict]]):
-    """The seeds' congruence curves on one grid of env steps (up to the shortest curve's
-    end): (grid, mean, 95% CI half-width over seeds), or (None, None, None)."""
+    """The seeds' congruence curves, each smoothed over `CURVE_SMOOTHING` iterations, on one
+    grid of env steps (up to the shortest curve's end): (grid, mean, 95% CI half-width over
+    seeds), or (None, None, None)."""
     usable = []
     for points in curves.values():
         pairs = [(p["env_steps"], p[CONGRUENCE]) for p in points
                  if p.get("env_steps") is not None and p.get(CONGRUENCE) is not None]  # fmt: skip
         if pairs:
-            usable.append(np.array(pairs, dtype=float))
+            curve = np.array(pairs, dtype=float)
+            curve[:, 1] = uniform_filter1d(curve[:, 1], size=CURVE_SMOOTHING, mode="nearest")
+            usable.append(curve)
     if not usable:
         return None, None, None
     end = min(curve[-1, 0] for curve in usable)

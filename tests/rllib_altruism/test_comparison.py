@@ -6,6 +6,7 @@ import dataclasses
 import json
 import textwrap
 
+import numpy as np
 import pytest
 
 from rllib_altruism import comparison
@@ -347,3 +348,21 @@ def test_per_pair_congruence_is_the_mean_over_seeds_of_each_trials_pair_mean():
     records["A_seed1"] = _trial("A", 1, {"p@12": 1.0, "q@12": 1.0, "all": 1.0})
     per_pair = comparison.per_pair_congruence(["A", "B"], records, floors, "training")
     assert comparison.pairs_won(per_pair) == {"A": 2, "B": 0}
+
+
+def test_learning_curves_are_smoothed_per_trial_then_averaged_over_seeds():
+    steps = [1000 * (i + 1) for i in range(20)]
+    jumpy = [{"env_steps": x, "congruence": float(i % 2)} for i, x in enumerate(steps)]
+    flat = [{"env_steps": x, "congruence": 0.75} for x in steps]
+    grid, mean, half_width = comparison.mean_curve({"0": jumpy, "1": flat})
+
+    assert grid[0] == 1000 and grid[-1] == 20000
+    # The moving average of 0, 1, 0, 1, ... is within one window's imbalance of 0.5.
+    edge = 1000 * comparison.CURVE_SMOOTHING
+    interior = (grid > edge) & (grid < 20000 - edge)
+    jumpy_smoothed = 2 * mean[interior] - 0.75
+    assert np.all(np.abs(jumpy_smoothed - 0.5) <= 1 / comparison.CURVE_SMOOTHING + 1e-9)
+    # A flat curve stays flat: smoothing moves no level.
+    _, flat_mean, flat_width = comparison.mean_curve({"0": flat, "1": flat})
+    assert np.allclose(flat_mean, 0.75) and np.allclose(flat_width, 0.0)
+    assert comparison.mean_curve({"0": []}) == (None, None, None)
