@@ -45,6 +45,7 @@ from rllib_altruism.callbacks import (
     SUCCESS,
 )
 from rllib_altruism.evaluation import (
+    CONFIDENCE,
     EPISODE_METRICS,
     EvaluationError,
     Task,
@@ -716,6 +717,21 @@ def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) ->
         set_name: per_pair_congruence(spec.algorithms, records, floors, set_name)
         for set_name in PER_PAIR_SETS
     }
+    reference, *others = list(spec.algorithms)
+    against_reference = {
+        label: {
+            set_name: {
+                metric: welch_difference(
+                    algorithms[reference]["sets"][set_name][metric]["per_seed"],
+                    sets[set_name][metric]["per_seed"],
+                )
+                for metric in (CONGRUENCE, CONFLICT_RATE)
+            }
+            for set_name in sets
+            if set_name in algorithms[reference]["sets"]
+        }
+        for label, sets in ((o, algorithms[o]["sets"]) for o in others)
+    }
     planned = [trial.name for trial in comparison.trials]
     return {
         "comparison": comparison.name,
@@ -727,7 +743,31 @@ def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) ->
         "algorithms": algorithms,
         "floors": floor_sets,
         "per_pair": {name: pairs for name, pairs in per_pair.items() if pairs["pairs"]},
+        "reference": reference,
+        "against_reference": against_reference,
         "trials": {name: _without_episodes(record) for name, record in records.items()},
+    }
+
+
+def welch_difference(reference: list[float], other: list[float]) -> dict:
+    """The reference's mean minus the other's over seeds, with the 95% CI of that difference
+    and the two-sided p-value of Welch's t-test (unequal variances); CI and p are NaN with
+    fewer than two seeds on a side or no spread on both."""
+    from scipy import stats
+
+    nan = float("nan")
+    if not reference or not other:
+        return {"difference": nan, "ci95_low": nan, "ci95_high": nan, "p_value": nan}
+    difference = float(np.mean(reference) - np.mean(other))
+    if min(len(reference), len(other)) < 2 or np.var(reference) + np.var(other) == 0:
+        return {"difference": difference, "ci95_low": nan, "ci95_high": nan, "p_value": nan}
+    test = stats.ttest_ind(reference, other, equal_var=False)
+    interval = test.confidence_interval(CONFIDENCE)
+    return {
+        "difference": difference,
+        "ci95_low": float(interval.low),
+        "ci95_high": float(interval.high),
+        "p_value": float(test.pvalue),
     }
 
 
@@ -873,6 +913,23 @@ def markdown_table(results: dict) -> str:
         for name, floor in results["floors"].items():
             cells = [_cell(floor.get(set_name, {}).get(metric)) for set_name in set_names]
             lines.append(f"| *{name} floor* | " + " | ".join(cells) + " |")
+    if results.get("against_reference"):
+        reference = results["reference"]
+        for metric, title in [(CONGRUENCE, "mean congruence"), (CONFLICT_RATE, "conflict rate")]:
+            lines += [
+                "",
+                f"## {reference} against each algorithm: {title}",
+                "",
+                f"{reference}'s mean minus the algorithm's, [95% CI of the difference], p of "
+                "Welch's t-test over seeds (two-sided; each cell on its own, no correction "
+                "for the number of cells).",
+                "",
+                "| | " + " | ".join(set_names) + " |",
+                "|---" * (len(set_names) + 1) + "|",
+            ]
+            for label, sets in results["against_reference"].items():
+                cells = [_difference_cell(sets.get(n, {}).get(metric)) for n in set_names]
+                lines.append(f"| {label} | " + " | ".join(cells) + " |")
     for set_name, per_pair in results.get("per_pair", {}).items():
         labels, floor_names = list(per_pair["algorithms"]), list(per_pair["floors"])
         won = pairs_won(per_pair)
@@ -904,6 +961,17 @@ def _cell(value: dict | None) -> str:
     if value["ci95"] != value["ci95"]:  # NaN: one seed, no interval
         return f"{value['mean']:.{digits}f} ± n/a"
     return f"{value['mean']:.{digits}f} ± {value['ci95']:.{digits}f}"
+
+
+def _difference_cell(value: dict | None) -> str:
+    if not value or value["difference"] != value["difference"]:
+        return "–"
+    if value["p_value"] != value["p_value"]:
+        return f"{value['difference']:+.3f} [n/a]"
+    return (
+        f"{value['difference']:+.3f} [{value['ci95_low']:+.3f}, {value['ci95_high']:+.3f}] "
+        f"p={value['p_value']:.2f}"
+    )
 
 
 def _set_names(results: dict) -> list[str]:

@@ -366,3 +366,57 @@ def test_learning_curves_are_smoothed_per_trial_then_averaged_over_seeds():
     _, flat_mean, flat_width = comparison.mean_curve({"0": flat, "1": flat})
     assert np.allclose(flat_mean, 0.75) and np.allclose(flat_width, 0.0)
     assert comparison.mean_curve({"0": []}) == (None, None, None)
+
+
+def test_welch_difference_matches_the_welch_satterthwaite_formulas():
+    from scipy import stats
+
+    reference, other = [0.78, 0.79, 0.785], [0.70, 0.76, 0.76]
+    got = comparison.welch_difference(reference, other)
+
+    a, b = np.array(reference), np.array(other)
+    va, vb = a.var(ddof=1) / len(a), b.var(ddof=1) / len(b)
+    dof = (va + vb) ** 2 / (va**2 / (len(a) - 1) + vb**2 / (len(b) - 1))
+    t = (a.mean() - b.mean()) / np.sqrt(va + vb)
+    half_width = stats.t.ppf(0.975, dof) * np.sqrt(va + vb)
+    assert got["difference"] == pytest.approx(a.mean() - b.mean())
+    assert got["ci95_low"] == pytest.approx(a.mean() - b.mean() - half_width)
+    assert got["ci95_high"] == pytest.approx(a.mean() - b.mean() + half_width)
+    assert got["p_value"] == pytest.approx(2 * stats.t.sf(abs(t), dof))
+    # Undefined where there is nothing to test: one seed, or no spread on either side.
+    one_seed = comparison.welch_difference(reference, [0.7])
+    assert one_seed["difference"] == pytest.approx(a.mean() - 0.7)
+    assert np.isnan(one_seed["p_value"]) and np.isnan(one_seed["ci95_low"])
+    assert np.isnan(comparison.welch_difference([0.5, 0.5], [0.25, 0.25])["p_value"])
+    assert np.isnan(comparison.welch_difference([], other)["difference"])
+
+
+def test_the_report_sets_the_first_algorithm_against_each_other(tmp_path):
+    file = write(tmp_path, TINY.replace("  IPPO: {}", "  AltruismPPO: {}\n  IPPO: {}"))
+    spec = comparison.load_comparison_file(file)
+
+    def record(label, seed, congruence):
+        summary = {"line_to_L@12": {m: {"mean": 0.5, "ci95": 0.0}
+                                    for m in comparison.AGGREGATED_METRICS}}  # fmt: skip
+        summary["line_to_L@12"]["congruence"]["mean"] = congruence
+        return {"label": label, "seed": seed, "train_seconds": 1.0, "curve": [],
+                "evaluations": {"training": {"summary": summary}}}  # fmt: skip
+
+    records = {
+        f"{label}_seed{seed}": record(label, seed, value)
+        for label, values in (("AltruismPPO", [0.75, 0.875, 1.0]), ("IPPO", [0.5, 0.5, 0.625]))
+        for seed, value in enumerate(values)
+    }
+    results = comparison.aggregate(spec, records, floors={})
+
+    assert results["reference"] == "AltruismPPO"
+    assert list(results["against_reference"]) == ["IPPO"]
+    cell = results["against_reference"]["IPPO"]["training"]
+    expected = comparison.welch_difference([0.75, 0.875, 1.0], [0.5, 0.5, 0.625])
+    assert cell["congruence"] == expected
+    assert cell["congruence"]["difference"] == pytest.approx(0.875 - 1.625 / 3)
+    assert np.isnan(cell["conflict_rate"]["p_value"])  # 0.5 on every seed of both: no test
+    table = comparison.markdown_table(results | {"seconds_this_run": None})
+    assert "## AltruismPPO against each algorithm: mean congruence" in table
+    assert f"| IPPO | +0.333 [{expected['ci95_low']:+.3f}, " in table
+    assert "| IPPO | +0.000 [n/a] |" in table
