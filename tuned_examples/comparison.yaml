@@ -11,8 +11,9 @@
 #   rllib-altruism compare tuned_examples/comparison.yaml --dry-run # check it, list the trials
 #
 # Results: benchmarks/results/comparison/ (comparison.md, comparison.json, *.png, trials/).
-# Budget: 500,000 world steps per trial (12 trials, ~10-15 min of training each on this
-# 2-core machine, plus evaluation); the table states it.
+# Budget: 500,000 world steps per trial; the table states it. On this 2-core machine, with two
+# trials at a time, a trial trained 26-56 min (435 min over the 12) and its evaluation took
+# about 20 min more.
 name: comparison
 out_dir: ../benchmarks/results/comparison   # relative to this file, as held_out_pairs_file
 algorithms:
