@@ -994,26 +994,23 @@ def plot_results(results: dict, out_dir: Path) -> None:
     set_names = _set_names(results)
     labels = list(results["algorithms"])
 
-    def bars(axes, metric: str, title: str) -> None:
-        width = 0.8 / max(len(labels), 1)
-        x = np.arange(len(set_names))
-        for k, label in enumerate(labels):
-            sets = results["algorithms"][label]["sets"]
-            means = [sets.get(n, {}).get(metric, {}).get("mean", np.nan) for n in set_names]
-            errors = [sets.get(n, {}).get(metric, {}).get("ci95", 0.0) for n in set_names]
-            axes.bar(x + (k - (len(labels) - 1) / 2) * width, means, width, yerr=errors,
-                     capsize=3, label=label)  # fmt: skip
-        for name, floor in results["floors"].items():
-            for i, set_name in enumerate(set_names):
-                level = floor.get(set_name, {}).get(metric, {}).get("mean")
-                if level is None:
-                    continue
-                axes.hlines(level, i - 0.45, i + 0.45, colors="0.3",
-                            linestyles=FLOOR_STYLES.get(name, "-"),
-                            label=f"{name} floor" if i == 0 else None)  # fmt: skip
-        axes.set_xticks(x, set_names)
-        axes.set_ylim(bottom=0)
-        axes.set_title(title)
+    def bars(axis, metric: str, title: str) -> None:
+        def cell(sets: dict, name: str, key: str, missing: float) -> float:
+            return sets.get(name, {}).get(metric, {}).get(key, missing)
+
+        series = {
+            label: [
+                (cell(a["sets"], n, "mean", np.nan), cell(a["sets"], n, "ci95", np.nan))
+                for n in set_names
+            ]
+            for label, a in results["algorithms"].items()
+        }
+        floor_levels = {
+            name: [cell(floor, n, "mean", None) for n in set_names]
+            for name, floor in results["floors"].items()
+        }
+        _grouped_bars(axis, set_names, series, floor_levels, title)
+        axis.set_ylim(bottom=0)
 
     figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2))
     bars(left, CONGRUENCE, "mean congruence (95% CI over seeds)")
@@ -1063,7 +1060,9 @@ def plot_results(results: dict, out_dir: Path) -> None:
             axis.axhline(level, color="0.3", linestyle=FLOOR_STYLES.get(name, "-"),
                          label=f"{name} floor (training pairs)")  # fmt: skip
     axis.set_xlabel("env steps (world steps)")
-    axis.set_ylabel(f"mean congruence of the episodes\n(moving average, {CURVE_SMOOTHING} iterations)")
+    axis.set_ylabel(
+        f"mean congruence of the episodes\n(moving average, {CURVE_SMOOTHING} iterations)"
+    )
     axis.set_ylim(0, 1.05)
     axis.legend(fontsize=8)
     figure.tight_layout()
@@ -1072,23 +1071,38 @@ def plot_results(results: dict, out_dir: Path) -> None:
 
 
 def _per_pair_bars(axis, per_pair: dict, title: str) -> None:
-    """Grouped bars, one group per pair, with each floor's level on that pair as a line."""
-    labels, tasks = list(per_pair["algorithms"]), per_pair["pairs"]
-    width = 0.8 / max(len(labels), 1)
-    x = np.arange(len(tasks))
-    for k, label in enumerate(labels):
-        cells = per_pair["algorithms"][label]
-        axis.bar(x + (k - (len(labels) - 1) / 2) * width, [cells[t]["mean"] for t in tasks],
-                 width, yerr=[cells[t]["ci95"] for t in tasks], capsize=2,
-                 label=label)  # fmt: skip
-    for name, levels in per_pair["floors"].items():
-        for i, task in enumerate(tasks):
-            if task in levels:
-                axis.hlines(levels[task], i - 0.45, i + 0.45, colors="0.3",
-                            linestyles=FLOOR_STYLES.get(name, "-"),
-                            label=f"{name} floor" if i == 0 else None)  # fmt: skip
-    axis.set_xticks(x, [task.rsplit("@", 1)[0] for task in tasks], fontsize=8)
+    tasks = per_pair["pairs"]
+    series = {
+        label: [(cells[t]["mean"], cells[t]["ci95"]) for t in tasks]
+        for label, cells in per_pair["algorithms"].items()
+    }
+    floor_levels = {
+        name: [levels.get(t) for t in tasks] for name, levels in per_pair["floors"].items()
+    }
+    _grouped_bars(axis, [t.rsplit("@", 1)[0] for t in tasks], series, floor_levels, title)
+    axis.tick_params(axis="x", labelsize=8)
     axis.set_ylim(0, 1.05)
+
+
+def _grouped_bars(axis, groups: list[str], series: dict, floor_levels: dict, title: str) -> None:
+    """One group of bars per entry of `groups`, one bar per algorithm (`series`: label ->
+    [(mean, 95% CI half-width)] per group; NaN draws nothing), each floor's level per group
+    as a short line (`floor_levels`: name -> [level or None] per group)."""
+    width = 0.8 / max(len(series), 1)
+    x = np.arange(len(groups))
+    for k, (label, cells) in enumerate(series.items()):
+        axis.bar(x + (k - (len(series) - 1) / 2) * width, [mean for mean, _ in cells], width,
+                 yerr=[half_width for _, half_width in cells], capsize=3, label=label)  # fmt: skip
+    for name, levels in floor_levels.items():
+        drawn = False
+        for i, level in enumerate(levels):
+            if level is None:
+                continue
+            axis.hlines(level, i - 0.45, i + 0.45, colors="0.3",
+                        linestyles=FLOOR_STYLES.get(name, "-"),
+                        label=None if drawn else f"{name} floor")  # fmt: skip
+            drawn = True
+    axis.set_xticks(x, groups)
     axis.set_title(title)
 
 
