@@ -9,10 +9,12 @@ evaluates it decentralised (`rllib_altruism.evaluation`) on the evaluation sets:
 ``N=<n>`` (random pairs of each other module count). The floors (hold-still, random, scripted)
 run on the same episodes. Every finished trial is written at once to
 ``<out_dir>/trials/<algorithm>/seed_<s>.json``; ``--resume`` keeps those and runs the rest.
-At the end it writes ``comparison.json`` (every number), ``comparison.md`` (the table) and the
-plots (``figure1.png``: mean congruence and conflict rate, bars with 95% CIs over seeds;
-``conflicts_per_kind.png``; ``reconfiguration_time.png``; ``learning_curves.png``: congruence
-over env steps, mean over seeds with its 95% CI, and the floors).
+At the end it writes ``comparison.json`` (every number), ``comparison.md`` (the tables: each
+metric per evaluation set; the file's first algorithm against each other one, difference of
+the means with its 95% CI and Welch's p; congruence per pair) and the plots (``figure1.png``:
+mean congruence and conflict rate, bars with 95% CIs over seeds; ``conflicts_per_kind.png``;
+``reconfiguration_time.png``; ``per_pair.png``; ``learning_curves.png``: congruence over env
+steps, each trial smoothed, mean over seeds with its 95% CI, and the floors).
 
 The file is checked before Ray starts: its own keys by a pydantic model (`ComparisonFile`,
 unknown keys refused), every algorithm's resolved config by the experiment-file checker of
@@ -100,7 +102,8 @@ A comparison file (YAML; unknown keys are errors):
   out_dir: null                  # default benchmarks/results/comparison/<name>; paths in
                                  # the file are relative to the file's folder
   algorithms:                    # label -> {run: registered name (default: the label),
-    AltruismPPO: {config: {meta_step: true}}   #   config: settings over the shared config}
+    AltruismPPO: {config: {meta_step: true}}   #   config: settings over the shared config};
+                                 # the report sets the first against each other one
     IPPO: {}
   seeds: [0, 1, 2]               # at least 3; each trial's RLlib seed
   env_steps: 200000              # training budget per trial, in world steps
@@ -718,19 +721,19 @@ def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) ->
         for set_name in PER_PAIR_SETS
     }
     reference, *others = list(spec.algorithms)
+    reference_sets = algorithms[reference]["sets"]
     against_reference = {
         label: {
             set_name: {
                 metric: welch_difference(
-                    algorithms[reference]["sets"][set_name][metric]["per_seed"],
-                    sets[set_name][metric]["per_seed"],
+                    reference_sets[set_name][metric]["per_seed"], values[metric]["per_seed"]
                 )
                 for metric in (CONGRUENCE, CONFLICT_RATE)
             }
-            for set_name in sets
-            if set_name in algorithms[reference]["sets"]
+            for set_name, values in algorithms[label]["sets"].items()
+            if set_name in reference_sets
         }
-        for label, sets in ((o, algorithms[o]["sets"]) for o in others)
+        for label in others
     }
     planned = [trial.name for trial in comparison.trials]
     return {
@@ -885,11 +888,12 @@ def markdown_table(results: dict) -> str:
         ]
     # The command that trains and evaluates every trial, whichever run wrote this report (a
     # `--report` run only re-reads the trials).
+    trains = f"rllib-altruism compare {Path(results['source']).name}"
+    report = results.get("command")
     lines += [
         "",
-        f"Command: `rllib-altruism compare {Path(results['source']).name}` (`--resume` "
-        "continues an interrupted run)"
-        + (f"; this report: `{results['command']}`." if results.get("command") else "."),
+        f"Command: `{trains}` (`--resume` continues an interrupted run)"
+        + (f"; this report: `{report}`." if report and report != trains else "."),
     ]
     if results.get("seconds_this_run") is not None:
         trained = sum(
