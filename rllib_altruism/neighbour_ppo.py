@@ -62,6 +62,14 @@ from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.utils.annotations import override
 
+from rllib_altruism.action_distribution import (
+    GAUSSIAN,
+    LOG_STD_BOUND,
+    MODEL_ACTION_DISTRIBUTION,
+    MODEL_INITIAL_LOG_STD,
+    NeighbourPPOCatalog,
+    check_action_distribution,
+)
 from rllib_altruism.callbacks import NeighbourPPOMetricsCallback
 from rllib_altruism.connectors.neighbour_advantages import (
     DEFAULT_DONE_ROW_KEEP_SHARE,
@@ -424,6 +432,17 @@ class NeighbourPPOConfig(PPOConfig):
                 f"which num_learners={self.num_learners} would shard apart on the vector path: "
                 "use one Learner or env_runners(vector_sampling=False)"
             )
+        check_action_distribution(self.model_config.get(MODEL_ACTION_DISTRIBUTION, GAUSSIAN))
+        initial_log_std = self.model_config.get(MODEL_INITIAL_LOG_STD)
+        if initial_log_std is not None and (
+            isinstance(initial_log_std, bool)
+            or not isinstance(initial_log_std, (int, float))
+            or not -LOG_STD_BOUND < initial_log_std < LOG_STD_BOUND
+        ):
+            raise ValueError(
+                f"model_config['{MODEL_INITIAL_LOG_STD}'] must be a number in "
+                f"(-{LOG_STD_BOUND:g}, {LOG_STD_BOUND:g}) or None, got {initial_log_std!r}"
+            )
         if self.critic_sees_neighbours and self.model_config.get("vf_share_layers"):
             raise ValueError("a neighbour-aware critic needs vf_share_layers=False, got True")
 
@@ -451,7 +470,10 @@ class NeighbourPPOConfig(PPOConfig):
     def get_default_rl_module_spec(self) -> RLModuleSpec:
         from rllib_altruism.rl_module import NeighbourPPOTorchRLModule
 
-        return RLModuleSpec(module_class=NeighbourPPOTorchRLModule)
+        # the catalog picks the action distribution (`rllib_altruism.action_distribution`)
+        return RLModuleSpec(
+            module_class=NeighbourPPOTorchRLModule, catalog_class=NeighbourPPOCatalog
+        )
 
     @override(PPOConfig)
     def get_default_learner_class(self):
@@ -470,6 +492,9 @@ class NeighbourPPOConfig(PPOConfig):
                 MODEL_NUM_ROBOTS: self.num_robots,
                 MODEL_NEIGHBOUR_VALUE_HEADS: self.neighbour_value_heads,
                 MODEL_CRITIC_SEES_NEIGHBOURS: self.critic_sees_neighbours,
+                # RLlib's Gaussian as it starts, unless model_config asks otherwise
+                MODEL_ACTION_DISTRIBUTION: GAUSSIAN,
+                MODEL_INITIAL_LOG_STD: None,
             }
             | self._mix_model_config()
         )

@@ -17,7 +17,14 @@ import numpy as np
 from scipy.ndimage import uniform_filter1d
 
 from rllib_altruism.callbacks import CONFLICT_RATE, CONGRUENCE
-from rllib_altruism.studies.comparison.spec import HELD_OUT_SET, TRAINING_SET, Comparison, set_order
+from rllib_altruism.studies.comparison.spec import (
+    EVALUATION_MODES,
+    HELD_OUT_SET,
+    TRAINING_SET,
+    Comparison,
+    headline_mode,
+    set_order,
+)
 from rllib_altruism.studies.evaluation import CONFIDENCE, EPISODE_METRICS, mean_and_ci
 from rllib_altruism.studies.statistics import hedges_g, holm, permutation_p
 
@@ -44,29 +51,20 @@ def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) ->
     algorithms = {}
     for label in spec.algorithms:
         trials = [r for r in records.values() if r["label"] == label]
-        sets = {}
-        set_names = {name for trial in trials for name in trial["evaluations"]}
-        for set_name in sorted(set_names, key=set_order):
-            summaries = [
-                t["evaluations"][set_name]["summary"][_overall(t, set_name)]
-                for t in trials
-                if set_name in t["evaluations"]
-            ]
-            # the metrics every trial has (trials evaluated before a metric existed lack it)
-            per_seed = {
-                metric: [summary[metric]["mean"] for summary in summaries]
-                for metric in AGGREGATED_METRICS
-                if all(metric in summary for summary in summaries)
-            }
-            sets[set_name] = {"seeds": len(per_seed[CONGRUENCE])}
-            for metric, values in per_seed.items():
-                mean, half_width = mean_and_ci(values)
-                sets[set_name][metric] = {"mean": mean, "ci95": half_width, "per_seed": values}
+        sets = _aggregate_sets(trials, lambda trial: trial["evaluations"])
+        modes = {headline_mode(spec): sets}
+        for mode in EVALUATION_MODES:
+            with_mode = [t for t in trials if mode in t.get("evaluations_by_mode", {})]
+            if mode not in modes and with_mode:
+                modes[mode] = _aggregate_sets(
+                    with_mode, lambda t, m=mode: t["evaluations_by_mode"][m]
+                )
         algorithms[label] = {
             "run": (spec.algorithms[label].run or label),
             "seeds": sorted(t["seed"] for t in trials),
             "train_seconds": [t["train_seconds"] for t in trials],
             "sets": sets,
+            "modes": modes,  # the same per evaluation mode, the headline one included
             "curves": {str(t["seed"]): t["curve"] for t in trials},
         }
     floor_sets = {
@@ -108,6 +106,31 @@ def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) ->
         "against_reference": against_reference,
         "trials": {name: _without_episodes(record) for name, record in records.items()},
     }
+
+
+def _aggregate_sets(trials: list[dict], evaluations_of) -> dict:
+    """Per evaluation set: each metric's mean over the trials' means, ± 95% CI over seeds."""
+    sets = {}
+    set_names = {name for trial in trials for name in evaluations_of(trial)}
+    for set_name in sorted(set_names, key=set_order):
+        summaries = [
+            evaluations_of(t)[set_name]["summary"][
+                _overall_summary(evaluations_of(t)[set_name]["summary"])
+            ]
+            for t in trials
+            if set_name in evaluations_of(t)
+        ]
+        # the metrics every trial has (trials evaluated before a metric existed lack it)
+        per_seed = {
+            metric: [summary[metric]["mean"] for summary in summaries]
+            for metric in AGGREGATED_METRICS
+            if all(metric in summary for summary in summaries)
+        }
+        sets[set_name] = {"seeds": len(per_seed[CONGRUENCE])}
+        for metric, values in per_seed.items():
+            mean, half_width = mean_and_ci(values)
+            sets[set_name][metric] = {"mean": mean, "ci95": half_width, "per_seed": values}
+    return sets
 
 
 def welch_difference(reference: list[float], other: list[float]) -> dict:
@@ -215,9 +238,17 @@ def _overall_summary(summary: dict) -> str:
 
 
 def _without_episodes(record: dict) -> dict:
-    evaluations = {name: {"summary": e["summary"]} for name, e in record["evaluations"].items()}
-    return {key: value for key, value in record.items() if key != "evaluations"} | {
-        "evaluations": evaluations
+    def summaries(evaluations: dict) -> dict:
+        return {name: {"summary": e["summary"]} for name, e in evaluations.items()}
+
+    by_mode = record.get("evaluations_by_mode", {})
+    return {
+        key: value
+        for key, value in record.items()
+        if key not in ("evaluations", "evaluations_by_mode")
+    } | {
+        "evaluations": summaries(record["evaluations"]),
+        "evaluations_by_mode": {mode: summaries(e) for mode, e in by_mode.items()},
     }
 
 
@@ -233,6 +264,7 @@ def markdown_table(results: dict) -> str:
     set_names = _set_names(results)
     lines = _markdown_header(results)
     lines += _metric_tables(results, set_names)
+    lines += _mode_tables(results, set_names)
     lines += _against_reference_tables(results, set_names)
     lines += _per_pair_tables(results)
     return "\n".join(lines) + "\n"
@@ -241,6 +273,7 @@ def markdown_table(results: dict) -> str:
 def _markdown_header(results: dict) -> list[str]:
     """The settings, the trials still missing, the command and the training time."""
     settings = results["settings"]
+    headline = "sampled" if settings["stochastic"] else "deterministic"
     lines = [
         f"# Comparison `{results['comparison']}`",
         "",
@@ -248,9 +281,9 @@ def _markdown_header(results: dict) -> list[str]:
         f"({', '.join(map(str, settings['seeds']))}), {settings['env_steps']} env (world) steps "
         f"per trial, trained on {', '.join(settings['training_pairs'])} "
         f"({results['training_modules']} modules); {settings['evaluation_episodes']} "
-        f"{'stochastic' if settings['stochastic'] else 'deterministic'} evaluation episodes "
-        "per pair. Algorithms: mean over seeds of each trial's mean, ± 95% CI over seeds; "
-        "floors: mean over episodes ± 95% CI over episodes.",
+        f"evaluation episodes per pair, {headline} actions in the tables unless said (both "
+        "modes are evaluated). Algorithms: mean over seeds of each trial's mean, ± 95% CI "
+        "over seeds; floors: mean over episodes ± 95% CI over episodes.",
         "",
         f"Shared config: `{json.dumps(settings['config'], sort_keys=True)}`; env: "
         f"`{json.dumps(settings['env_config'], sort_keys=True)}`.",
@@ -304,6 +337,33 @@ def _metric_tables(results: dict, set_names: list[str]) -> list[str]:
         for name, floor in results["floors"].items():
             cells = [_cell(floor.get(set_name, {}).get(metric)) for set_name in set_names]
             lines.append(f"| *{name} floor* | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _mode_tables(results: dict, set_names: list[str]) -> list[str]:
+    """Sampled against deterministic actions, per algorithm and set: congruence and success."""
+    if not any(len(a.get("modes", {})) > 1 for a in results["algorithms"].values()):
+        return []
+    lines = [
+        "",
+        "## Both evaluation modes",
+        "",
+        "The same episodes with sampled actions and with the distribution's mode "
+        "(deterministic, as a robot deploys); mean over seeds ± 95% CI over seeds.",
+        "",
+        "| | set | congruence, sampled | congruence, deterministic | "
+        "success, sampled | success, deterministic |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label, algorithm in results["algorithms"].items():
+        modes = algorithm.get("modes", {})
+        for set_name in set_names:
+            cells = [
+                _cell(modes.get(mode, {}).get(set_name, {}).get(metric))
+                for metric in (CONGRUENCE, "success")
+                for mode in EVALUATION_MODES
+            ]
+            lines.append(f"| {label} | {set_name} | " + " | ".join(cells) + " |")
     return lines
 
 

@@ -16,19 +16,25 @@ import sys
 import time
 from pathlib import Path
 
+from ray.rllib.core import DEFAULT_MODULE_ID
+
+from freeform_reconfig.infos import CONFLICTS_PER_ATTEMPT
 from rllib_altruism.callbacks import (
     CONFLICT_RATE,
     CONGRUENCE,
     NUM_WORLD_STEPS_SAMPLED_LIFETIME,
     SUCCESS,
 )
+from rllib_altruism.neighbour_ppo import SHARED_POLICY_ID
 from rllib_altruism.studies.comparison.report import aggregate, write_results
 from rllib_altruism.studies.comparison.spec import (
     DEFAULT_RESULTS_DIR,
+    EVALUATION_MODES,
     TRIAL_FORMAT,
     Comparison,
     TrialSpec,
     fingerprint,
+    headline_mode,
 )
 from rllib_altruism.studies.evaluation import (
     EvaluationError,
@@ -49,7 +55,12 @@ _CURVE_COLUMNS = {
     "congruence": f"env_runners/{CONGRUENCE}",
     "conflict_rate": f"env_runners/{CONFLICT_RATE}",
     "success": f"env_runners/{SUCCESS}",
+    "conflicts_per_attempt": f"env_runners/{CONFLICTS_PER_ATTEMPT}",
 }
+# The policy's entropy, under the shared RLModule's id of either sampling path.
+_ENTROPY_COLUMNS = tuple(
+    f"learners/{module}/entropy" for module in (DEFAULT_MODULE_ID, SHARED_POLICY_ID)
+)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -219,7 +230,7 @@ def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> 
     curve = learning_curve(result.metrics_dataframe)
     print(f"== {trial.name}: evaluating {result.checkpoint.path}")
     try:
-        evaluations = _evaluate_checkpoint(result.checkpoint.path, comparison, sets)
+        by_mode = _evaluate_checkpoint(result.checkpoint.path, comparison, sets)
     except EvaluationError as error:  # its training stays, to be evaluated by a rerun
         print(f"{trial.name}: FAILED to evaluate: {error}")
         return None
@@ -234,7 +245,13 @@ def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> 
         "train_seconds": train_seconds,
         "env_steps": curve[-1]["env_steps"] if curve else None,
         "curve": curve,
-        "evaluations": evaluations,
+        # the file's headline mode (what the tables lead with), and the other one beside it
+        "evaluations": by_mode[headline_mode(comparison.spec)],
+        "evaluations_by_mode": {
+            mode: evaluations
+            for mode, evaluations in by_mode.items()
+            if mode != headline_mode(comparison.spec)
+        },
     }
     path = trial_path(out_dir, trial)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -263,31 +280,38 @@ def _train(trial: TrialSpec, comparison: Comparison, out_dir: Path):
 
 
 def _evaluate_checkpoint(checkpoint: str, comparison: Comparison, sets) -> dict[str, dict]:
-    """Evaluation set name -> the summary and the episodes of the checkpoint's policy on it.
+    """Evaluation mode -> set name -> the summary and the episodes of the checkpoint's policy.
+
+    Both modes, always (the same episodes' seeds): ``"sampled"`` draws each action from the
+    policy's distribution, ``"deterministic"`` takes its mode, as a deployed robot would.
 
     Raises:
         EvaluationError: If the checkpoint's policy cannot be loaded or run on a set.
     """
     spec = comparison.spec
-    policy = load_policy(checkpoint, stochastic=spec.stochastic)
-    evaluations = {}
-    for set_name, tasks in sets.items():
-        episodes = evaluate(
-            policy,
-            tasks,
-            episodes=spec.evaluation_episodes,
-            seed=spec.evaluation_seed,
-            check=policy.check_env,
-        )
-        evaluations[set_name] = {
-            "summary": summarise(episodes),
-            "episodes": [episode.to_json() for episode in episodes],
-        }
-    return evaluations
+    by_mode = {}
+    for mode, stochastic in EVALUATION_MODES.items():
+        policy = load_policy(checkpoint, stochastic=stochastic)
+        evaluations = {}
+        for set_name, tasks in sets.items():
+            episodes = evaluate(
+                policy,
+                tasks,
+                episodes=spec.evaluation_episodes,
+                seed=spec.evaluation_seed,
+                check=policy.check_env,
+            )
+            evaluations[set_name] = {
+                "summary": summarise(episodes),
+                "episodes": [episode.to_json() for episode in episodes],
+            }
+        by_mode[mode] = evaluations
+    return by_mode
 
 
 def learning_curve(frame) -> list[dict[str, float]]:
-    """The trial's (env steps, congruence, conflict rate, success) per iteration."""
+    """The trial's env steps, congruence, conflict rate, success, conflicts per attempted
+    move and the policy's entropy, per iteration (None where a column is missing)."""
     if frame is None or _CURVE_COLUMNS["env_steps"] not in frame:
         return []
     rows = []
@@ -296,6 +320,8 @@ def learning_curve(frame) -> list[dict[str, float]]:
         for key, column in _CURVE_COLUMNS.items():
             value = row.get(column)
             point[key] = None if value is None or value != value else float(value)  # NaN
+        entropy = next((row[c] for c in _ENTROPY_COLUMNS if c in row and row[c] == row[c]), None)
+        point["entropy"] = None if entropy is None else float(entropy)
         rows.append(point)
     return rows
 

@@ -19,6 +19,7 @@ from typing import Any, Literal
 from pydantic import ConfigDict, Field, field_validator
 
 import freeform_reconfig
+from freeform_reconfig.policies import FLOOR_POLICIES
 from rllib_altruism.callbacks import NUM_WORLD_STEPS_SAMPLED_LIFETIME
 from rllib_altruism.studies.evaluation import Task, evaluation_tasks
 from rllib_altruism.studies.experiment import (
@@ -34,11 +35,14 @@ from rllib_altruism.studies.experiment import (
 from rllib_altruism.studies.faults import first_line
 
 DEFAULT_RESULTS_DIR = Path("benchmarks") / "results" / "comparison"
-DEFAULT_FLOORS = ("hold_still", "random", "scripted")
+DEFAULT_FLOORS = FLOOR_POLICIES  # a policy is judged against the best of them
 TRAINING_SET, HELD_OUT_SET = "training", "held_out"
 # Keys of env_config that the comparison sets itself.
 _ENV_KEYS_SET_HERE = ("pair", "pairs_file", "num_modules")
-TRIAL_FORMAT = 1  # version of the trial JSON; a trial of another version is run again
+# version of the trial JSON; a trial of another version is evaluated again (2: both modes)
+TRIAL_FORMAT = 2
+# Every trial is evaluated in both modes: name -> sample actions (else take the mode).
+EVALUATION_MODES = {"sampled": True, "deterministic": False}
 
 FILE_DOC = """\
 Train every algorithm of COMPARISON_FILE with every seed on the same env-step budget, network
@@ -64,8 +68,10 @@ A comparison file (YAML; unknown keys are errors):
   module_counts: [12, 16, 24]    # the training count, and others (random pairs)
   evaluation_episodes: 10        # per pair, seeds evaluation_seed, evaluation_seed + 1, ...
   evaluation_seed: 1000000
-  stochastic: false              # evaluate the action distribution's mode (default)
-  floors: [hold_still, random, scripted]
+  stochastic: false              # which evaluation the tables lead with: false, the policy's
+                                 # mode (deterministic; the default); true, sampled actions.
+                                 # Every trial is evaluated both ways, both reported.
+  floors: [hold_still, random, scripted, greedy, coin_flip]   # the default: all of them
   env_config: {max_steps: 200}   # FreeformReconfig-v1 settings (not pair/num_modules)
   config:                        # shared algorithm settings, as in a train file's config
     train_batch_size_per_learner: 4000
@@ -105,7 +111,7 @@ class ComparisonFile(FileModel):
     evaluation_episodes: int = Field(10, ge=1)
     evaluation_seed: int = 1_000_000
     stochastic: bool = False
-    floors: list[Literal["hold_still", "random", "scripted", "greedy"]] = list(DEFAULT_FLOORS)
+    floors: list[Literal[FLOOR_POLICIES]] = list(DEFAULT_FLOORS)
     env_config: dict[str, Any] = {}
     config: dict[str, Any] = {}
 
@@ -335,6 +341,11 @@ def _parsedotted(text: str) -> tuple:
 def _as_comparison_error(error: ExperimentFileError) -> ComparisonFileError:
     fault = error.fault.replace("an experiment entry", "a comparison file")
     return ComparisonFileError(error.source, error.key_path, fault, line=error.line)
+
+
+def headline_mode(spec: ComparisonFile) -> str:
+    """The evaluation mode the file's ``stochastic`` key puts first in the tables."""
+    return "sampled" if spec.stochastic else "deterministic"
 
 
 def set_order(name: str) -> tuple:

@@ -1,0 +1,49 @@
+# The learning ablation of issue 18: what keeps the learned policies near the coin-flip floor,
+# each change measured on the same budget, seeds and pairs (the comparison's seven training
+# pairs), for IPPO and AltruismPPO, evaluated with sampled and with deterministic actions.
+#
+#   python benchmarks/learning_ablation.py            # runs (or resumes) it, then the report
+#   python benchmarks/learning_ablation.py --report   # the report of the trials so far
+#
+# Arms (label = algorithm.arm):
+#   gaussian         RLlib's default: a diagonal Gaussian over (vx, vy, go) whose log-std is a
+#                    network output starting near 0 (std 1 on the [-1, 1] box)
+#   narrow_gaussian  the same, its log-std started at -1 (std 0.37)
+#   gated            a Bernoulli go and a Gaussian velocity that exists only when going
+#                    (rllib_altruism.action_distribution), the velocity's log-std started at -1
+# AltruismPPO as the paper states it: personalised alphas, meta-learned (the meta step), not
+# observed.
+name: learning_ablation
+out_dir: results/learning_ablation
+algorithms:
+  IPPO.gaussian: {run: IPPO}
+  AltruismPPO.gaussian: {run: AltruismPPO, config: {meta_step: true}}
+  IPPO.narrow_gaussian: {run: IPPO, config: {model_config: {initial_log_std: -1.0}}}
+  AltruismPPO.narrow_gaussian:
+    run: AltruismPPO
+    config: {meta_step: true, model_config: {initial_log_std: -1.0}}
+  IPPO.gated:
+    run: IPPO
+    config: {model_config: {action_distribution: gated, initial_log_std: -1.0}}
+  AltruismPPO.gated:
+    run: AltruismPPO
+    config: {meta_step: true, model_config: {action_distribution: gated, initial_log_std: -1.0}}
+seeds: [0, 1, 2]
+env_steps: 200000
+training_pairs: [line_to_U, zigzag_to_line, square_to_blob, stairs_to_line, line_to_ring,
+                 blob_to_line, line_to_L]
+evaluation_episodes: 5
+evaluation_seed: 1000000
+stochastic: false                 # the tables lead with deterministic actions; both evaluated
+env_config:
+  max_steps: 200
+config:                           # the comparison's PPO settings, on the batched worlds
+  num_env_runners: 1
+  num_envs_per_env_runner: 20
+  train_batch_size_per_learner: 4000
+  minibatch_size: 2000
+  num_epochs: 6
+  lr: 0.0003
+  gamma: 0.99
+  lambda: 0.95
+  model_config: {fcnet_hiddens: [128, 128]}
