@@ -5,12 +5,15 @@
 #   python benchmarks/learning_ablation.py            # runs (or resumes) it, then the report
 #   python benchmarks/learning_ablation.py --report   # the report of the trials so far
 #
-# Arms (label = algorithm.arm):
+# Arms (label = algorithm.arm), in the order they run within a seed:
 #   gaussian         RLlib's default: a diagonal Gaussian over (vx, vy, go) whose log-std is a
 #                    network output starting near 0 (std 1 on the [-1, 1] box)
-#   narrow_gaussian  the same, its log-std started at -1 (std 0.37)
+#   gated_turns      gated (below), and the env's turn-taking observations
+#                    (turn_taking_observations: requests, waits, per-episode priorities, the
+#                    cut-vertex bit; see freeform_reconfig.observations)
 #   gated            a Bernoulli go and a Gaussian velocity that exists only when going
 #                    (rllib_altruism.action_distribution), the velocity's log-std started at -1
+#   narrow_gaussian  RLlib's Gaussian, its log-std started at -1 (std 0.37)
 # AltruismPPO as the paper states it: personalised alphas, meta-learned (the meta step), not
 # observed.
 name: learning_ablation
@@ -18,16 +21,24 @@ out_dir: results/learning_ablation
 algorithms:
   IPPO.gaussian: {run: IPPO}
   AltruismPPO.gaussian: {run: AltruismPPO, config: {meta_step: true}}
-  IPPO.narrow_gaussian: {run: IPPO, config: {model_config: {initial_log_std: -1.0}}}
-  AltruismPPO.narrow_gaussian:
+  IPPO.gated_turns:
+    run: IPPO
+    config: {model_config: {action_distribution: gated, initial_log_std: -1.0}}
+    env_config: {turn_taking_observations: true}
+  AltruismPPO.gated_turns:
     run: AltruismPPO
-    config: {meta_step: true, model_config: {initial_log_std: -1.0}}
+    config: {meta_step: true, model_config: {action_distribution: gated, initial_log_std: -1.0}}
+    env_config: {turn_taking_observations: true}
   IPPO.gated:
     run: IPPO
     config: {model_config: {action_distribution: gated, initial_log_std: -1.0}}
   AltruismPPO.gated:
     run: AltruismPPO
     config: {meta_step: true, model_config: {action_distribution: gated, initial_log_std: -1.0}}
+  IPPO.narrow_gaussian: {run: IPPO, config: {model_config: {initial_log_std: -1.0}}}
+  AltruismPPO.narrow_gaussian:
+    run: AltruismPPO
+    config: {meta_step: true, model_config: {initial_log_std: -1.0}}
 seeds: [0, 1, 2]
 env_steps: 200000
 training_pairs: [line_to_U, zigzag_to_line, square_to_blob, stairs_to_line, line_to_ring,

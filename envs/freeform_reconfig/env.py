@@ -7,7 +7,8 @@ Actions                continuous
 Parallel API           yes
 Agents                 ``["module_0", ..., "module_{N-1}"]`` (N = ``num_modules``, default 12)
 Action space           ``Box(-1, 1, (3,), float32)``
-Observation space      ``Box(-1, 1, (7 + 6 * max_neighbours,), float32)`` (43 by default)
+Observation space      ``Box(-1, 1, (7 + 6 * max_neighbours,), float32)`` (43 by default; with
+                       ``turn_taking_observations``, ``11 + 8 * max_neighbours``: 59)
 Spaces depend on N     no: a policy trained with 12 modules runs with 24
 =====================  ======================================================================
 
@@ -20,7 +21,12 @@ Observations
     direction and squashed distance to the module's target slot; its bond count, done flag,
     share of its target bonds that hold and whether it rolled last step; and the
     ``max_neighbours`` nearest modules within ``sensing_radius`` (relative position, bonded?,
-    moved last step?, done?, present), nearest first, zero-padded.
+    moved last step?, done?, present), nearest first, zero-padded. With
+    ``turn_taking_observations=True`` (off by default: the paper fixes no observation, and
+    the default stays v1's) a turn-taking block follows: whether the module and each
+    neighbour asked to go last step, how long the module has waited, a priority drawn per
+    module and episode (the module's and its neighbours'), and whether it is a cut vertex of
+    what it senses; the table and the reasons are in :mod:`freeform_reconfig.observations`.
 
 Actions
     ``(vx, vy, go)``. ``go <= 0``: hold still this step (and so be available as a pivot for
@@ -127,7 +133,7 @@ Arguments
     ``MAX_REWARD_COEFFICIENT``), ``sensing_radius`` (3.0), ``max_neighbours`` (6),
     ``neighbour_radius`` (0.0: bonded only), ``termination`` ("distributed"),
     ``congruence_threshold`` (1.0), ``slot_tolerance`` (0.25), ``reassign_slots`` (True),
-    ``render_mode`` (None, "human",
+    ``turn_taking_observations`` (False; see Observations), ``render_mode`` (None, "human",
     "rgb_array").
 
 Version history
@@ -136,7 +142,9 @@ Version history
     than 2% of a diameter (pair files too: ``OVERLAP_TOLERANCE`` was 5%); the mean-field
     signal's neighbours include the modules a move affected; ``success`` is termination and
     agrees with the reconfiguration time; the optional ``conflict_penalty``; the avoidance
-    metrics (per attempt, per diameter, among movers). Observation and action spaces are v0's.
+    metrics (per attempt, per diameter, among movers). Observation and action spaces are v0's;
+    the opt-in ``turn_taking_observations`` extends the observation (its default leaves it as
+    it was).
     v0: first release.
 """
 
@@ -157,7 +165,7 @@ from . import library
 from .configuration import Configuration, bonds_of, is_real_number, load_pairs_file
 from .infos import CONFLICT_KINDS
 from .metrics import CONGRUENCE_TOLERANCE, congruence
-from .observations import observation_size, observe
+from .observations import TurnTaking, observation_size, observe
 from .rewards import RewardCoefficients, mean_field_rewards, module_rewards, target_bond_share
 from .world import World
 
@@ -216,6 +224,7 @@ class FreeformReconfigEnv(ParallelEnv):
         congruence_threshold: float = 1.0,
         slot_tolerance: float = CONGRUENCE_TOLERANCE,
         reassign_slots: bool = True,
+        turn_taking_observations: bool = False,
         render_mode: str | None = None,
     ):
         _check_arguments(
@@ -234,6 +243,7 @@ class FreeformReconfigEnv(ParallelEnv):
             termination=termination,
             reassign_slots=reassign_slots,
         )
+        _require_bool("turn_taking_observations", turn_taking_observations)
         if render_mode is not None and (
             not isinstance(render_mode, str) or render_mode not in self.metadata["render_modes"]
         ):
@@ -256,6 +266,7 @@ class FreeformReconfigEnv(ParallelEnv):
         self.congruence_threshold = float(congruence_threshold)
         self.slot_tolerance = float(slot_tolerance)
         self.reassign_slots = bool(reassign_slots)
+        self.turn_taking_observations = bool(turn_taking_observations)
         self.render_mode = render_mode
         self._pairs, self._pair_names = _resolve_pairs(num_modules, pair, pairs_file)
 
@@ -263,7 +274,10 @@ class FreeformReconfigEnv(ParallelEnv):
         self.agents: list[str] = []
         self._index = {agent: i for i, agent in enumerate(self.possible_agents)}
         self._observation_space = spaces.Box(
-            -1.0, 1.0, (observation_size(max_neighbours),), dtype=np.float32
+            -1.0,
+            1.0,
+            (observation_size(max_neighbours, self.turn_taking_observations),),
+            dtype=np.float32,
         )
         self._action_space = spaces.Box(-1.0, 1.0, (ACTION_SIZE,), dtype=np.float32)
         self.np_random = np.random.default_rng()
@@ -342,6 +356,9 @@ class FreeformReconfigEnv(ParallelEnv):
         self.agents = self.possible_agents.copy()
         self.steps = 0
         self._moved = np.zeros(self.num_modules, dtype=bool)
+        self._turns = new_turn_taking(
+            self.num_modules, self.turn_taking_observations, self.np_random
+        )
         self._refresh_geometry()
         self._done = np.zeros(self.num_modules, dtype=bool)
         self._settle_arrivals()
@@ -375,6 +392,7 @@ class FreeformReconfigEnv(ParallelEnv):
         outcome = self.world.step(commands[:, :2], wants_to_move)
         self.steps += 1
         self._moved = outcome.moving
+        advance_turn_taking(self._turns, wants_to_move, outcome.moving)
         self._refresh_geometry()
         self._settle_arrivals()  # an arriving module completes its move onto its slot
 
@@ -544,6 +562,7 @@ class FreeformReconfigEnv(ParallelEnv):
             target_bond_share=self._bond_share,
             sensing_radius=self.sensing_radius,
             max_neighbours=self.max_neighbours,
+            turn_taking=self._turns if self.turn_taking_observations else None,
         )
         return dict(zip(self.possible_agents, obs, strict=True))
 
@@ -951,6 +970,25 @@ MAX_MODULES = 1024
 # Largest reward coefficient: each term of eq. (1) is of order 1 per step, so a larger weight
 # is a slip, and near float's limit (1e308) the rewards and their means overflow to inf.
 MAX_REWARD_COEFFICIENT = 1e6
+
+
+def new_turn_taking(num_modules: int, enabled: bool, rng: np.random.Generator) -> TurnTaking:
+    """The turn-taking state of a new episode (`observations` says what it is for): nobody
+    asked to go or waited yet; the priorities are drawn from the episode's generator, after
+    the pair, and only when the observation has them (so the option off leaves v1's random
+    stream as it was)."""
+    priority = rng.uniform(-1.0, 1.0, num_modules) if enabled else np.zeros(num_modules)
+    return TurnTaking(
+        requested=np.zeros(num_modules, dtype=bool),
+        waited=np.zeros(num_modules, dtype=np.int64),
+        priority=priority.astype(np.float32),
+    )
+
+
+def advance_turn_taking(turns: TurnTaking, requested: np.ndarray, moved: np.ndarray) -> None:
+    """After a step: who asked to go, and the waits (reset by a roll, else one step longer)."""
+    turns.requested = requested.copy()
+    turns.waited = np.where(moved, 0, turns.waited + 1)
 
 
 def _check_arguments(

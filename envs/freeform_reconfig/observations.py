@@ -18,9 +18,40 @@ index   meaning
 ======  ==========================================================================
 
 Positions are relative (translation invariant) and in the world frame, like the action.
+
+With ``turn_taking_observations`` (an env option, off by default) the vector goes on after the
+neighbours' block with what a module needs to take turns with the neighbours it shares its
+pivots with:
+
+==========================  ===============================================================
+index (K = max_neighbours)  meaning
+==========================  ===============================================================
+7 + 6K                      1 if the module asked to go in the last step (it may not have
+                            moved: no pivot, a collision), else 0
+8 + 6K                      how long it has waited: tanh(steps since it last rolled / 10)
+9 + 6K                      its priority: a number drawn uniformly in [-1, 1] per module
+                            and episode
+10 + 6K                     1 if it is a cut vertex of its sensed neighbourhood: two modules
+                            bonded to it are not joined by bonds among the modules it senses,
+                            so its roll would split what it sees
+11 + 6K + 2k                for the k-th nearest module (the same order as above): asked to
+                            go last step (0/1), its priority (0 for a padded slot)
+==========================  ===============================================================
+
+Why these. A deterministic shared policy cannot break a tie between two modules that see the
+same thing: when neither moves the world stands still, their next observations repeat and
+so do their choices (the classic impossibility of symmetry breaking among anonymous
+deterministic processes, which distributed algorithms solve with identities or coin flips).
+Sampling breaks such ties by chance; a robot deployed with its policy's mode needs a
+difference to act on, and a per-episode priority is one that real modules have (a hardware
+id, or a number drawn once). The request bit tells a module who is contending for the pivot
+it would roll on, waiting says how long it has yielded, and the cut-vertex bit says whether
+its roll would cause a break, which v1 makes costly.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
@@ -30,6 +61,13 @@ SLOT_DISTANCE_SCALE = 2.0
 MAX_BONDS = 6  # kissing number of equal disks: no module has more bonds
 OWN_FEATURES = 7
 NEIGHBOUR_FEATURES = 6
+# The turn-taking block (module docstring): own request, waited, priority, cut vertex; then
+# per neighbour its request and priority.
+TURN_OWN_FEATURES = 4
+TURN_NEIGHBOUR_FEATURES = 2
+# Steps of waiting that the squashed wait resolves: a few rolls' time (a roll across one
+# neighbour takes about 1 / MAX_STEP_DISTANCE = 5 steps).
+WAIT_SCALE = 10.0
 # Where the module's own features sit in its observation (the table above), for the floor
 # policies and the learners (a row whose DONE flag is set is a step the env ignored).
 SLOT_DIRECTION, SLOT_DISTANCE, BOND_COUNT, DONE, TARGET_BOND_SHARE, MOVED = (
@@ -42,8 +80,20 @@ SLOT_DIRECTION, SLOT_DISTANCE, BOND_COUNT, DONE, TARGET_BOND_SHARE, MOVED = (
 )
 
 
-def observation_size(max_neighbours: int) -> int:
-    return OWN_FEATURES + NEIGHBOUR_FEATURES * max_neighbours
+def observation_size(max_neighbours: int, turn_taking: bool = False) -> int:
+    size = OWN_FEATURES + NEIGHBOUR_FEATURES * max_neighbours
+    if turn_taking:
+        size += TURN_OWN_FEATURES + TURN_NEIGHBOUR_FEATURES * max_neighbours
+    return size
+
+
+@dataclasses.dataclass
+class TurnTaking:
+    """What the turn-taking block reads, per module (leading axes as the world's)."""
+
+    requested: np.ndarray  # bool: asked to go in the last step
+    waited: np.ndarray  # int: steps since the module last rolled
+    priority: np.ndarray  # float in [-1, 1], drawn per module and episode
 
 
 def observe(
@@ -57,15 +107,18 @@ def observe(
     target_bond_share: np.ndarray,
     sensing_radius: float,
     max_neighbours: int,
+    turn_taking: TurnTaking | None = None,
 ) -> np.ndarray:
     """All modules' observations as one (..., N, observation_size) float32 array.
 
     ``offsets[..., i, j]`` is the position of j minus that of i; ``distances`` its norm with
-    an infinite diagonal. Leading axes (worlds of a batch) are carried through.
+    an infinite diagonal. Leading axes (worlds of a batch) are carried through. With
+    ``turn_taking`` the turn-taking block follows (module docstring).
     """
     n = distances.shape[-1]
     lead = distances.shape[:-2]
-    obs = np.zeros((*lead, n, observation_size(max_neighbours)), dtype=np.float32)
+    size = observation_size(max_neighbours, turn_taking is not None)
+    obs = np.zeros((*lead, n, size), dtype=np.float32)
     # np.linalg.norm(slot_offsets, axis=-1): the same sum and root, without its wrapper
     slot_distance = np.sqrt(
         slot_offsets[..., 0] * slot_offsets[..., 0] + slot_offsets[..., 1] * slot_offsets[..., 1]
@@ -79,6 +132,11 @@ def observe(
     obs[..., MOVED] = moved
 
     k = min(max_neighbours, n - 1)
+    turn_block = OWN_FEATURES + NEIGHBOUR_FEATURES * max_neighbours
+    if turn_taking is not None:
+        obs[..., turn_block] = turn_taking.requested
+        obs[..., turn_block + 1] = np.tanh(turn_taking.waited / WAIT_SCALE)
+        obs[..., turn_block + 2] = turn_taking.priority
     if k <= 0:
         return obs
     # a full sort of each row is cheaper than partition-then-sort at these sizes
@@ -98,4 +156,40 @@ def observe(
     features[..., 5] = 1.0
     features[~seen] = 0.0
     obs[..., OWN_FEATURES : OWN_FEATURES + NEIGHBOUR_FEATURES * k] = features.reshape(*lead, n, -1)
+    if turn_taking is None:
+        return obs
+    obs[..., turn_block + 3] = local_cut_vertex(adjacency, pair_index, nearest, seen)
+    turns = np.zeros((*lead, n, k, TURN_NEIGHBOUR_FEATURES), dtype=np.float32)
+    turns[..., 0] = turn_taking.requested.reshape(-1)[module_index]
+    turns[..., 1] = turn_taking.priority.reshape(-1)[module_index]
+    turns[~seen] = 0.0
+    start = turn_block + TURN_OWN_FEATURES
+    obs[..., start : start + TURN_NEIGHBOUR_FEATURES * k] = turns.reshape(*lead, n, -1)
     return obs
+
+
+def local_cut_vertex(
+    adjacency: np.ndarray, pair_index: np.ndarray, nearest: np.ndarray, seen: np.ndarray
+) -> np.ndarray:
+    """(..., N) bool: the module's bonded, sensed neighbours fall apart without it, judged on
+    the bonds among the modules it senses (what it can know; a path through modules beyond
+    its sensing is not seen, so this errs toward "cut").
+
+    ``pair_index`` / ``nearest`` / ``seen`` are `observe`'s: the flat (i, nearest_k) index
+    into the adjacency, the neighbours' module indices and which of them are sensed.
+    """
+    n = adjacency.shape[-1]
+    k = nearest.shape[-1]
+    bonded = adjacency.reshape(-1)[pair_index] & seen  # (..., N, k): bonded to me, sensed
+    # bonds among my sensed neighbours: adjacency[nearest_a, nearest_b] in my world's block
+    row_start = pair_index[..., :1] - nearest[..., :1]  # n * (my flat row), (..., N, 1)
+    block_start = row_start - row_start % (n * n)  # where my world's (N, N) block starts
+    rows = block_start[..., None] + nearest[..., :, None] * n + nearest[..., None, :]
+    among = adjacency.reshape(-1)[rows] & seen[..., :, None] & seen[..., None, :]
+    # reachability among them: the closure of (I | among) by repeated squaring
+    reach = among | np.eye(k, dtype=bool)
+    for _ in range(max(1, int(np.ceil(np.log2(max(k, 2)))))):
+        reach = np.matmul(reach.astype(np.float32), reach.astype(np.float32)) > 0
+    # cut: two of my bonded neighbours that do not reach each other
+    pairs = bonded[..., :, None] & bonded[..., None, :] & ~reach
+    return pairs.any(axis=(-2, -1))

@@ -82,13 +82,15 @@ from .env import (
     FreeformReconfigEnv,
     _place_target,
     _require_int,
+    advance_turn_taking,
     episode_metrics,
+    new_turn_taking,
     real_array,
     shape_formed,
     sharing_is_optimal,
 )
 from .metrics import congruence_many
-from .observations import observe
+from .observations import TurnTaking, observe
 from .rewards import mean_field_rewards, module_rewards, target_bond_share
 
 # More worlds than this in one process buy no speed (the arrays outgrow the caches) and
@@ -132,6 +134,11 @@ class FreeformReconfigVectorEnv(VectorEnv):
         self._slot_adjacency = np.zeros((*shape, self.num_modules), dtype=bool)
         self._done = np.zeros(shape, dtype=bool)
         self._moved = np.zeros(shape, dtype=bool)
+        self._turns = TurnTaking(
+            requested=np.zeros(shape, dtype=bool),
+            waited=np.zeros(shape, dtype=np.int64),
+            priority=np.zeros(shape, dtype=np.float32),
+        )
         self._conflict_counts = np.zeros((*shape, len(CONFLICT_KINDS)), dtype=np.int64)
         self._attempts = np.zeros(shape, dtype=np.int64)
         self._shape_checked_at = np.full((*shape, 2), np.nan)
@@ -168,6 +175,9 @@ class FreeformReconfigVectorEnv(VectorEnv):
             self._pair_names[b] = name
             self._target_slots[b], self._assignment[b] = _place_target(start, target)
             self._slot_adjacency[b] = target.adjacency()
+            # drawn where FreeformReconfigEnv.reset draws it: after the pair
+            fresh = new_turn_taking(self.num_modules, reference.turn_taking_observations, rng)
+            self._turns.priority[b] = fresh.priority
             assignment = self._assignment[b]
             self.world.set_world(
                 b, start.positions, self._slot_adjacency[b][np.ix_(assignment, assignment)]
@@ -177,6 +187,8 @@ class FreeformReconfigVectorEnv(VectorEnv):
         )
         self._steps[worlds] = 0
         self._moved[worlds] = False
+        self._turns.requested[worlds] = False
+        self._turns.waited[worlds] = 0
         self._done[worlds] = False
         self._conflict_counts[worlds] = 0
         self._attempts[worlds] = 0
@@ -206,6 +218,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
         outcome = self.world.step(commands[..., :2], wants_to_move)
         self._steps[active] += 1
         self._moved = outcome.moving
+        advance_turn_taking(self._turns, wants_to_move, outcome.moving)
         self._refresh_geometry()
         self._settle_arrivals(active)
 
@@ -409,6 +422,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
             target_bond_share=self._bond_share,
             sensing_radius=reference.sensing_radius,
             max_neighbours=reference.max_neighbours,
+            turn_taking=self._turns if reference.turn_taking_observations else None,
         )
         return observations.reshape(self.num_envs, -1)
 

@@ -230,7 +230,7 @@ def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> 
     curve = learning_curve(result.metrics_dataframe)
     print(f"== {trial.name}: evaluating {result.checkpoint.path}")
     try:
-        by_mode = _evaluate_checkpoint(result.checkpoint.path, comparison, sets)
+        by_mode = _evaluate_checkpoint(result.checkpoint.path, comparison, sets, trial)
     except EvaluationError as error:  # its training stays, to be evaluated by a rerun
         print(f"{trial.name}: FAILED to evaluate: {error}")
         return None
@@ -279,7 +279,9 @@ def _train(trial: TrialSpec, comparison: Comparison, out_dir: Path):
     return result
 
 
-def _evaluate_checkpoint(checkpoint: str, comparison: Comparison, sets) -> dict[str, dict]:
+def _evaluate_checkpoint(
+    checkpoint: str, comparison: Comparison, sets, trial: TrialSpec
+) -> dict[str, dict]:
     """Evaluation mode -> set name -> the summary and the episodes of the checkpoint's policy.
 
     Both modes, always (the same episodes' seeds): ``"sampled"`` draws each action from the
@@ -294,6 +296,8 @@ def _evaluate_checkpoint(checkpoint: str, comparison: Comparison, sets) -> dict[
         policy = load_policy(checkpoint, stochastic=stochastic)
         evaluations = {}
         for set_name, tasks in sets.items():
+            # the algorithm's own env settings (its observation options), as it trained
+            tasks = [Task(t.pair, t.env_kwargs | trial.env_overrides) for t in tasks]
             episodes = evaluate(
                 policy,
                 tasks,

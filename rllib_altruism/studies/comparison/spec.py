@@ -57,7 +57,8 @@ A comparison file (YAML; unknown keys are errors):
   out_dir: null                  # default benchmarks/results/comparison/<name>; paths in
                                  # the file are relative to the file's folder
   algorithms:                    # label -> {run: registered name (default: the label),
-    AltruismPPO: {config: {meta_step: true}}   #   config: settings over the shared config};
+    AltruismPPO: {config: {meta_step: true}}   #   config: settings over the shared config,
+                                 #   env_config: env settings over the file's (optional)};
                                  # the report sets the first against each other one
     IPPO: {}
   seeds: [0, 1, 2]               # at least 3; each trial's RLlib seed
@@ -88,10 +89,13 @@ class AlgorithmEntry(FileModel):
     Args:
         run: The algorithm's name in Tune's registry; default: the entry's label.
         config: Settings deep-merged over the comparison's shared ``config``.
+        env_config: Env settings over the file's ``env_config`` for this algorithm's training
+            and evaluation (an observation option, say); the floors run on the file's.
     """
 
     run: str | None = None
     config: dict[str, Any] = {}
+    env_config: dict[str, Any] = {}
 
 
 class ComparisonFile(FileModel):
@@ -141,6 +145,7 @@ class TrialSpec:
     experiment: Any  # rllib_altruism.studies.experiment.Experiment
     fingerprint: str  # of what it trains and how it is evaluated (the trial file's)
     training_fingerprint: str = ""  # of what it trains only (its Tune folder's)
+    env_overrides: dict[str, Any] = dataclasses.field(default_factory=dict)  # its env_config
 
     @property
     def name(self) -> str:
@@ -220,7 +225,9 @@ def load_comparison_file(path: str | os.PathLike) -> Comparison:
             )
             trial_fingerprint = fingerprint([first.fingerprint, seed, held_out_digest])
             training = fingerprint([first.training_fingerprint, seed])
-            trials.append(TrialSpec(label, seed, experiment, trial_fingerprint, training))
+            trials.append(
+                TrialSpec(label, seed, experiment, trial_fingerprint, training, first.env_overrides)
+            )
     return Comparison(source, spec, name, trials, env_config, held_out, training_modules)
 
 
@@ -230,6 +237,13 @@ def _check_keys_set_here(spec: ComparisonFile, fail) -> None:
         if key in spec.env_config:
             raise fail(("env_config", key), "is set by the comparison (training_pairs); remove it")
     for label, entry in spec.algorithms.items():
+        for key in (*_ENV_KEYS_SET_HERE, "max_steps"):
+            if key in entry.env_config:
+                fault = "is the file's to set (training_pairs, env_config): the same for all"
+                raise fail(("algorithms", label, "env_config", key), fault)
+        if "env_config" in entry.config:
+            fault = "give an algorithm's env settings in its env_config, beside config"
+            raise fail(("algorithms", label, "config", "env_config"), fault)
         if "seed" in entry.config:
             raise fail(("algorithms", label, "config", "seed"), "is set by the comparison (seeds)")
     if "seed" in spec.config:
@@ -283,7 +297,7 @@ def _held_out_pairs_file(
 def _trial(checker, spec: ComparisonFile, label, entry, seed, env_config, lines) -> TrialSpec:
     """The trial's experiment, checked as a ``train file`` entry."""
     config = deep_merge(spec.config, entry.config)
-    config["env_config"] = dict(env_config)
+    config["env_config"] = dict(env_config) | entry.env_config
     stop = {NUM_WORLD_STEPS_SAMPLED_LIFETIME: spec.env_steps}
     if spec.max_trial_time_s:
         stop["time_total_s"] = spec.max_trial_time_s
@@ -310,7 +324,8 @@ def _trial(checker, spec: ComparisonFile, label, entry, seed, env_config, lines)
     )
     trial_fingerprint = fingerprint({"format": TRIAL_FORMAT, "train": raw, "evaluate": evaluation})
     training = fingerprint({"format": TRIAL_FORMAT, "train": raw})
-    return TrialSpec(label, seed, experiment, trial_fingerprint, training)  # seed set by the caller
+    # the seed is set by the caller
+    return TrialSpec(label, seed, experiment, trial_fingerprint, training, dict(entry.env_config))
 
 
 def _in_comparison_file(error: ExperimentFileError, label: str, entry, lines) -> Exception:
