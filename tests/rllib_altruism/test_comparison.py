@@ -242,6 +242,18 @@ BAD_FILES = {
         "module_counts: value error, a module count is at least 2, got 1",
     ),
     "an unknown floor": (("floors: [hold_still]", "floors: [hold]"), "tiny.yaml:10: floors[0]"),
+    "a pair in an algorithm's env_config": (
+        ("  IPPO: {}", "  IPPO: {env_config: {pair: line_to_T}}"),
+        "tiny.yaml:3: algorithms.IPPO.env_config.pair: is the file's to set",
+    ),
+    "an algorithm's env_config inside its config": (
+        ("  IPPO: {}", "  IPPO: {config: {env_config: {max_steps: 5}}}"),
+        "algorithms.IPPO.config.env_config: give an algorithm's env settings in its env_config",
+    ),
+    "an algorithm's bad env setting": (
+        ("  IPPO: {}", "  IPPO: {env_config: {turn_taking_observations: 2}}"),
+        "turn_taking_observations",
+    ),
 }
 
 
@@ -440,3 +452,39 @@ def test_add_holm_corrects_over_each_metric_table_cells():
     assert np.isnan(table["CoPO"]["held_out"]["congruence"]["p_holm"])
     # four cells of 0.5 in the conflict table: 0.5 * 4 capped at 1
     assert table["IPPO"]["training"]["conflict_rate"]["p_holm"] == 1.0
+
+
+def test_every_trial_is_evaluated_in_both_modes_on_its_own_env_settings(
+    ray_session, tmp_path, capsys
+):
+    text = TINY.replace(
+        "  IPPO: {}",
+        "  IPPO: {}\n"
+        "  IPPO.turns:\n"
+        "    run: IPPO\n"
+        "    config: {model_config: {action_distribution: gated}}\n"
+        "    env_config: {turn_taking_observations: true}",
+    ).replace("module_counts: [12, 16]", "module_counts: [12]")
+    file, out = write(tmp_path, text), tmp_path / "results"
+    exit_code, _, _ = run(capsys, "compare", file, "--out-dir", out)
+    assert exit_code == EXIT_OK
+    for label in ("IPPO", "IPPO.turns"):
+        record = json.loads((out / "trials" / label / "seed_0.json").read_text())
+        # the file's stochastic: false leads with the mode; the sampled run sits beside it
+        assert set(record["evaluations_by_mode"]) == {"sampled"}
+        for evaluations in (record["evaluations"], record["evaluations_by_mode"]["sampled"]):
+            assert set(evaluations) == {"training", "held_out"}
+            assert len(evaluations["training"]["episodes"]) == 1
+    results = json.loads((out / "comparison.json").read_text())
+    for label in ("IPPO", "IPPO.turns"):
+        modes = results["algorithms"][label]["modes"]
+        assert set(modes) == {"deterministic", "sampled"}
+        assert modes["deterministic"] == results["algorithms"][label]["sets"]
+        assert len(modes["sampled"]["training"]["congruence"]["per_seed"]) == 3
+    table = (out / "comparison.md").read_text()
+    assert "## Both evaluation modes" in table and "| IPPO.turns | training |" in table
+    # the turns arm trained and was evaluated on the 59-entry observation: a policy run on an
+    # env of the other layout is refused, so its evaluation would have failed
+    (trial,) = (out / "tune" / "IPPO.turns_seed0").glob("IPPO_*")
+    params = json.loads((trial / "params.json").read_text())
+    assert params["env_config"]["turn_taking_observations"] is True

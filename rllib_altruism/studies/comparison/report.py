@@ -581,14 +581,14 @@ def _legend_below(figure, axis) -> None:
     figure.tight_layout(rect=(0, 0.08, 1, 1))
 
 
-def mean_curve(curves: dict[str, list[dict]]):
-    """The seeds' congruence curves, each smoothed over `CURVE_SMOOTHING` iterations, on one
-    grid of env steps (up to the shortest curve's end): (grid, mean, 95% CI half-width over
-    seeds), or (None, None, None)."""
+def mean_curve(curves: dict[str, list[dict]], metric: str = CONGRUENCE):
+    """The seeds' curves of ``metric`` (congruence by default), each smoothed over
+    `CURVE_SMOOTHING` iterations, on one grid of env steps (up to the shortest curve's end):
+    (grid, mean, 95% CI half-width over seeds), or (None, None, None)."""
     usable = []
     for points in curves.values():
-        pairs = [(p["env_steps"], p[CONGRUENCE]) for p in points
-                 if p.get("env_steps") is not None and p.get(CONGRUENCE) is not None]  # fmt: skip
+        pairs = [(p["env_steps"], p[metric]) for p in points
+                 if p.get("env_steps") is not None and p.get(metric) is not None]  # fmt: skip
         if pairs:
             curve = np.array(pairs, dtype=float)
             curve[:, 1] = uniform_filter1d(curve[:, 1], size=CURVE_SMOOTHING, mode="nearest")
