@@ -20,18 +20,18 @@ name: learning_ablation
 out_dir: results/learning_ablation
 algorithms:
   IPPO.gaussian: {run: IPPO}
-  AltruismPPO.gaussian: {run: AltruismPPO, config: {meta_step: true}}
   IPPO.gated_turns:
     run: IPPO
     config: {model_config: {action_distribution: gated, initial_log_std: -1.0}}
     env_config: {turn_taking_observations: true}
+  IPPO.gated:
+    run: IPPO
+    config: {model_config: {action_distribution: gated, initial_log_std: -1.0}}
+  AltruismPPO.gaussian: {run: AltruismPPO, config: {meta_step: true}}
   AltruismPPO.gated_turns:
     run: AltruismPPO
     config: {meta_step: true, model_config: {action_distribution: gated, initial_log_std: -1.0}}
     env_config: {turn_taking_observations: true}
-  IPPO.gated:
-    run: IPPO
-    config: {model_config: {action_distribution: gated, initial_log_std: -1.0}}
   AltruismPPO.gated:
     run: AltruismPPO
     config: {meta_step: true, model_config: {action_distribution: gated, initial_log_std: -1.0}}
