@@ -36,6 +36,7 @@ deterministically, in both action modes). Any other layout (another connector, a
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import pickle
 import re
@@ -574,9 +575,12 @@ def evaluate(
     from tqdm import tqdm
 
     records = []
-    with tqdm(
-        total=episodes * len(tasks), desc="evaluate", unit="episode", disable=_no_bar(progress)
-    ) as bar:
+    with (
+        one_torch_thread(),
+        tqdm(
+            total=episodes * len(tasks), desc="evaluate", unit="episode", disable=_no_bar(progress)
+        ) as bar,
+    ):
         for task in tasks:
             env = make_env(task)
             if check is not None:
@@ -592,6 +596,22 @@ def evaluate(
                 bar.update()
             env.close()
     return records
+
+
+@contextlib.contextmanager
+def one_torch_thread():
+    """Torch on one thread for the block: a policy acts on one swarm's rows at a time (12 rows
+    through a small MLP), where more threads only wait on each other, and on a loaded
+    machine spin against the other processes: measured 74% of an evaluation's time in the
+    forward pass with torch's default threads on this 2-core machine."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def summarise(records: Sequence[EpisodeRecord], metrics=EPISODE_METRICS) -> dict[str, dict]:
