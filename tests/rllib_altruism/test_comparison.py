@@ -110,9 +110,10 @@ def test_an_interrupted_comparison_resumes_without_the_finished_trials(
     results = json.loads((out / "comparison.json").read_text())
     ippo = results["algorithms"]["IPPO"]
     assert ippo["seeds"] == [0, 1, 2]
-    assert set(ippo["sets"]) == {"training", "held_out", "N=16"}
+    sets = {"training", "held_out", "pairs N=16", "random N=12", "random N=16"}
+    assert set(ippo["sets"]) == sets
     assert len(ippo["sets"]["training"]["congruence"]["per_seed"]) == 3
-    assert set(results["floors"]["hold_still"]) == {"training", "held_out", "N=16"}
+    assert set(results["floors"]["hold_still"]) == sets
     assert all(curve and curve[-1]["env_steps"] >= 30 for curve in ippo["curves"].values())
     for name in ("comparison.md", "figure1.png", "conflicts_per_kind.png",
                  "reconfiguration_time.png", "per_pair.png", "learning_curves.png"):  # fmt: skip
@@ -473,7 +474,7 @@ def test_every_trial_is_evaluated_in_both_modes_on_its_own_env_settings(
         # the file's stochastic: false leads with the mode; the sampled run sits beside it
         assert set(record["evaluations_by_mode"]) == {"sampled"}
         for evaluations in (record["evaluations"], record["evaluations_by_mode"]["sampled"]):
-            assert set(evaluations) == {"training", "held_out"}
+            assert set(evaluations) == {"training", "held_out", "random N=12"}
             assert len(evaluations["training"]["episodes"]) == 1
     results = json.loads((out / "comparison.json").read_text())
     for label in ("IPPO", "IPPO.turns"):
@@ -488,3 +489,30 @@ def test_every_trial_is_evaluated_in_both_modes_on_its_own_env_settings(
     (trial,) = (out / "tune" / "IPPO.turns_seed0").glob("IPPO_*")
     params = json.loads((trial / "params.json").read_text())
     assert params["env_config"]["turn_taking_observations"] is True
+
+
+def test_evaluation_sets_scale_shapes_and_step_limits_with_the_module_count(tmp_path):
+    text = TINY.replace("module_counts: [12, 16]", "module_counts: [12, 24]")
+    comparison = spec.load_comparison_file(write(tmp_path, text))
+    sets = comparison.evaluation_sets()
+    assert list(sets) == ["training", "held_out", "pairs N=24", "random N=12", "random N=24"]
+    (scaled,) = sets["pairs N=24"]
+    assert (scaled.pair, scaled.env_kwargs["num_modules"]) == ("line_to_L", 24)
+    assert scaled.env_kwargs["max_steps"] == 20  # the file's 10 steps at 12 modules, doubled
+    (random_12,) = sets["random N=12"]
+    assert random_12.pair == "random" and random_12.env_kwargs["max_steps"] == 10
+    assert sets["training"][0].env_kwargs["max_steps"] == 10
+    assert [spec.step_limit(200, n, 12) for n in (12, 16, 24)] == [200, 267, 400]
+
+
+def test_a_deterministic_floor_plays_each_named_pair_once(tmp_path):
+    text = TINY.replace("floors: [hold_still]", "floors: [hold_still, random]").replace(
+        "evaluation_episodes: 1", "evaluation_episodes: 3"
+    )
+    comparison = spec.load_comparison_file(write(tmp_path, text))
+    sets = comparison.evaluation_sets()
+    floors = runner.floor_results(comparison, sets, tmp_path)
+    assert floors["hold_still"]["training"]["line_to_L@12"]["episodes"] == 1
+    assert floors["hold_still"]["held_out"]["L_to_line@12"]["episodes"] == 1
+    assert floors["hold_still"]["random N=16"]["random@16"]["episodes"] == 3  # new pairs each
+    assert floors["random"]["training"]["line_to_L@12"]["episodes"] == 3  # it draws actions

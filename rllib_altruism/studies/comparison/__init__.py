@@ -6,8 +6,10 @@ For each (algorithm, seed) it trains one Tune trial until the env-step budget (w
 `NUM_WORLD_STEPS_SAMPLED_LIFETIME`), then loads the trial's last checkpoint in this process
 and evaluates it decentralised (`rllib_altruism.studies.evaluation`) on the evaluation sets:
 ``training`` (the training pairs), ``held_out`` (the pairs of ``held_out_pairs_file``, never
-trained on) and ``N=<n>`` (random pairs of each other module count). The floors (hold-still,
-random, scripted) run on the same episodes. Every finished trial is written at once to
+trained on), ``pairs N=<n>`` (the training pairs' shapes scaled to each other module count)
+and ``random N=<n>`` (random pairs of each module count), with step limits scaled with the
+count. The floors run on the same episodes (a floor that plays a named pair the same way
+every time, once per pair). Every finished trial is written at once to
 ``<out_dir>/trials/<algorithm>/seed_<s>.json``; ``--resume`` keeps those and runs the rest.
 At the end it writes the report from those files (``comparison.json``, ``comparison.md`` and
 the plots).

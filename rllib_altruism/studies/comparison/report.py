@@ -26,7 +26,7 @@ from rllib_altruism.studies.comparison.spec import (
     set_order,
 )
 from rllib_altruism.studies.evaluation import CONFIDENCE, EPISODE_METRICS, mean_and_ci
-from rllib_altruism.studies.statistics import hedges_g, holm, permutation_p
+from rllib_altruism.studies.statistics import bootstrap_ci, hedges_g, holm, permutation_p
 
 # Points of the mean learning curve (the trials' curves interpolated onto one grid).
 CURVE_POINTS = 50
@@ -129,7 +129,12 @@ def _aggregate_sets(trials: list[dict], evaluations_of) -> dict:
         sets[set_name] = {"seeds": len(per_seed[CONGRUENCE])}
         for metric, values in per_seed.items():
             mean, half_width = mean_and_ci(values)
-            sets[set_name][metric] = {"mean": mean, "ci95": half_width, "per_seed": values}
+            sets[set_name][metric] = {
+                "mean": mean,
+                "ci95": half_width,  # the t interval's half-width
+                "bootstrap95": list(bootstrap_ci(values)),  # percentile bootstrap over seeds
+                "per_seed": values,
+            }
     return sets
 
 
@@ -282,8 +287,10 @@ def _markdown_header(results: dict) -> list[str]:
         f"per trial, trained on {', '.join(settings['training_pairs'])} "
         f"({results['training_modules']} modules); {settings['evaluation_episodes']} "
         f"evaluation episodes per pair, {headline} actions in the tables unless said (both "
-        "modes are evaluated). Algorithms: mean over seeds of each trial's mean, ± 95% CI "
-        "over seeds; floors: mean over episodes ± 95% CI over episodes.",
+        "modes are evaluated). Algorithms: mean over seeds of each trial's mean, ± 95% t "
+        "interval over seeds [95% percentile bootstrap over seeds]; floors: mean over "
+        "distinct episodes ± 95% CI over them (a deterministic floor plays a named pair "
+        "once).",
         "",
         f"Shared config: `{json.dumps(settings['config'], sort_keys=True)}`; env: "
         f"`{json.dumps(settings['env_config'], sort_keys=True)}`.",
@@ -425,7 +432,11 @@ def _cell(value: dict | None) -> str:
     digits = 1 if abs(value["mean"]) >= 10 else 3
     if value["ci95"] != value["ci95"]:  # NaN: one seed, no interval
         return f"{value['mean']:.{digits}f} ± n/a"
-    return f"{value['mean']:.{digits}f} ± {value['ci95']:.{digits}f}"
+    cell = f"{value['mean']:.{digits}f} ± {value['ci95']:.{digits}f}"
+    low, high = value.get("bootstrap95") or (float("nan"), float("nan"))
+    if low == low and high == high:  # the algorithms' cells: the bootstrap interval beside
+        cell += f" [{low:.{digits}f}, {high:.{digits}f}]"
+    return cell
 
 
 def _difference_cell(value: dict | None) -> str:

@@ -18,7 +18,9 @@ from pathlib import Path
 
 from ray.rllib.core import DEFAULT_MODULE_ID
 
+from freeform_reconfig import RANDOM_PAIR
 from freeform_reconfig.infos import CONFLICTS_PER_ATTEMPT
+from freeform_reconfig.policies import DETERMINISTIC_FLOORS
 from rllib_altruism.callbacks import (
     CONFLICT_RATE,
     CONGRUENCE,
@@ -340,7 +342,12 @@ def portable_env_kwargs(env_kwargs: dict) -> dict:
 
 def floor_results(comparison: Comparison, sets: dict[str, list[Task]], out_dir: Path) -> dict:
     """Each floor's summary on each evaluation set (the same episodes as the policies'),
-    cached in ``floors.json`` for the same settings."""
+    cached in ``floors.json`` for the same settings.
+
+    One value per distinct episode: a floor whose actions follow from the observations alone
+    (`DETERMINISTIC_FLOORS`) plays a named pair the same way whatever the seed, so it runs
+    that pair once; its interval is then over the set's pairs, not over copies of one episode.
+    """
     spec = comparison.spec
     key = fingerprint(
         {
@@ -352,6 +359,7 @@ def floor_results(comparison: Comparison, sets: dict[str, list[Task]], out_dir: 
             },
             "episodes": spec.evaluation_episodes,
             "seed": spec.evaluation_seed,
+            "episodes_per_named_pair_of_a_deterministic_floor": 1,
         }
     )
     cache = out_dir / "floors.json"
@@ -367,12 +375,15 @@ def floor_results(comparison: Comparison, sets: dict[str, list[Task]], out_dir: 
     for name in spec.floors:
         floors[name] = {}
         for set_name, tasks in sets.items():
-            episodes = evaluate(
-                floor_policy(name, spec.evaluation_seed),
-                tasks,
-                episodes=spec.evaluation_episodes,
-                seed=spec.evaluation_seed,
-            )
+            episodes = []
+            for task in tasks:
+                repeats_itself = name in DETERMINISTIC_FLOORS and task.pair != RANDOM_PAIR
+                episodes += evaluate(
+                    floor_policy(name, spec.evaluation_seed),
+                    [task],
+                    episodes=1 if repeats_itself else spec.evaluation_episodes,
+                    seed=spec.evaluation_seed,
+                )
             floors[name][set_name] = summarise(episodes)
     cache.write_text(json.dumps({"fingerprint": key, "floors": floors}, indent=1))
     return floors

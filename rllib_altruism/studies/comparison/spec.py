@@ -39,6 +39,11 @@ DEFAULT_FLOORS = FLOOR_POLICIES  # a policy is judged against the best of them
 TRAINING_SET, HELD_OUT_SET = "training", "held_out"
 # Keys of env_config that the comparison sets itself.
 _ENV_KEYS_SET_HERE = ("pair", "pairs_file", "num_modules")
+# Evaluation set names at other module counts (`Comparison.evaluation_sets`).
+PAIRS_SET_PREFIX = "pairs N="
+RANDOM_SET_PREFIX = "random N="
+# The env's default episode length (FreeformReconfigEnv's max_steps).
+DEFAULT_MAX_STEPS = 200
 # version of the trial JSON; a trial of another version is evaluated again (2: both modes)
 TRIAL_FORMAT = 2
 # Every trial is evaluated in both modes: name -> sample actions (else take the mode).
@@ -66,7 +71,8 @@ A comparison file (YAML; unknown keys are errors):
   max_trial_time_s: null         # optional wall-clock cap per trial
   training_pairs: [line_to_U, line_to_L]   # library pairs, sampled per episode
   held_out_pairs_file: held_out.yaml       # pairs never trained on (path relative to the file)
-  module_counts: [12, 16, 24]    # the training count, and others (random pairs)
+  module_counts: [12, 16, 24]    # random pairs at each; the training pairs' shapes scaled to
+                                 # each other count; step limits scaled with the count
   evaluation_episodes: 10        # per pair, seeds evaluation_seed, evaluation_seed + 1, ...
   evaluation_seed: 1000000
   stochastic: false              # which evaluation the tables lead with: false, the policy's
@@ -165,16 +171,44 @@ class Comparison:
     training_modules: int
 
     def evaluation_sets(self) -> dict[str, list[Task]]:
-        """Evaluation set name -> its tasks (pairs with their env settings)."""
+        """Evaluation set name -> its tasks (pairs with their env settings).
+
+        ``training`` and ``held_out`` as named; for each of ``module_counts``, the training
+        pairs' shapes scaled to that count (``pairs N=<n>``, other counts than the training
+        one) and random pairs (``random N=<n>``, every count), each with the step limit
+        scaled with the count (`step_limit`), so that pair family, size and time limit are
+        separate columns of the tables.
+        """
         sets = {TRAINING_SET: evaluation_tasks(self.env_config, pairs=self.spec.training_pairs)}
         if self.held_out_pairs_file:
             sets[HELD_OUT_SET] = evaluation_tasks(
                 self.env_config, pairs_file=self.held_out_pairs_file
             )
+        trained_steps = int(self.env_config.get("max_steps", DEFAULT_MAX_STEPS))
         for count in self.spec.module_counts:
+            steps = step_limit(trained_steps, count, self.training_modules)
             if count != self.training_modules:
-                sets[f"N={count}"] = evaluation_tasks(self.env_config, num_modules=count)
-        return sets
+                sets[f"{PAIRS_SET_PREFIX}{count}"] = evaluation_tasks(
+                    self.env_config,
+                    pairs=self.spec.training_pairs,
+                    num_modules=count,
+                    max_steps=steps,
+                )
+            sets[f"{RANDOM_SET_PREFIX}{count}"] = evaluation_tasks(
+                self.env_config,
+                pairs=[freeform_reconfig.RANDOM_PAIR],
+                num_modules=count,
+                max_steps=steps,
+            )
+        return dict(sorted(sets.items(), key=lambda item: set_order(item[0])))
+
+
+def step_limit(trained_steps: int, num_modules: int, trained_modules: int) -> int:
+    """The step limit of an evaluation at ``num_modules``: the training limit scaled in
+    proportion to the module count. The library's shapes are mostly lines and chains, whose
+    lengths, and so the rolling paths across them, grow with N; a fixed limit would truncate
+    every larger episode and confound size with time."""
+    return max(1, round(trained_steps * num_modules / trained_modules))
 
 
 def load_comparison_file(path: str | os.PathLike) -> Comparison:
@@ -364,10 +398,13 @@ def headline_mode(spec: ComparisonFile) -> str:
 
 
 def set_order(name: str) -> tuple:
-    """Sort key of evaluation set names: training, held-out, then N=<n> by module count."""
+    """Sort key of evaluation set names: training, held-out, the scaled pairs by module
+    count, then the random pairs by module count."""
     order = {TRAINING_SET: 0, HELD_OUT_SET: 1}
-    count = int(name[2:]) if name.startswith("N=") else 0
-    return order.get(name, 2), count
+    for rank, prefix in ((2, PAIRS_SET_PREFIX), (3, RANDOM_SET_PREFIX)):
+        if name.startswith(prefix):
+            return rank, int(name[len(prefix) :])
+    return order.get(name, 4), 0
 
 
 # ---------------------------------------------------------------------------------------------
