@@ -11,6 +11,8 @@
 #   gated_turns      gated (below), and the env's turn-taking observations
 #                    (turn_taking_observations: requests, waits, per-episode priorities, the
 #                    cut-vertex bit; see freeform_reconfig.observations)
+#   gated_turns_slot gated_turns, and the observation and action in each module's slot frame
+#                    (observation_frame: slot; x toward its slot)
 #   gated            a Bernoulli go and a Gaussian velocity that exists only when going
 #                    (rllib_altruism.action_distribution), the velocity's log-std started at -1
 #   narrow_gaussian  RLlib's Gaussian, its log-std started at -1 (std 0.37)
@@ -24,6 +26,10 @@ algorithms:
     run: IPPO
     config: {model_config: {action_distribution: gated, initial_log_std: -1.0}}
     env_config: {turn_taking_observations: true}
+  IPPO.gated_turns_slot:
+    run: IPPO
+    config: {model_config: {action_distribution: gated, initial_log_std: -1.0}}
+    env_config: {turn_taking_observations: true, observation_frame: slot}
   IPPO.gated:
     run: IPPO
     config: {model_config: {action_distribution: gated, initial_log_std: -1.0}}
@@ -32,6 +38,10 @@ algorithms:
     run: AltruismPPO
     config: {meta_step: true, model_config: {action_distribution: gated, initial_log_std: -1.0}}
     env_config: {turn_taking_observations: true}
+  AltruismPPO.gated_turns_slot:
+    run: AltruismPPO
+    config: {meta_step: true, model_config: {action_distribution: gated, initial_log_std: -1.0}}
+    env_config: {turn_taking_observations: true, observation_frame: slot}
   AltruismPPO.gated:
     run: AltruismPPO
     config: {meta_step: true, model_config: {action_distribution: gated, initial_log_std: -1.0}}

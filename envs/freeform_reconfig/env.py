@@ -27,6 +27,8 @@ Observations
     neighbour asked to go last step, how long the module has waited, a priority drawn per
     module and episode (the module's and its neighbours'), and whether it is a cut vertex of
     what it senses; the table and the reasons are in :mod:`freeform_reconfig.observations`.
+    With ``observation_frame="slot"`` (default ``"world"``) a module observes its neighbours
+    in its own slot frame (x toward its slot) and gives its velocity in that frame too.
 
 Actions
     ``(vx, vy, go)``. ``go <= 0``: hold still this step (and so be available as a pivot for
@@ -133,7 +135,8 @@ Arguments
     ``MAX_REWARD_COEFFICIENT``), ``sensing_radius`` (3.0), ``max_neighbours`` (6),
     ``neighbour_radius`` (0.0: bonded only), ``termination`` ("distributed"),
     ``congruence_threshold`` (1.0), ``slot_tolerance`` (0.25), ``reassign_slots`` (True),
-    ``turn_taking_observations`` (False; see Observations), ``render_mode`` (None, "human",
+    ``turn_taking_observations`` (False; see Observations), ``observation_frame`` ("world";
+    or "slot", see Observations), ``render_mode`` (None, "human",
     "rgb_array").
 
 Version history
@@ -143,8 +146,9 @@ Version history
     signal's neighbours include the modules a move affected; ``success`` is termination and
     agrees with the reconfiguration time; the optional ``conflict_penalty``; the avoidance
     metrics (per attempt, per diameter, among movers). Observation and action spaces are v0's;
-    the opt-in ``turn_taking_observations`` extends the observation (its default leaves it as
-    it was).
+    the opt-in ``turn_taking_observations`` extends the observation and the opt-in
+    ``observation_frame="slot"`` turns it and the action into each module's slot frame (their
+    defaults leave both as they were).
     v0: first release.
 """
 
@@ -165,7 +169,7 @@ from . import library
 from .configuration import Configuration, bonds_of, is_real_number, load_pairs_file
 from .infos import CONFLICT_KINDS
 from .metrics import CONGRUENCE_TOLERANCE, congruence
-from .observations import TurnTaking, observation_size, observe
+from .observations import FRAMES, TurnTaking, observation_size, observe, out_of_frames, slot_frames
 from .rewards import RewardCoefficients, mean_field_rewards, module_rewards, target_bond_share
 from .world import World
 
@@ -225,6 +229,7 @@ class FreeformReconfigEnv(ParallelEnv):
         slot_tolerance: float = CONGRUENCE_TOLERANCE,
         reassign_slots: bool = True,
         turn_taking_observations: bool = False,
+        observation_frame: str = "world",
         render_mode: str | None = None,
     ):
         _check_arguments(
@@ -244,6 +249,10 @@ class FreeformReconfigEnv(ParallelEnv):
             reassign_slots=reassign_slots,
         )
         _require_bool("turn_taking_observations", turn_taking_observations)
+        if not isinstance(observation_frame, str) or observation_frame not in FRAMES:
+            raise ValueError(
+                f"observation_frame must be one of {FRAMES}, got {observation_frame!r}"
+            )
         if render_mode is not None and (
             not isinstance(render_mode, str) or render_mode not in self.metadata["render_modes"]
         ):
@@ -267,6 +276,7 @@ class FreeformReconfigEnv(ParallelEnv):
         self.slot_tolerance = float(slot_tolerance)
         self.reassign_slots = bool(reassign_slots)
         self.turn_taking_observations = bool(turn_taking_observations)
+        self.observation_frame = observation_frame
         self.render_mode = render_mode
         self._pairs, self._pair_names = _resolve_pairs(num_modules, pair, pairs_file)
 
@@ -385,6 +395,8 @@ class FreeformReconfigEnv(ParallelEnv):
         if not self.agents:
             raise RuntimeError("step() called after the episode ended; call reset() first")
         commands = self._validated_actions(actions)
+        if self.observation_frame == "slot":  # the velocity was given in the slot frame
+            commands[:, :2] = out_of_frames(commands[:, :2], *slot_frames(self._slot_offsets))
         wants_to_move = (commands[:, 2] > 0) & ~self._done
 
         before_distance, before_share = self._slot_distance, self._bond_share
@@ -563,6 +575,7 @@ class FreeformReconfigEnv(ParallelEnv):
             sensing_radius=self.sensing_radius,
             max_neighbours=self.max_neighbours,
             turn_taking=self._turns if self.turn_taking_observations else None,
+            frame=self.observation_frame,
         )
         return dict(zip(self.possible_agents, obs, strict=True))
 

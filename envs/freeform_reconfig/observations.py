@@ -38,15 +38,23 @@ index (K = max_neighbours)  meaning
                             go last step (0/1), its priority (0 for a padded slot)
 ==========================  ===============================================================
 
-Why these. A deterministic shared policy cannot break a tie between two modules that see the
-same thing: when neither moves the world stands still, their next observations repeat and
-so do their choices (the classic impossibility of symmetry breaking among anonymous
+With ``observation_frame="slot"`` (an env option; the default ``"world"`` is v1's) every
+vector a module observes (its neighbours' offsets) is given in its own *slot frame*: x points
+from the module to its slot, y a quarter turn counter-clockwise from it (a module on its slot,
+with no direction, keeps the world frame); its slot direction is then (1, 0), and its action's
+velocity is read in the same frame. The world is isotropic (no gravity, disks, rolling), so
+the same situation then looks the same and asks for the same action whatever its orientation
+in the world: what a policy learns on one pair's orientation carries over to every other.
+
+Why the turn-taking block. A deterministic shared policy cannot break a tie between two modules
+that see the same thing: when neither moves the world stands still, their next observations
+repeat and so do their choices (the classic impossibility of symmetry breaking among anonymous
 deterministic processes, which distributed algorithms solve with identities or coin flips).
-Sampling breaks such ties by chance; a robot deployed with its policy's mode needs a
-difference to act on, and a per-episode priority is one that real modules have (a hardware
-id, or a number drawn once). The request bit tells a module who is contending for the pivot
-it would roll on, waiting says how long it has yielded, and the cut-vertex bit says whether
-its roll would cause a break, which v1 makes costly.
+Sampling breaks such ties by chance; a robot deployed with its policy's mode needs a difference
+to act on, and a per-episode priority is one that real modules have (a hardware id, or a number
+drawn once). The request bit tells a module who is contending for the pivot it would roll on,
+waiting says how long it has yielded, and the cut-vertex bit says whether its roll would cause
+a break, which v1 makes costly.
 """
 
 from __future__ import annotations
@@ -80,6 +88,30 @@ SLOT_DIRECTION, SLOT_DISTANCE, BOND_COUNT, DONE, TARGET_BOND_SHARE, MOVED = (
 )
 
 
+FRAMES = ("world", "slot")
+
+
+def slot_frames(slot_offsets: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(..., N) cosines and sines of each module's slot frame (module docstring): the unit
+    vector to its slot, or (1, 0) on the slot."""
+    distance = np.sqrt(slot_offsets[..., 0] ** 2 + slot_offsets[..., 1] ** 2)
+    away = distance > 0
+    safe = np.where(away, distance, 1.0)
+    return np.where(away, slot_offsets[..., 0] / safe, 1.0), slot_offsets[..., 1] / safe
+
+
+def into_frames(vectors: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
+    """World-frame vectors (..., 2) in frames given by (cos, sin) broadcast to (...)."""
+    x, y = vectors[..., 0], vectors[..., 1]
+    return np.stack([cos * x + sin * y, -sin * x + cos * y], axis=-1)
+
+
+def out_of_frames(vectors: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.ndarray:
+    """The inverse of `into_frames`: frame vectors (..., 2) back in the world frame."""
+    x, y = vectors[..., 0], vectors[..., 1]
+    return np.stack([cos * x - sin * y, sin * x + cos * y], axis=-1)
+
+
 def observation_size(max_neighbours: int, turn_taking: bool = False) -> int:
     size = OWN_FEATURES + NEIGHBOUR_FEATURES * max_neighbours
     if turn_taking:
@@ -108,12 +140,14 @@ def observe(
     sensing_radius: float,
     max_neighbours: int,
     turn_taking: TurnTaking | None = None,
+    frame: str = "world",
 ) -> np.ndarray:
     """All modules' observations as one (..., N, observation_size) float32 array.
 
     ``offsets[..., i, j]`` is the position of j minus that of i; ``distances`` its norm with
     an infinite diagonal. Leading axes (worlds of a batch) are carried through. With
-    ``turn_taking`` the turn-taking block follows (module docstring).
+    ``turn_taking`` the turn-taking block follows; with ``frame="slot"`` the vectors are in
+    each module's slot frame (module docstring).
     """
     n = distances.shape[-1]
     lead = distances.shape[:-2]
@@ -125,6 +159,9 @@ def observe(
     )
     safe = np.where(slot_distance > 0, slot_distance, 1.0)
     obs[..., SLOT_DIRECTION] = slot_offsets / safe[..., None]
+    if frame == "slot":
+        cos, sin = slot_frames(slot_offsets)
+        obs[..., SLOT_DIRECTION] = into_frames(obs[..., SLOT_DIRECTION], cos, sin)
     obs[..., SLOT_DISTANCE] = np.tanh(slot_distance / SLOT_DISTANCE_SCALE)
     obs[..., BOND_COUNT] = adjacency.sum(axis=-1) / MAX_BONDS
     obs[..., DONE] = done
@@ -150,6 +187,8 @@ def observe(
     seen = distances.reshape(-1)[pair_index] <= sensing_radius
     features = np.zeros((*lead, n, k, NEIGHBOUR_FEATURES), dtype=np.float32)
     features[..., 0:2] = offsets.reshape(-1, 2)[pair_index] / sensing_radius
+    if frame == "slot":
+        features[..., 0:2] = into_frames(features[..., 0:2], cos[..., None], sin[..., None])
     features[..., 2] = adjacency.reshape(-1)[pair_index]
     features[..., 3] = moved.reshape(-1)[module_index]
     features[..., 4] = done.reshape(-1)[module_index]

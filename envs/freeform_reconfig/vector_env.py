@@ -90,7 +90,7 @@ from .env import (
     sharing_is_optimal,
 )
 from .metrics import congruence_many
-from .observations import TurnTaking, observe
+from .observations import TurnTaking, observe, out_of_frames, slot_frames
 from .rewards import mean_field_rewards, module_rewards, target_bond_share
 
 # More worlds than this in one process buy no speed (the arrays outgrow the caches) and
@@ -207,6 +207,8 @@ class FreeformReconfigVectorEnv(VectorEnv):
         if not self._has_reset:
             raise RuntimeError("call reset() before step()")
         commands = self._validated_actions(actions)
+        if self.reference.observation_frame == "slot":  # velocities given in the slot frame
+            commands[..., :2] = out_of_frames(commands[..., :2], *slot_frames(self._slot_offsets))
         resetting = self._ended.copy()  # next-step autoreset: these worlds start anew now
         active = ~resetting
         wants_to_move = (commands[..., 2] > 0) & ~self._done & active[:, None]
@@ -423,6 +425,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
             sensing_radius=reference.sensing_radius,
             max_neighbours=reference.max_neighbours,
             turn_taking=self._turns if reference.turn_taking_observations else None,
+            frame=reference.observation_frame,
         )
         return observations.reshape(self.num_envs, -1)
 

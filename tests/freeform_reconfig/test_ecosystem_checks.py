@@ -21,9 +21,12 @@ def test_parallel_api_with_random_pairs_of_other_sizes():
     parallel_api_test(freeform_reconfig.parallel_env(num_modules=7, max_steps=40), num_cycles=100)
 
 
-def test_parallel_api_and_seeding_with_turn_taking_observations():
+def test_parallel_api_and_seeding_with_the_observation_options():
     make = functools.partial(
-        freeform_reconfig.parallel_env, pair=PAIRS_UNDER_TEST, turn_taking_observations=True
+        freeform_reconfig.parallel_env,
+        pair=PAIRS_UNDER_TEST,
+        turn_taking_observations=True,
+        observation_frame="slot",
     )
     parallel_api_test(make(max_steps=60), num_cycles=100)
     parallel_seed_test(make, 60)
