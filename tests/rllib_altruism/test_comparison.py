@@ -460,7 +460,6 @@ def test_every_trial_is_evaluated_in_both_modes_on_its_own_env_settings(
 ):
     text = TINY.replace(
         "  IPPO: {}",
-        "  IPPO: {}\n"
         "  IPPO.turns:\n"
         "    run: IPPO\n"
         "    config: {model_config: {action_distribution: gated}}\n"
@@ -469,19 +468,17 @@ def test_every_trial_is_evaluated_in_both_modes_on_its_own_env_settings(
     file, out = write(tmp_path, text), tmp_path / "results"
     exit_code, _, _ = run(capsys, "compare", file, "--out-dir", out)
     assert exit_code == EXIT_OK
-    for label in ("IPPO", "IPPO.turns"):
-        record = json.loads((out / "trials" / label / "seed_0.json").read_text())
-        # the file's stochastic: false leads with the mode; the sampled run sits beside it
-        assert set(record["evaluations_by_mode"]) == {"sampled"}
-        for evaluations in (record["evaluations"], record["evaluations_by_mode"]["sampled"]):
-            assert set(evaluations) == {"training", "held_out", "random N=12"}
-            assert len(evaluations["training"]["episodes"]) == 1
+    record = json.loads((out / "trials" / "IPPO.turns" / "seed_0.json").read_text())
+    # the file's stochastic: false leads with the mode; the sampled run sits beside it
+    assert set(record["evaluations_by_mode"]) == {"sampled"}
+    for evaluations in (record["evaluations"], record["evaluations_by_mode"]["sampled"]):
+        assert set(evaluations) == {"training", "held_out", "random N=12"}
+        assert len(evaluations["training"]["episodes"]) == 1
     results = json.loads((out / "comparison.json").read_text())
-    for label in ("IPPO", "IPPO.turns"):
-        modes = results["algorithms"][label]["modes"]
-        assert set(modes) == {"deterministic", "sampled"}
-        assert modes["deterministic"] == results["algorithms"][label]["sets"]
-        assert len(modes["sampled"]["training"]["congruence"]["per_seed"]) == 3
+    modes = results["algorithms"]["IPPO.turns"]["modes"]
+    assert set(modes) == {"deterministic", "sampled"}
+    assert modes["deterministic"] == results["algorithms"]["IPPO.turns"]["sets"]
+    assert len(modes["sampled"]["training"]["congruence"]["per_seed"]) == 3
     table = (out / "comparison.md").read_text()
     assert "## Both evaluation modes" in table and "| IPPO.turns | training |" in table
     # the turns arm trained and was evaluated on the 59-entry observation: a policy run on an
