@@ -10,7 +10,7 @@ fault -- found before Ray starts, and reported as one line on stderr.
     rllib-altruism train file EXPERIMENT.yaml [--stop JSON] [--config JSON] [--resume] ...
     rllib-altruism meta file META.yaml [--population-size N] [--resume] ...
     rllib-altruism evaluate CHECKPOINT [--pair NAME ... | --pairs-file FILE] [--num-modules N]
-        [--episodes K] [--seed S] [--stochastic] [--max-steps T] [--out results.json]
+        [--episodes K] [--seed S] [--max-steps T] [--out results.json]
     rllib-altruism render CHECKPOINT --pair NAME --out movie.gif [--seed S] [--stochastic]
     rllib-altruism compare COMPARISON.yaml [--out-dir DIR] [--resume | --restart | --report]
 """
@@ -119,11 +119,6 @@ def _add_policy_options(parser: argparse.ArgumentParser) -> None:
         "--seed", type=int, default=0, metavar="S", help="seed of the first episode (default 0)"
     )
     parser.add_argument(
-        "--stochastic",
-        action="store_true",
-        help="sample actions from the policy (default: the distribution's mode)",
-    )
-    parser.add_argument(
         "--max-steps", type=positive_int, metavar="T", help="episode length (default: as trained)"
     )
 
@@ -135,7 +130,9 @@ def _add_evaluate(commands_action) -> None:
         description=(
             "Run the policy of CHECKPOINT decentralised (each module acts on its own "
             "observation only) on freeform_reconfig.parallel_env in this process, without "
-            "Ray. Prints per pair the mean and 95%% confidence interval of congruence, "
+            "Ray, with the mode of its actions (as a robot deploys it) and with sampled "
+            "actions, on the same episode seeds. Prints per pair and mode the mean and 95%% "
+            "confidence interval of congruence, "
             "topological congruence, success, conflict rate, conflicts per kind and "
             "reconfiguration time; --out writes every episode as JSON, with its final "
             "configuration as a pair of the pairs-file schema ({start: final positions, "
@@ -177,6 +174,11 @@ def _add_render(commands_action) -> None:
         "--out docs/reconfiguration.gif",
     )
     _add_policy_options(parser)
+    parser.add_argument(
+        "--stochastic",
+        action="store_true",
+        help="sample actions from the policy (default: the distribution's mode)",
+    )
     parser.add_argument("--pair", required=True, metavar="NAME", help="the pair to draw")
     parser.add_argument("--out", required=True, metavar="MOVIE", help="a .gif or .mp4 path")
     parser.add_argument("--fps", type=positive_int, metavar="F", help="frames per second")

@@ -179,48 +179,58 @@ def _script_name(name: str, argv: Sequence[str] | None) -> str:
 
 
 def evaluate(args: argparse.Namespace) -> int:
-    """``rllib-altruism evaluate``: the policy's table per pair, and the episodes as JSON."""
+    """``rllib-altruism evaluate``: the policy's table per pair with deterministic and with
+    sampled actions (the same episode seeds), and the episodes as JSON."""
+    runs = {}
     try:
-        policy, tasks = _policy_and_tasks(args, args.pair)
         _check_out_path(args.out, "--out")
-        records = evaluation.evaluate(
-            policy, tasks, episodes=args.episodes, seed=args.seed, check=policy.check_env
-        )
+        for mode, stochastic in evaluation.EVALUATION_MODES.items():
+            policy, tasks = _policy_and_tasks(args, args.pair, stochastic=stochastic)
+            records = evaluation.evaluate(
+                policy, tasks, episodes=args.episodes, seed=args.seed, check=policy.check_env
+            )
+            runs[mode] = (records, evaluation.summarise(records))
     except EvaluationError as error:
         print_error(str(error))
         return EXIT_USAGE
-    summary = evaluation.summarise(records)
-    print(
-        f"{policy.algorithm} from {policy.layout.algorithm_dir}, "
-        f"{'stochastic' if args.stochastic else 'deterministic'} actions, "
-        f"{args.episodes} episode(s) per pair from seed {args.seed} "
-        "(mean ± 95% CI half-width)"
-    )
-    print(evaluation.format_table(summary))
+    for mode, (_, summary) in runs.items():
+        print(
+            f"{policy.algorithm} from {policy.layout.algorithm_dir}, {mode} actions, "
+            f"{args.episodes} episode(s) per pair from seed {args.seed} "
+            "(mean ± 95% CI half-width)"
+        )
+        print(evaluation.format_table(summary))
     if args.out:
+        (records, summary), *others = runs.values()
         document = {
             "command": "evaluate",
             "checkpoint": str(policy.layout.algorithm_dir),
             "algorithm": policy.algorithm,
             "module_id": policy.layout.module_id,
-            "stochastic": args.stochastic,
+            # the deployed policy's (the mode's) episodes first; the sampled ones beside them
+            "mode": next(iter(runs)),
             "episodes_per_pair": args.episodes,
             "seed": args.seed,
             "env_config": policy.env_config,
             "summary": summary,
             "episodes": [record.to_json() for record in records],
+            **{
+                mode: {"summary": other, "episodes": [r.to_json() for r in other_records]}
+                for mode, (other_records, other) in list(runs.items())[1:]
+            },
         }
         Path(args.out).write_text(json.dumps(document, indent=1))
         print(f"wrote {args.out}")
     return EXIT_OK
 
 
-def _policy_and_tasks(args: argparse.Namespace, pairs):
-    """The checkpoint's policy and the tasks the options name; `EvaluationError` on a fault."""
+def _policy_and_tasks(args: argparse.Namespace, pairs, *, stochastic: bool):
+    """The checkpoint's policy (sampling its actions if ``stochastic``) and the tasks the
+    options name; `EvaluationError` on a fault."""
     import torch
 
     torch.set_num_threads(1)  # a small network: more threads only contend on a shared CPU
-    policy = evaluation.load_policy(args.checkpoint, stochastic=args.stochastic)
+    policy = evaluation.load_policy(args.checkpoint, stochastic=stochastic)
     tasks = evaluation.evaluation_tasks(
         policy.env_config,
         pairs=pairs,
@@ -228,7 +238,7 @@ def _policy_and_tasks(args: argparse.Namespace, pairs):
         num_modules=args.num_modules,
         max_steps=args.max_steps,
     )
-    if args.stochastic:
+    if stochastic:
         torch.manual_seed(args.seed)
     return policy, tasks
 
@@ -240,7 +250,7 @@ def render(args: argparse.Namespace) -> int:
     """``rllib-altruism render``: one episode of the policy as a movie."""
     try:
         _check_movie_path(args.out)
-        policy, (task,) = _policy_and_tasks(args, [args.pair])
+        policy, (task,) = _policy_and_tasks(args, [args.pair], stochastic=args.stochastic)
         env = evaluation.make_env(task, render_mode="rgb_array")
         policy.check_env(env, f"pair {task.pair!r} with {env.num_modules} modules")
     except EvaluationError as error:

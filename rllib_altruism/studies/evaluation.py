@@ -98,6 +98,11 @@ _CHECKPOINT_FOLDER = re.compile(r"^checkpoint_(\d+)$")
 ENV_TO_MODULE_PIPELINE_DIR = Path("env_runner") / "env_to_module_connector"
 
 
+# The two ways a policy is evaluated, always both: name -> sample actions (else the mode,
+# as a robot deploys it). The deployed mode first.
+EVALUATION_MODES = {"deterministic": False, "sampled": True}
+
+
 class EvaluationError(ValueError):
     """A fault in what evaluate, render or compare was asked to do; its text is one line."""
 

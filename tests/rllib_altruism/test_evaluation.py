@@ -107,6 +107,12 @@ def test_evaluate_json_congruence_recomputes_from_the_final_configuration(
     assert summary["episodes"] == 2
     mean, _ = mean_and_ci([e["congruence"] for e in episodes[2:]])
     assert summary["congruence"]["mean"] == pytest.approx(mean)
+    # both modes, always: the deployed (deterministic) one first, the sampled one beside it
+    assert document["mode"] == "deterministic"
+    assert "deterministic actions" in printed and "sampled actions" in printed
+    sampled = document["sampled"]["episodes"]
+    assert [(e["pair"], e["seed"]) for e in sampled] == [(e["pair"], e["seed"]) for e in episodes]
+    assert set(document["sampled"]["summary"]) == set(document["summary"])
 
 
 def test_evaluate_at_another_module_count_draws_random_pairs(tiny_trial, tmp_path, capsys):

@@ -18,14 +18,18 @@ from scipy.ndimage import uniform_filter1d
 
 from rllib_altruism.callbacks import CONFLICT_RATE, CONGRUENCE
 from rllib_altruism.studies.comparison.spec import (
-    EVALUATION_MODES,
     HELD_OUT_SET,
     TRAINING_SET,
     Comparison,
     headline_mode,
     set_order,
 )
-from rllib_altruism.studies.evaluation import CONFIDENCE, EPISODE_METRICS, mean_and_ci
+from rllib_altruism.studies.evaluation import (
+    CONFIDENCE,
+    EPISODE_METRICS,
+    EVALUATION_MODES,
+    mean_and_ci,
+)
 from rllib_altruism.studies.statistics import bootstrap_ci, hedges_g, holm, permutation_p
 
 # Points of the mean learning curve (the trials' curves interpolated onto one grid).
@@ -358,8 +362,11 @@ def _mode_tables(results: dict, set_names: list[str]) -> list[str]:
         "The same episodes with sampled actions and with the distribution's mode "
         "(deterministic, as a robot deploys); mean over seeds ± 95% CI over seeds.",
         "",
-        "| | set | congruence, sampled | congruence, deterministic | "
-        "success, sampled | success, deterministic |",
+        "| | set | "
+        + " | ".join(
+            f"{metric}, {mode}" for metric in ("congruence", "success") for mode in EVALUATION_MODES
+        )
+        + " |",
         "|---|---|---|---|---|---|",
     ]
     for label, algorithm in results["algorithms"].items():

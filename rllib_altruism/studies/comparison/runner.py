@@ -31,7 +31,6 @@ from rllib_altruism.neighbour_ppo import SHARED_POLICY_ID
 from rllib_altruism.studies.comparison.report import aggregate, write_results
 from rllib_altruism.studies.comparison.spec import (
     DEFAULT_RESULTS_DIR,
-    EVALUATION_MODES,
     TRIAL_FORMAT,
     Comparison,
     TrialSpec,
@@ -39,6 +38,7 @@ from rllib_altruism.studies.comparison.spec import (
     headline_mode,
 )
 from rllib_altruism.studies.evaluation import (
+    EVALUATION_MODES,
     EvaluationError,
     Task,
     evaluate,

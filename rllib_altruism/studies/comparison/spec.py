@@ -46,8 +46,6 @@ RANDOM_SET_PREFIX = "random N="
 DEFAULT_MAX_STEPS = 200
 # version of the trial JSON; a trial of another version is evaluated again (2: both modes)
 TRIAL_FORMAT = 2
-# Every trial is evaluated in both modes: name -> sample actions (else take the mode).
-EVALUATION_MODES = {"sampled": True, "deterministic": False}
 
 FILE_DOC = """\
 Train every algorithm of COMPARISON_FILE with every seed on the same env-step budget, network
