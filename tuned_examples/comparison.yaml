@@ -33,12 +33,10 @@ held_out_pairs_file: comparison_held_out_pairs.yaml
 module_counts: [12, 16, 24]
 evaluation_episodes: 10
 evaluation_seed: 1000000
-# The policies as PPO trains them: sampled actions. The mode (deterministic) stalls: the first
-# AltruismPPO trial scored 0.62 mean congruence on the training pairs with the mode against
-# 0.93 (line_to_L) / 0.99 (zigzag_to_line) / 0.79 (line_to_U) sampled, 0.5 / 0.9 / 0.1 success
-# against none (rllib-altruism evaluate ... --stochastic, 10 episodes per pair).
+# The tables lead with sampled actions, as PPO trains them; every trial is also evaluated with
+# the mode of its actions (deterministic), reported beside them.
 stochastic: true
-floors: [hold_still, random, scripted]
+floors: [hold_still, random, scripted, greedy, coin_flip]
 env_config:
   max_steps: 200                  # the floors' default episode length for these pairs
 config:                           # the tuned examples' PPO settings, for all four
