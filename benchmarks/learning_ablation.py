@@ -36,12 +36,8 @@ import numpy as np
 from rllib_altruism.callbacks import CONGRUENCE, SUCCESS
 from rllib_altruism.studies.comparison import runner
 from rllib_altruism.studies.comparison.report import aggregate, mean_curve
-from rllib_altruism.studies.comparison.spec import (
-    EVALUATION_MODES,
-    TRAINING_SET,
-    load_comparison_file,
-)
-from rllib_altruism.studies.evaluation import mean_and_ci
+from rllib_altruism.studies.comparison.spec import TRAINING_SET, load_comparison_file
+from rllib_altruism.studies.evaluation import EVALUATION_MODES, mean_and_ci
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_FILE = HERE / "learning_ablation.yaml"
