@@ -9,8 +9,11 @@ bonds), congruence, conflicts per kind, reconfiguration time, the step limit, th
 lower bound on time (:mod:`freeform_reconfig.bounds`) and the ratio of time to bound, and the
 planner's own computing time per episode. An episode the planner cannot finish stops as soon
 as nothing moves and nothing can start (the world then stands still to the step limit), and
-its row says why (``stall``). Prints a table and writes JSON; ``--partial`` marks a run cut
-short.
+its row says why (``stall``) and the class of that failure (``failure``): an enclosed slot, an
+unreachable part, a deadlock (every module still to move holds the structure together or
+covers the slots the others need), a conflict, or the step limit; and how far it got (the
+share of modules on their slots). Prints a table and writes JSON; ``--partial`` marks a run
+cut short.
 """
 
 from __future__ import annotations
@@ -25,7 +28,9 @@ import numpy as np
 
 import freeform_reconfig
 from freeform_reconfig.bounds import time_lower_bound
-from freeform_reconfig.planner import PlannerPolicy
+from freeform_reconfig.planner import CONFLICT, STALL_CLASSES, PlannerPolicy
+
+STEP_LIMIT = "step limit"
 
 # Far above any time the planner takes on these pairs (its library times are under 100 steps
 # and 48 modules take a few hundred), so the limit is never what stops it.
@@ -48,6 +53,13 @@ def run_episode(env, seed: int) -> dict:
     metrics = env.episode_metrics()
     success = bool(metrics["success"])
     time_taken = int(env.steps)
+    stall = None if success else (policy.stall_reason or STEP_LIMIT)
+    if success:
+        failure = None
+    elif metrics["collision_count"] or metrics["break_count"]:
+        failure = CONFLICT  # a conflict with consequences (a stopped or split structure)
+    else:
+        failure = STALL_CLASSES.get(stall, STEP_LIMIT)
     return {
         "seed": seed,
         "num_modules": env.num_modules,
@@ -71,7 +83,12 @@ def run_episode(env, seed: int) -> dict:
         # rolls the shield held back (the step played first in a copy of the world would
         # have had a collision or a break): what the schedules missed
         "shielded": policy.shielded,
-        "stall": None if success else (policy.stall_reason or "step limit"),
+        "stall": stall,
+        # what stopped it, one of: enclosed slot, unreachable part, deadlock, conflict,
+        # step limit (see freeform_reconfig.planner.STALL_CLASSES)
+        "failure": failure,
+        # share of the modules on their slots when it stopped (how far a failure got)
+        "done_share": float(np.mean(env.done_mask)),
     }
 
 
@@ -79,9 +96,12 @@ def summarise(runs: list[dict]) -> dict:
     successes = [r for r in runs if r["success"]]
     ratios = [r["ratio"] for r in successes if r["ratio"] is not None]
     stalls: dict[str, int] = {}
+    failures: dict[str, int] = {}
     for r in runs:
         if r["stall"]:
             stalls[r["stall"]] = stalls.get(r["stall"], 0) + 1
+        if r["failure"]:
+            failures[r["failure"]] = failures.get(r["failure"], 0) + 1
     return {
         "episodes": len(runs),
         "success": float(np.mean([r["success"] for r in runs])),
@@ -91,12 +111,15 @@ def summarise(runs: list[dict]) -> dict:
         "breaks": int(sum(r["breaks"] for r in runs)),
         "shielded": int(sum(r["shielded"] for r in runs)),
         "mean_time": float(np.mean([r["time"] for r in successes])) if successes else None,
+        "max_time": int(max(r["time"] for r in successes)) if successes else None,
+        "mean_done_share": float(np.mean([r["done_share"] for r in runs])),
         "mean_bound": float(np.mean([r["bound"] for r in runs])),
         "mean_ratio": float(np.mean(ratios)) if ratios else None,
         "max_ratio": float(np.max(ratios)) if ratios else None,
         "mean_planning_seconds": float(np.mean([r["planning_seconds"] for r in runs])),
         "max_planning_seconds": float(np.max([r["planning_seconds"] for r in runs])),
         "stalls": stalls,
+        "failures": failures,
     }
 
 
@@ -106,8 +129,17 @@ def _row(name: str, r: dict) -> str:
     return (
         f"{name:>16} {int(r['success']):>4} {r['congruence']:>6.3f} {r['collisions']:>5} "
         f"{r['loops']:>5} {r['breaks']:>5} {time_:>5} {r['max_steps']:>5} {r['bound']:>5} "
-        f"{ratio:>5} {r['planning_seconds']:>6.2f}  {r['stall'] or ''}"
+        f"{ratio:>5} {r['planning_seconds']:>6.2f}  {_why(r)}"
     )
+
+
+def _why(r: dict) -> str:
+    """The failure's class and, when the planner stalled, its reason."""
+    if not r["failure"]:
+        return ""
+    if r["stall"] and r["stall"] != STEP_LIMIT and r["failure"] != CONFLICT:
+        return f"{r['failure']}: {r['stall']}"
+    return r["failure"]
 
 
 def main(argv=None) -> dict:
@@ -158,7 +190,7 @@ def main(argv=None) -> dict:
             f"{summary['collisions']:>5} {summary['loops']:>5} {summary['breaks']:>5} "
             f"{summary['mean_time'] or 0:>5.0f} {args.max_steps:>5} {summary['mean_bound']:>5.0f} "
             f"{ratio if ratio is not None else 0:>5.2f} {summary['max_planning_seconds']:>6.2f}  "
-            f"{summary['stalls'] or ''}"
+            f"{summary['failures'] or ''}"
         )
     result["seconds"] = time.perf_counter() - began
     args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -187,25 +219,33 @@ def report(result: dict) -> str:
             f"| {pair} | {int(r['success'])} | {r['congruence']:.3f} | {r['collisions']} | "
             f"{r['loops']} | {r['breaks']} | {r['shielded']} | "
             f"{r['time'] if r['time'] is not None else '-'} | "
-            f"{r['bound']} | {ratio} | {r['planning_seconds']:.2f} | {r['stall'] or ''} |"
+            f"{r['bound']} | {ratio} | {r['planning_seconds']:.2f} | {_why(r)} |"
         )
     if result["random"]:
         lines += [
             "",
             "| random pairs | episodes | success | congruence | collisions | loops | breaks "
-            "| held by the shield | mean time / bound | planning s (mean / max) "
-            "| why not (episodes) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "| held by the shield | on slots at the end | time (mean / max) | mean time / bound "
+            "| planning s (mean / max) | failures by class (episodes) |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for size, entry in result["random"].items():
             m = entry["summary"]
             ratio = f"{m['mean_ratio']:.2f}" if m["mean_ratio"] is not None else "-"
-            stalls = "; ".join(f"{k}: {v}" for k, v in m["stalls"].items())
+            times = f"{m['mean_time']:.0f} / {m['max_time']}" if m["mean_time"] else "-"
+            failures = "; ".join(f"{k}: {v}" for k, v in sorted(m["failures"].items()))
             lines.append(
                 f"| {size} modules | {m['episodes']} | {m['success']:.2f} | {m['congruence']:.3f} "
-                f"| {m['collisions']} | {m['loops']} | {m['breaks']} | {m['shielded']} | {ratio} | "
-                f"{m['mean_planning_seconds']:.2f} / {m['max_planning_seconds']:.2f} | {stalls} |"
+                f"| {m['collisions']} | {m['loops']} | {m['breaks']} | {m['shielded']} "
+                f"| {m['mean_done_share']:.2f} | {times} | {ratio} | "
+                f"{m['mean_planning_seconds']:.2f} / {m['max_planning_seconds']:.2f} | {failures} |"
             )
+        lines += ["", "Why the planner stalled (episodes), per size:", ""]
+        for size, entry in result["random"].items():
+            stalls = entry["summary"]["stalls"]
+            for reason, count in sorted(stalls.items(), key=lambda item: -item[1]):
+                cls = STALL_CLASSES.get(reason, STEP_LIMIT)
+                lines.append(f"* {size} modules, {cls}: {reason} ({count})")
     return "\n".join(lines) + "\n"
 
 

@@ -66,6 +66,9 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.ndimage import label as ndimage_label
+from scipy.sparse.csgraph import connected_components
 
 from .configuration import BOND_DISTANCE, MIN_CENTRE_DISTANCE
 from .surface import HOP_DISTANCE, shortest_crawls
@@ -104,6 +107,16 @@ MAX_CANDIDATES = 6
 # only if the half-plane on that side holds no other neighbour.
 OPEN_RADIUS = 1.2
 OPEN_GAP = np.pi - 0.15
+# The pocket test (``enclosed``): a mover's centre keeps about a diameter from every module
+# (the world stops it at 0.98); a little less, so that a passage exactly two diameters wide,
+# which the crawl rolls through touching both sides, stays open on the raster.
+POCKET_RADIUS = 0.99
+# Raster cell of the pocket test: fine enough that a passage of the crawl's width is resolved.
+POCKET_CELL = 0.04
+# A point (a slot, or a module centre, itself an obstacle of the test) is looked up among the
+# nearest free cells: within the first of these distances that holds any (1.1: just outside
+# a module's own disk, where it can roll to).
+POCKET_LOOKUPS = (0.08, 0.25, 0.5, 1.1)
 # Searches per mover when the world would take another pivot than a path's (collinear
 # neighbours): each retry forbids the rolls where that happens.
 PIVOT_RETRIES = 3
@@ -115,12 +128,54 @@ PIVOT_TIE = 1e-9
 MAX_PARKING_PER_MODULE = 2
 # Parking points are tried at this many angles around each still module.
 PARKING_ANGLES = 12
+# A pinned mover (one the structure hangs on) keeps its bonds along its path with this margin
+# below the bond distance: its path is checked at quarter steps, and between two samples the
+# chord's distance to a neighbour changes by well under this.
+PATH_BOND_MARGIN = 0.01
 # Times a step is played in a copy of the world, holding back the movers that would cause a
 # conflict, before the rest go (each round holds at least one back).
 SHIELD_ROUNDS = 4
 # Steps between two looks for movers to start when nothing has changed (a blocked move
 # may become possible as the movers go on).
 RECHECK_STEPS = 2
+
+
+# Why an episode stalls (nothing moves and nothing can start), and the class of each reason
+# (the benchmark's table): "enclosed slot" (a free slot no module can roll into), "unreachable
+# part" (a module still to move, or a slot, that no crawl reaches), "deadlock" (every module
+# still to move holds the structure together, or covers the slots others need), "conflict"
+# (every start would collide or split the structure).
+STALL_NO_FREE_SLOT = "no free slot"
+STALL_MODULE_SHUT_IN = "a module still to move is shut in by done modules"
+STALL_SLOT_SHUT_IN = "a free slot is shut in by done modules"
+STALL_ALL_JOINTS = "every module off its slot is an articulation point (done modules hang on it)"
+STALL_ALL_COVERED = "every free slot is covered by a module that cannot leave"
+STALL_NONE_BESIDE = (
+    "the clear free slots have no module beside them; those beside the structure are covered "
+    "by modules that cannot leave"
+)
+STALL_WOULD_ENCLOSE = "every free slot beside the structure would enclose another"
+STALL_NO_OPENING = "the free slots beside the structure are enclosed (no opening to roll in by)"
+STALL_NO_CRAWL = "no crawl of a module that may move reaches a free slot beside the structure"
+STALL_CONFLICT = "no crawl can start without a conflict"
+ENCLOSED_SLOT, UNREACHABLE, DEADLOCK, CONFLICT = (
+    "enclosed slot",
+    "unreachable part",
+    "deadlock",
+    "conflict",
+)
+STALL_CLASSES = {
+    STALL_NO_FREE_SLOT: DEADLOCK,  # the slots are all held, yet the shape is not formed
+    STALL_MODULE_SHUT_IN: UNREACHABLE,
+    STALL_SLOT_SHUT_IN: ENCLOSED_SLOT,
+    STALL_ALL_JOINTS: DEADLOCK,
+    STALL_ALL_COVERED: DEADLOCK,
+    STALL_NONE_BESIDE: DEADLOCK,
+    STALL_WOULD_ENCLOSE: ENCLOSED_SLOT,
+    STALL_NO_OPENING: ENCLOSED_SLOT,
+    STALL_NO_CRAWL: UNREACHABLE,
+    STALL_CONFLICT: CONFLICT,
+}
 
 
 @dataclass
@@ -143,6 +198,10 @@ class _Move:
     pointer: int = 0
     waited: int = 0
     pivots: set = field(default_factory=set)
+    # a module the still structure hangs on (an articulation point) that may move only
+    # because every point of its path keeps it bonded to every part it holds together: it
+    # moves alone (no other mover's part can be checked against its path)
+    exclusive: bool = False
 
     @property
     def end_time(self) -> int:
@@ -194,6 +253,47 @@ def articulation_points(adjacency: np.ndarray) -> np.ndarray:
                 stack.append((child, node, iter(neighbours[child])))
         cut[root] = children > 1
     return cut
+
+
+def enclosed(obstacles: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Per point: no module centre can get from it to far away without coming closer than
+    ``POCKET_RADIUS`` to an obstacle centre (it lies in a bounded pocket of the free plane).
+
+    A raster test (cells of ``POCKET_CELL``): the free cells are labelled by 4-connectivity
+    and a point is outside if the free cells nearest it (``POCKET_LOOKUPS``) reach the border
+    of a box that holds every obstacle with room to go round. Global, unlike
+    :func:`is_open`: a ring of done modules closing round a module far inside it is seen.
+    """
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    if not len(obstacles) or not len(points):
+        return np.zeros(len(points), dtype=bool)
+    low = np.minimum(obstacles.min(axis=0), points.min(axis=0)) - 2.0
+    high = np.maximum(obstacles.max(axis=0), points.max(axis=0)) + 2.0
+    xs = np.arange(low[0], high[0], POCKET_CELL)
+    ys = np.arange(low[1], high[1], POCKET_CELL)
+    blocked = np.zeros((len(xs), len(ys)), dtype=bool)
+    span = int(np.ceil(POCKET_RADIUS / POCKET_CELL)) + 1
+    for cx, cy in obstacles:
+        i, j = int((cx - low[0]) / POCKET_CELL), int((cy - low[1]) / POCKET_CELL)
+        i0, i1, j0, j1 = max(i - span, 0), i + span + 1, max(j - span, 0), j + span + 1
+        gx, gy = np.meshgrid(xs[i0:i1] - cx, ys[j0:j1] - cy, indexing="ij")
+        blocked[i0:i1, j0:j1] |= gx * gx + gy * gy < POCKET_RADIUS**2
+    labels, _ = ndimage_label(~blocked)
+    border = set(np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])))
+    border.discard(0)
+    inside = np.ones(len(points), dtype=bool)
+    for k, (px, py) in enumerate(points):
+        i, j = int(round((px - low[0]) / POCKET_CELL)), int(round((py - low[1]) / POCKET_CELL))
+        # a module pressed closer than POCKET_RADIUS to a done one (it lies a little off a
+        # slot) sits in blocked cells: the free cells nearest it say where it can go
+        for lookup in POCKET_LOOKUPS:
+            reach = int(np.ceil(lookup / POCKET_CELL))
+            near = labels[max(i - reach, 0) : i + reach + 1, max(j - reach, 0) : j + reach + 1]
+            found = np.unique(near[near > 0])
+            if len(found):
+                inside[k] = not any(label in border for label in found)
+                break
+    return inside
 
 
 def is_open(slot: np.ndarray, occupied: np.ndarray) -> bool:
@@ -251,6 +351,7 @@ class PlannerPolicy:
         self._only_starts = False
         self._pending: dict[int, np.ndarray] = {}
         self._blocked: set[int] = set()
+        self._own_slots: dict[int, list[int]] = {}
         self._next_look = 0
         self._version = 0
         self._looked_version = -1
@@ -353,6 +454,18 @@ class PlannerPolicy:
             to_parked = np.linalg.norm(free_positions[:, None] - np.array(parked)[None], axis=-1)
             gaps = np.hstack([gaps, to_parked])
         clear = unclaimed & (gaps.min(axis=1) >= SLOT_CLEARANCE)
+        # a slot that only one still module keeps from being clear is a goal for that module
+        # (random pairs are full of modules a little off a free slot, not within settling)
+        covering = gaps[:, : len(still_positions)] < SLOT_CLEARANCE
+        sole = unclaimed & (covering.sum(axis=1) == 1) & (gaps.min(axis=1) >= 0.0)
+        if parked:
+            sole &= (gaps[:, len(still_positions) :] >= SLOT_CLEARANCE).all(axis=1)
+        still_ids = np.flatnonzero(still)
+        self._own_slots = {}
+        for g in np.flatnonzero(sole):
+            owner = int(still_ids[np.argmax(covering[g])])
+            if not env.done_mask[owner]:
+                self._own_slots.setdefault(owner, []).append(int(g))
         occupied = np.vstack(
             [still_positions] + [move.slot_position[None] for move in self.movers.values()]
         )
@@ -367,22 +480,31 @@ class PlannerPolicy:
         self._only_starts = True
         # goals that enclose no other free slot first; if none is reached, any clear slot
         tiers = [safe, list(np.flatnonzero(clear))] if len(safe) < clear.sum() else [safe]
-        for goals in tiers:
-            if not goals or not candidates:
+        # (last: only the slots each candidate covers alone)
+        for goals in tiers + [[]]:
+            movers = candidates if goals else [m for m in candidates if m in self._own_slots]
+            if not movers:
                 continue
-            goal_positions = free_positions[goals]
             # nearest candidates first (Euclidean), planned in full
-            nearest = np.linalg.norm(
-                positions[candidates][:, None] - goal_positions[None], axis=-1
-            ).min(axis=1)
+            nearest = np.array(
+                [
+                    np.linalg.norm(
+                        free_positions[goals + self._own_slots.get(m, [])] - positions[m], axis=1
+                    ).min()
+                    for m in movers
+                ]
+            )
             for k in np.argsort(nearest)[:MAX_CANDIDATES]:
-                plan = self._reuse(candidates[k], reusable)
+                plan = self._reuse(movers[k], reusable)
                 if plan is None:
-                    plan = self._plan(candidates[k], goals, free, free_positions, unclaimed)
+                    own = goals + self._own_slots.get(movers[k], [])
+                    plan = self._plan(movers[k], own, free, free_positions, unclaimed)
                 if plan is not None:
                     plans.append(plan)
             if plans:
                 break
+        if not plans and not self.movers:
+            plans = self._pinned_plans(tiers, candidates, free, free_positions, unclaimed)
         if not plans and not self.movers:
             plans = self._parking_plans(candidates, free, free_positions, unclaimed)
         self._cache = list(plans)
@@ -393,7 +515,7 @@ class PlannerPolicy:
             return
         self._begin(plans)
         if not self.movers:
-            self.stall_reason = "no crawl can start without a conflict"
+            self.stall_reason = STALL_CONFLICT
 
     def _begin(self, plans) -> None:
         plans.sort(key=lambda move: len(move.steps))
@@ -410,7 +532,9 @@ class PlannerPolicy:
     def _may_start(self, move: _Move) -> bool:
         """The checks of ``_compatible`` that do not depend on when it starts (cheap: a
         plan that fails them is not scheduled again)."""
-        if move.module in self.movers:
+        if move.module in self.movers or move.exclusive:
+            return False
+        if any(other.exclusive for other in self.movers.values()):
             return False
         if any(move.module in other.remaining_pivots() for other in self.movers.values()):
             return False
@@ -540,28 +664,33 @@ class PlannerPolicy:
         return False
 
     def _why_stalled(self, candidates, goals, clear, free) -> str:
-        """Why nothing can start (for the benchmark's table), the most specific reason."""
+        """Why nothing can start (for the benchmark's table), the most specific reason; its
+        class is ``STALL_CLASSES[reason]``."""
         env = self.env
         if not len(free):
-            return "no free slot"
-        if not candidates:
-            return "every module off its slot is an articulation point (done modules hang on it)"
+            return STALL_NO_FREE_SLOT
         free_positions = env._target_slots[free]
+        waiting = env.world.positions[~env.done_mask & ~self.active]
+        done = env.world.positions[env.done_mask]
+        # shut in for good by done modules (they never move again): global, by the raster
+        if enclosed(done, waiting).any():
+            return STALL_MODULE_SHUT_IN
+        if enclosed(done, free_positions).any():
+            return STALL_SLOT_SHUT_IN
+        if not candidates:
+            return STALL_ALL_JOINTS
         still = env.world.positions[~self.active]
         gaps = np.linalg.norm(free_positions[:, None] - still[None], axis=-1).min(axis=1)
         beside = clear & (gaps <= GOAL_REACH)
         if not clear.any():
-            return "every free slot is covered by a module that cannot leave"
+            return STALL_ALL_COVERED
         if not beside.any():
-            return (
-                "the clear free slots have no module beside them; those beside the structure "
-                "are covered by modules that cannot leave"
-            )
+            return STALL_NONE_BESIDE
         if not goals:
-            return "every free slot beside the structure would enclose another"
+            return STALL_WOULD_ENCLOSE
         if not any(is_open(free_positions[k], still) for k in np.flatnonzero(beside)):
-            return "the free slots beside the structure are enclosed (no opening to roll in by)"
-        return "no crawl of a module that may move reaches a free slot beside the structure"
+            return STALL_NO_OPENING
+        return STALL_NO_CRAWL
 
     def _pivot_set(self, module):
         """Still modules (ids, positions) and the slots of movers on their way (future pivots,
@@ -634,6 +763,60 @@ class PlannerPolicy:
                 return None
         return None
 
+    def _pinned_plans(self, tiers, candidates, free, free_positions, unclaimed) -> list[_Move]:
+        """When no module that the structure does not hang on can reach a goal: one module
+        it does hang on (an articulation point of the still modules) whose crawl to a goal
+        keeps it bonded, at every point of the path and on its slot, to every part it holds
+        together, so its move splits nothing. Random pairs need this: a module a little off a
+        free slot covers it, and the modules done at reset often hang on it."""
+        env = self.env
+        positions = env.world.positions
+        movable = set(candidates)
+        pinned = [
+            int(m)
+            for m in np.flatnonzero(~self.active & ~env.done_mask)
+            if m not in movable and m not in self._blocked
+        ]
+        for goals in tiers + [[]]:
+            if not pinned:
+                continue
+            # modules covering a slot of their own first (one short roll frees and fills it)
+            pinned.sort(key=lambda m: m not in self._own_slots)
+            reach = goals or [g for m in pinned for g in self._own_slots.get(m, [])]
+            if not reach:
+                continue
+            goal_positions = free_positions[reach]
+            nearest = np.linalg.norm(
+                positions[pinned][:, None] - goal_positions[None], axis=-1
+            ).min(axis=1)
+            for k in np.argsort(nearest)[:MAX_CANDIDATES]:
+                own = goals + self._own_slots.get(pinned[k], [])
+                move = self._plan(pinned[k], own, free, free_positions, unclaimed)
+                if move is None:
+                    continue
+                move.exclusive = True
+                if self._keeps_connected(move):
+                    return [move]
+        return []
+
+    def _keeps_connected(self, move: _Move) -> bool:
+        """At every sample of its path and on its slot, the mover is bonded (with a margin
+        for the chords between samples) to every part of the still structure without it."""
+        env = self.env
+        still = ~self.active
+        still[move.module] = False
+        ids = np.flatnonzero(still)
+        if not len(ids):
+            return True
+        count, part = connected_components(
+            coo_matrix(env.world.adjacency[np.ix_(ids, ids)]), directed=False
+        )
+        points = np.vstack([move.samples, move.slot_position[None]])
+        gaps = np.linalg.norm(points[:, None] - env.world.positions[ids][None], axis=-1)
+        bonded = gaps <= BOND_DISTANCE - PATH_BOND_MARGIN
+        touched = bonded.astype(int) @ np.eye(count, dtype=int)[part]
+        return bool((touched > 0).all())
+
     def _parking_plans(self, candidates, free, free_positions, unclaimed) -> list[_Move]:
         """When nothing else can move: moves that take a module off the free slots it covers
         to a point on the surface that covers none (a square's sides over a blob's slots);
@@ -642,9 +825,88 @@ class PlannerPolicy:
         plans = self._parking(candidates, free, free_positions, unclaimed, scaffold=False)
         if not plans:
             plans = self._parking(candidates, free, free_positions, unclaimed, scaffold=True)
+        if not plans:
+            plans = self._bridges(candidates, free_positions, unclaimed)
+        if not plans:
+            # a module the structure hangs on, off the slots it covers, to a point where it
+            # still holds every part together (a chain lying a little off its slots settles
+            # module by module once its first one is out of the way)
+            movable = set(candidates)
+            pinned = [
+                int(m)
+                for m in np.flatnonzero(~self.active & ~self.env.done_mask)
+                if m not in movable
+            ]
+            plans = self._parking(pinned, free, free_positions, unclaimed, scaffold=False, pinned=True)
         return plans
 
-    def _parking(self, candidates, free, free_positions, unclaimed, scaffold) -> list[_Move]:
+    def _bridges(self, candidates, free_positions, unclaimed) -> list[_Move]:
+        """Moves of a free module to a point of the surface where it bonds to every part
+        that a module covering a free slot holds together: it closes a cycle round that
+        module, which may then leave (a random start lies across the target's slots, and
+        the modules a little off them are the joints the rest hangs on)."""
+        env = self.env
+        positions = env.world.positions
+        still = np.flatnonzero(~self.active)
+        adjacency = env.world.adjacency
+        cut = np.zeros(env.num_modules, dtype=bool)
+        cut[still] = articulation_points(adjacency[np.ix_(still, still)])
+        open_ = unclaimed.copy()
+        covering = [
+            int(m)
+            for m in still
+            if cut[m]
+            and not env.done_mask[m]
+            and (np.linalg.norm(free_positions[open_] - positions[m], axis=1) < SLOT_CLEARANCE).any()
+        ]
+        if not covering:
+            return []
+        angles = 2 * np.pi * np.arange(PARKING_ANGLES) / PARKING_ANGLES
+        ring = HOP_DISTANCE * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        # nearest joints first: a bridge there frees a slot soonest
+        for joint in covering:
+            rest = still[still != joint]
+            count, part = connected_components(
+                coo_matrix(adjacency[np.ix_(rest, rest)]), directed=False
+            )
+            points = (positions[rest][:, None] + ring[None]).reshape(-1, 2)
+            to_rest = np.linalg.norm(points[:, None] - positions[rest][None], axis=-1)
+            # (a bridge may cover a free slot: it is parked again when that slot's turn comes)
+            fine = to_rest.min(axis=1) >= HOP_DISTANCE - 1e-6
+            fine &= np.linalg.norm(points - positions[joint], axis=1) >= HOP_DISTANCE - 1e-6
+            bonded = (to_rest <= BOND_DISTANCE - PATH_BOND_MARGIN).astype(int)
+            fine &= ((bonded @ np.eye(count, dtype=int)[part]) > 0).all(axis=1)
+            if not fine.any():
+                continue
+            zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
+            for module in candidates:
+                if self._parked[module] >= MAX_PARKING_PER_MODULE:
+                    continue
+                # the bridge must not hang on the joint it is to free (it would bond to its
+                # own part only once it left the joint's)
+                targets = points[fine]
+                move = self._search(module, targets, None, None, free_positions, zones)
+                if move is not None and self._bonds_every_part(move.slot_position, module, joint):
+                    return [move]
+        return []
+
+    def _bonds_every_part(self, point, module, joint) -> bool:
+        """A module at ``point`` bonds to every part of the still modules without ``joint``
+        and without ``module`` (which will have left its place)."""
+        env = self.env
+        keep = ~self.active
+        keep[[module, joint]] = False
+        rest = np.flatnonzero(keep)
+        count, part = connected_components(
+            coo_matrix(env.world.adjacency[np.ix_(rest, rest)]), directed=False
+        )
+        gaps = np.linalg.norm(env.world.positions[rest] - point, axis=1)
+        touched = set(part[gaps <= BOND_DISTANCE - PATH_BOND_MARGIN].tolist())
+        return len(touched) == count
+
+    def _parking(
+        self, candidates, free, free_positions, unclaimed, scaffold, pinned=False
+    ) -> list[_Move]:
         env = self.env
         positions = env.world.positions
         still_all = positions[~self.active]
@@ -671,12 +933,23 @@ class PlannerPolicy:
             )
             if scaffold:
                 fine &= (to_slots[:, lonely] <= GOAL_REACH).any(axis=1)
+            if pinned:
+                count, part = connected_components(
+                    coo_matrix(env.world.adjacency[np.ix_(still, still)]), directed=False
+                )
+                bonded = to_still <= BOND_DISTANCE - PATH_BOND_MARGIN
+                fine &= ((bonded.astype(int) @ np.eye(count, dtype=int)[part]) > 0).all(axis=1)
             if not fine.any():
                 continue
             zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
             move = self._search(module, points[fine], None, free, free_positions, zones)
             if move is not None:
-                plans.append(move)
+                if not pinned:
+                    plans.append(move)
+                    continue
+                move.exclusive = True
+                if self._keeps_connected(move):
+                    return [move]
         return plans
 
     def _pivots_the_world_picks(self, module, pivot_ids) -> np.ndarray:
@@ -758,6 +1031,10 @@ class PlannerPolicy:
         """``move`` may start now beside the movers already going."""
         env = self.env
         if move.module in self.movers:
+            return False
+        if move.exclusive:
+            return not self.movers and self._keeps_connected(move)
+        if any(other.exclusive for other in self.movers.values()):
             return False
         if move.goal_slot >= 0 and any(
             other.goal_slot == move.goal_slot for other in self.movers.values()
