@@ -863,29 +863,30 @@ class PlannerPolicy:
             return []
         angles = 2 * np.pi * np.arange(PARKING_ANGLES) / PARKING_ANGLES
         ring = HOP_DISTANCE * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-        # nearest joints first: a bridge there frees a slot soonest
+        zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
         for joint in covering:
-            rest = still[still != joint]
-            count, part = connected_components(
-                coo_matrix(adjacency[np.ix_(rest, rest)]), directed=False
-            )
-            points = (positions[rest][:, None] + ring[None]).reshape(-1, 2)
-            to_rest = np.linalg.norm(points[:, None] - positions[rest][None], axis=-1)
-            # (a bridge may cover a free slot: it is parked again when that slot's turn comes)
-            fine = to_rest.min(axis=1) >= HOP_DISTANCE - 1e-6
-            fine &= np.linalg.norm(points - positions[joint], axis=1) >= HOP_DISTANCE - 1e-6
-            bonded = (to_rest <= BOND_DISTANCE - PATH_BOND_MARGIN).astype(int)
-            fine &= ((bonded @ np.eye(count, dtype=int)[part]) > 0).all(axis=1)
-            if not fine.any():
-                continue
-            zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
             for module in candidates:
                 if self._parked[module] >= MAX_PARKING_PER_MODULE:
                     continue
-                # the bridge must not hang on the joint it is to free (it would bond to its
-                # own part only once it left the joint's)
-                targets = points[fine]
-                move = self._search(module, targets, None, None, free_positions, zones)
+                # the parts once both the joint and the mover are gone: a leaf that hangs on
+                # the joint only needs to hang on anything else
+                rest = still[(still != joint) & (still != module)]
+                count, part = connected_components(
+                    coo_matrix(adjacency[np.ix_(rest, rest)]), directed=False
+                )
+                points = (positions[rest][:, None] + ring[None]).reshape(-1, 2)
+                if count > 1:  # a bridge sits where two modules of different parts meet it
+                    points = np.vstack([points, _bridge_points(positions[rest], part)])
+                to_rest = np.linalg.norm(points[:, None] - positions[rest][None], axis=-1)
+                # (a bridge may cover a free slot: it is parked again when that slot's turn
+                # comes)
+                fine = to_rest.min(axis=1) >= HOP_DISTANCE - 1e-6
+                fine &= np.linalg.norm(points - positions[joint], axis=1) >= HOP_DISTANCE - 1e-6
+                bonded = (to_rest <= BOND_DISTANCE - PATH_BOND_MARGIN).astype(int)
+                fine &= ((bonded @ np.eye(count, dtype=int)[part]) > 0).all(axis=1)
+                if not fine.any():
+                    continue
+                move = self._search(module, points[fine], None, None, free_positions, zones)
                 if move is not None and self._bonds_every_part(move.slot_position, module, joint):
                     return [move]
         return []
@@ -1241,6 +1242,26 @@ def _first_unpicked_step(move: _Move, pivot_ids, still_positions, picks):
     if not len(bad):
         return None
     return int(pivots[bad[0]]), here[bad[0]].copy()
+
+
+def _bridge_points(positions: np.ndarray, part: np.ndarray) -> np.ndarray:
+    """Points at the hop distance from one module and a little inside the bond distance
+    from another of a different part (both meetings of the two circles): where a module
+    bonds to both."""
+    first, second = np.nonzero(part[:, None] != part[None, :])
+    a, b = positions[first], positions[second]
+    offset = b - a
+    d = np.hypot(offset[:, 0], offset[:, 1])
+    near_radius = HOP_DISTANCE
+    far_radius = 0.5 * (HOP_DISTANCE + BOND_DISTANCE - PATH_BOND_MARGIN)
+    meet = (d < near_radius + far_radius) & (d > abs(far_radius - near_radius))
+    a, offset, d = a[meet], offset[meet], d[meet]
+    along = (near_radius**2 - far_radius**2 + d**2) / (2 * d)
+    across = np.sqrt(np.maximum(near_radius**2 - along**2, 0.0))
+    unit = offset / d[:, None]
+    normal = np.stack([-unit[:, 1], unit[:, 0]], axis=1)
+    base = a + along[:, None] * unit
+    return np.vstack([base + across[:, None] * normal, base - across[:, None] * normal])
 
 
 def _connected(adjacency: np.ndarray) -> bool:
