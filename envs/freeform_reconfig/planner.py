@@ -480,6 +480,20 @@ class PlannerPolicy:
         self._only_starts = True
         # goals that enclose no other free slot first; if none is reached, any clear slot
         tiers = [safe, list(np.flatnonzero(clear))] if len(safe) < clear.sum() else [safe]
+        # the target grows from the done modules: a slot that will bond to a done module (or
+        # to the slot of a mover on its way) first, so that no done module comes to hang on
+        # a module still to move (that joint could then never leave)
+        anchors = np.vstack(
+            [positions[env.done_mask]]
+            + [m.slot_position[None] for m in self.movers.values() if m.goal_slot >= 0]
+        )
+        anchored = (
+            np.linalg.norm(free_positions[:, None] - anchors[None], axis=-1).min(axis=1)
+            <= BOND_DISTANCE
+        )
+        grown = [g for g in safe if anchored[g]]
+        if grown and len(grown) < len(safe):
+            tiers = [grown] + tiers
         # (last: only the slots each candidate covers alone)
         for goals in tiers + [[]]:
             movers = candidates if goals else [m for m in candidates if m in self._own_slots]
