@@ -79,6 +79,8 @@ def run_episode(env, seed: int) -> dict:
         "planning_seconds": policy.planning_seconds,
         "moves": policy.moves_started,
         "parking_moves": policy.parking_moves,
+        "joint_moves": policy.joint_moves,
+        "bridge_moves": policy.bridge_moves,
         "aborted": policy.aborted,
         # rolls the shield held back (the step played first in a copy of the world would
         # have had a collision or a break): what the schedules missed

@@ -66,8 +66,8 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.sparse import coo_matrix
 from scipy.ndimage import label as ndimage_label
+from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .configuration import BOND_DISTANCE, MIN_CENTRE_DISTANCE
@@ -202,6 +202,7 @@ class _Move:
     # because every point of its path keeps it bonded to every part it holds together: it
     # moves alone (no other mover's part can be checked against its path)
     exclusive: bool = False
+    bridge: bool = False  # a parking move that closes a cycle round a joint
 
     @property
     def end_time(self) -> int:
@@ -342,6 +343,10 @@ class PlannerPolicy:
         self.pivot_mismatches = 0
         self.moves_started = 0
         self.parking_moves = 0
+        # moves of a module the structure hangs on (alone, its path keeping every part
+        # bonded), and bridges built round such a joint
+        self.joint_moves = 0
+        self.bridge_moves = 0
         self._parked = np.zeros(env.num_modules, dtype=int)
         self._cache: list[_Move] = []
         self._sim: World | None = None  # the shield's copy of the world
@@ -540,6 +545,8 @@ class PlannerPolicy:
                 if move.goal_slot < 0:
                     self.parking_moves += 1
                     self._parked[move.module] += 1
+                self.joint_moves += move.exclusive
+                self.bridge_moves += move.bridge
                 self._version += 1  # a start: found crawls stay valid
                 self.stall_reason = None
 
@@ -851,7 +858,9 @@ class PlannerPolicy:
                 for m in np.flatnonzero(~self.active & ~self.env.done_mask)
                 if m not in movable
             ]
-            plans = self._parking(pinned, free, free_positions, unclaimed, scaffold=False, pinned=True)
+            plans = self._parking(
+                pinned, free, free_positions, unclaimed, scaffold=False, pinned=True
+            )
         return plans
 
     def _bridges(self, candidates, free_positions, unclaimed) -> list[_Move]:
@@ -871,7 +880,9 @@ class PlannerPolicy:
             for m in still
             if cut[m]
             and not env.done_mask[m]
-            and (np.linalg.norm(free_positions[open_] - positions[m], axis=1) < SLOT_CLEARANCE).any()
+            and (
+                np.linalg.norm(free_positions[open_] - positions[m], axis=1) < SLOT_CLEARANCE
+            ).any()
         ]
         if not covering:
             return []
@@ -902,6 +913,7 @@ class PlannerPolicy:
                     continue
                 move = self._search(module, points[fine], None, None, free_positions, zones)
                 if move is not None and self._bonds_every_part(move.slot_position, module, joint):
+                    move.bridge = True
                     return [move]
         return []
 

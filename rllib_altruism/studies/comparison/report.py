@@ -36,6 +36,13 @@ CURVE_SMOOTHING = 5
 # The metrics aggregated over seeds and shown in the table and plots.
 AGGREGATED_METRICS = EPISODE_METRICS
 
+# The committed run of the centralised planner (``benchmarks/planner.py``): a reference, not a
+# floor, shown beside the floors per library pair with the rolling-path lower bound on time.
+# Present in a source checkout only; without it the per-pair tables have no reference columns.
+PLANNER_RESULTS = Path(__file__).resolve().parents[3] / "benchmarks" / "results" / "planner.json"
+# The planner's runs are of the library pairs at their own size.
+PLANNER_MODULES = 12
+
 
 def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) -> dict:
     """Per algorithm and evaluation set: each metric's mean over seeds of the trial means,
@@ -106,6 +113,7 @@ def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) ->
         "per_pair": {name: pairs for name, pairs in per_pair.items() if pairs["pairs"]},
         "reference": reference,
         "against_reference": against_reference,
+        "planner_reference": planner_reference(planner_results()),
         "trials": {name: _without_episodes(record) for name, record in records.items()},
     }
 
@@ -186,6 +194,31 @@ def per_pair_congruence(labels, records: dict[str, dict], floors: dict, set_name
         for name, sets in floors.items()
     }
     return {"pairs": pairs, "algorithms": algorithms, "floors": floor_means}
+
+
+def planner_results() -> dict | None:
+    """The committed planner run, if there is one."""
+    return json.loads(PLANNER_RESULTS.read_text()) if PLANNER_RESULTS.is_file() else None
+
+
+def planner_reference(planner: dict | None) -> dict:
+    """Per task name (``pair@12``): the planner's congruence, success, conflicts per kind
+    and time on its one (deterministic) episode, and the lower bound on time."""
+    if not planner:
+        return {}
+    return {
+        f"{pair}@{PLANNER_MODULES}": {
+            "congruence": run["congruence"],
+            "success": run["success"],
+            "collisions": run["collisions"],
+            "loops": run["loops"],
+            "breaks": run["breaks"],
+            "time": run["time"],
+            "bound": run["bound"],
+            "max_steps": run["max_steps"],
+        }
+        for pair, run in planner.get("pairs", {}).items()
+    }
 
 
 def pairs_won(per_pair: dict) -> dict[str, int]:
@@ -337,6 +370,13 @@ def _per_pair_tables(results: dict) -> list[str]:
     lines = []
     for set_name, per_pair in results.get("per_pair", {}).items():
         labels, floor_names = list(per_pair["algorithms"]), list(per_pair["floors"])
+        planner = {
+            task: run
+            for task, run in results.get("planner_reference", {}).items()
+            if task in per_pair["pairs"]
+        }
+        references = ["*planner (reference)*", "*planner conflicts*", "*time bound*"]
+        references = references if planner else []
         won = pairs_won(per_pair)
         lines += [
             "",
@@ -346,8 +386,10 @@ def _per_pair_tables(results: dict) -> list[str]:
             + ", ".join(f"{label} {won[label]}" for label in labels)
             + f" of {len(per_pair['pairs'])}.",
             "",
-            "| pair | " + " | ".join(labels + [f"*{n} floor*" for n in floor_names]) + " |",
-            "|---" * (len(labels) + len(floor_names) + 1) + "|",
+            "| pair | "
+            + " | ".join(labels + [f"*{n} floor*" for n in floor_names] + references)
+            + " |",
+            "|---" * (len(labels) + len(floor_names) + len(references) + 1) + "|",
         ]
         for task in per_pair["pairs"]:
             cells = [_cell(per_pair["algorithms"][label][task]) for label in labels]
@@ -355,8 +397,32 @@ def _per_pair_tables(results: dict) -> list[str]:
                 f"{per_pair['floors'][n][task]:.3f}" if task in per_pair["floors"][n] else "–"
                 for n in floor_names
             ]
+            if references:
+                cells += _planner_cells(planner.get(task))
             lines.append(f"| {task} | " + " | ".join(cells) + " |")
+        if references:
+            lines += [
+                "",
+                "Planner: the centralised reference of `benchmarks/results/planner.json` (it "
+                "reads the whole state; one deterministic episode per pair, its own step limit, "
+                "not these evaluation episodes): congruence, then its time in steps or that it "
+                "stalls; conflicts as collisions / loops / breaks; time bound: the rolling-path "
+                "lower bound on the steps any policy needs (`freeform_reconfig.bounds`).",
+            ]
     return lines
+
+
+def _planner_cells(run: dict | None) -> list[str]:
+    """The planner's reference cells of one pair: congruence (time or stall), conflicts,
+    the lower bound on time."""
+    if run is None:
+        return ["–", "–", "–"]
+    outcome = f"{run['time']} steps" if run["success"] else "stalls"
+    return [
+        f"{run['congruence']:.3f} ({outcome})",
+        f"{run['collisions']} / {run['loops']} / {run['breaks']}",
+        f"{run['bound']}",
+    ]
 
 
 def _cell(value: dict | None) -> str:
