@@ -111,6 +111,9 @@ OPEN_GAP = np.pi - 0.15
 # (the world stops it at 0.98); a little less, so that a passage exactly two diameters wide,
 # which the crawl rolls through touching both sides, stays open on the raster.
 POCKET_RADIUS = 0.99
+# Modules this close to a goal are tested one by one for being wedged in by it (a wedge is
+# local: the goal's neighbours and theirs).
+POCKET_NEAR = 2.2
 # Raster cell of the pocket test: fine enough that a passage of the crawl's width is resolved.
 POCKET_CELL = 0.04
 # A point (a slot, or a module centre, itself an obstacle of the test) is looked up among the
@@ -499,6 +502,15 @@ class PlannerPolicy:
         grown = [g for g in safe if anchored[g]]
         if grown and len(grown) < len(safe):
             tiers = [grown] + tiers
+        # a goal that shuts a module still to move, or a free slot, into a pocket comes only
+        # when nothing else is in flight (line_to_ring: the ring's slots beside the middle of
+        # the line wedge it in)
+        unshut = self._closes_no_pocket(safe, free_positions, unclaimed)
+        if len(unshut) < len(safe):
+            grown_unshut = [g for g in grown if g in unshut]
+            tiers = [t for t in ([grown_unshut] if grown else []) + [unshut] if t]
+            if not self.movers:
+                tiers += [safe, list(np.flatnonzero(clear))]
         # (last: only the slots each candidate covers alone)
         for goals in tiers + [[]]:
             movers = candidates if goals else [m for m in candidates if m in self._own_slots]
@@ -666,6 +678,43 @@ class PlannerPolicy:
         cut = np.zeros(env.num_modules, dtype=bool)
         cut[still_ids] = articulation_points(env.world.adjacency[np.ix_(still_ids, still_ids)])
         return [int(m) for m in still_ids if not env.done_mask[m] and not cut[m]]
+
+    def _closes_no_pocket(self, goals, free_positions, unclaimed) -> list[int]:
+        """The goals whose filling shuts no module still to move, and no other free slot,
+        into a pocket of the modules that stand and the slots movers are bound for. A module
+        beside the goal is also tested without its own disk: a module wedged between done
+        ones and a filled slot is shut in, though a test with every module standing does
+        not see it."""
+        env = self.env
+        if not goals:
+            return []
+        standing = np.flatnonzero(~self.active)
+        obstacles = np.vstack(
+            [env.world.positions[standing]]
+            + [m.slot_position[None] for m in self.movers.values() if m.goal_slot >= 0]
+        )
+        waits = np.zeros(len(obstacles), dtype=bool)
+        waits[: len(standing)] = ~env.done_mask[standing]
+        safe = []
+        for g in goals:
+            slot = free_positions[g]
+            to_slot = np.linalg.norm(obstacles - slot, axis=1)
+            if (to_slot < 2 * POCKET_RADIUS).sum() < 2:  # touching one obstacle: shuts nothing
+                safe.append(g)
+                continue
+            with_g = np.vstack([obstacles, slot[None]])
+            others = [h for h in np.flatnonzero(unclaimed) if h != g]
+            points = np.vstack([obstacles[waits], free_positions[others]])
+            if (enclosed(with_g, points) & ~enclosed(obstacles, points)).any():
+                continue
+            wedged = any(
+                enclosed(np.delete(with_g, k, axis=0), obstacles[k][None])[0]
+                and not enclosed(np.delete(obstacles, k, axis=0), obstacles[k][None])[0]
+                for k in np.flatnonzero(waits & (to_slot < POCKET_NEAR))
+            )
+            if not wedged:
+                safe.append(g)
+        return safe
 
     def _encloses(self, g, free_positions, unclaimed, occupied) -> bool:
         """Filling free slot g would close the last opening of another free slot, or of a

@@ -111,9 +111,17 @@ def test_an_episode_cut_by_its_step_limit_is_classed_as_such():
 
 
 def test_a_stalled_episode_is_classed_by_its_reason():
-    env = freeform_reconfig.parallel_env(pair="line_to_ring", max_steps=400)
-    run = planner_benchmark.run_episode(env, seed=0)
-    if run["success"]:
-        pytest.skip("the planner completes line_to_ring: nothing stalls here")
-    assert run["steps_run"] < 400  # it stopped as soon as nothing could move
-    assert run["failure"] == STALL_CLASSES[run["stall"]]
+    stalled = 0
+    episodes = [({"pair": "square_to_blob"}, 0)] + [
+        ({"pair": "random", "num_modules": 12}, seed) for seed in (0, 2)
+    ]
+    for kwargs, seed in episodes:
+        env = freeform_reconfig.parallel_env(max_steps=400, **kwargs)
+        run = planner_benchmark.run_episode(env, seed=seed)
+        if run["success"]:
+            continue
+        stalled += 1
+        assert run["steps_run"] < 400  # it stopped as soon as nothing could move
+        assert run["failure"] == STALL_CLASSES[run["stall"]]
+    if not stalled:
+        pytest.skip("the planner completes all of these: nothing stalls")
