@@ -474,6 +474,15 @@ class PlannerPolicy:
             owner = int(still_ids[np.argmax(covering[g])])
             if not env.done_mask[owner]:
                 self._own_slots.setdefault(owner, []).append(int(g))
+        # of a module's own slots, the deepest in the target (most target neighbours): the
+        # outer ones stay reachable from outside, the inner ones may not once those are
+        # filled (square_to_blob: a column's module covers an inner and a corner slot)
+        slots = env._target_slots
+        to_slots = np.linalg.norm(free_positions[:, None] - slots[None], axis=-1)
+        depth = (to_slots <= BOND_DISTANCE).sum(axis=1)
+        for owner, own in self._own_slots.items():
+            deepest = max(depth[g] for g in own)
+            self._own_slots[owner] = [g for g in own if depth[g] == deepest]
         occupied = np.vstack(
             [still_positions] + [move.slot_position[None] for move in self.movers.values()]
         )
