@@ -273,31 +273,42 @@ def enclosed(obstacles: np.ndarray, points: np.ndarray) -> np.ndarray:
         return np.zeros(len(points), dtype=bool)
     low = np.minimum(obstacles.min(axis=0), points.min(axis=0)) - 2.0
     high = np.maximum(obstacles.max(axis=0), points.max(axis=0)) + 2.0
-    xs = np.arange(low[0], high[0], POCKET_CELL)
-    ys = np.arange(low[1], high[1], POCKET_CELL)
-    blocked = np.zeros((len(xs), len(ys)), dtype=bool)
-    span = int(np.ceil(POCKET_RADIUS / POCKET_CELL)) + 1
-    for cx, cy in obstacles:
-        i, j = int((cx - low[0]) / POCKET_CELL), int((cy - low[1]) / POCKET_CELL)
-        i0, i1, j0, j1 = max(i - span, 0), i + span + 1, max(j - span, 0), j + span + 1
-        gx, gy = np.meshgrid(xs[i0:i1] - cx, ys[j0:j1] - cy, indexing="ij")
-        blocked[i0:i1, j0:j1] |= gx * gx + gy * gy < POCKET_RADIUS**2
+    shape = tuple(np.ceil((high - low) / POCKET_CELL).astype(int) + 1)
+    blocked = np.zeros(shape, dtype=bool)
+    # every disc painted at once, as a stencil of cell offsets round its nearest cell
+    di, dj = _stencil(POCKET_RADIUS)
+    cells = np.rint((np.asarray(obstacles, dtype=float) - low) / POCKET_CELL).astype(int)
+    rows = np.clip(cells[:, :1] + di[None], 0, shape[0] - 1)
+    cols = np.clip(cells[:, 1:] + dj[None], 0, shape[1] - 1)
+    blocked[rows.ravel(), cols.ravel()] = True
     labels, _ = ndimage_label(~blocked)
-    border = set(np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])))
-    border.discard(0)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    border = border[border > 0]
     inside = np.ones(len(points), dtype=bool)
-    for k, (px, py) in enumerate(points):
-        i, j = int(round((px - low[0]) / POCKET_CELL)), int(round((py - low[1]) / POCKET_CELL))
-        # a module pressed closer than POCKET_RADIUS to a done one (it lies a little off a
-        # slot) sits in blocked cells: the free cells nearest it say where it can go
-        for lookup in POCKET_LOOKUPS:
-            reach = int(np.ceil(lookup / POCKET_CELL))
-            near = labels[max(i - reach, 0) : i + reach + 1, max(j - reach, 0) : j + reach + 1]
-            found = np.unique(near[near > 0])
-            if len(found):
-                inside[k] = not any(label in border for label in found)
-                break
+    pending = np.arange(len(points))
+    cells = np.rint((points - low) / POCKET_CELL).astype(int)
+    # a module pressed closer than POCKET_RADIUS to a done one (it lies a little off a slot)
+    # sits in blocked cells: the free cells nearest it say where it can go
+    for lookup in POCKET_LOOKUPS:
+        if not len(pending):
+            break
+        reach = int(np.ceil(lookup / POCKET_CELL))
+        span = np.arange(-reach, reach + 1)
+        rows = np.clip(cells[pending, :1, None] + span[None, :, None], 0, shape[0] - 1)
+        cols = np.clip(cells[pending, 1:, None] + span[None, None, :], 0, shape[1] - 1)
+        window = labels[rows, cols].reshape(len(pending), -1)
+        found = (window > 0).any(axis=1)
+        inside[pending[found]] = ~np.isin(window[found], border).any(axis=1)
+        pending = pending[~found]
     return inside
+
+
+def _stencil(radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cell offsets of the raster cells whose centres lie within ``radius`` of a cell's."""
+    reach = int(np.ceil(radius / POCKET_CELL))
+    di, dj = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1), indexing="ij")
+    inside = (di * di + dj * dj) * POCKET_CELL**2 < radius**2
+    return di[inside], dj[inside]
 
 
 def is_open(slot: np.ndarray, occupied: np.ndarray) -> bool:
@@ -513,36 +524,48 @@ class PlannerPolicy:
             tiers = [grown] + tiers
         # a goal that shuts a module still to move, or a free slot, into a pocket comes only
         # when nothing else is in flight (line_to_ring: the ring's slots beside the middle of
-        # the line wedge it in)
-        unshut = self._closes_no_pocket(safe, free_positions, unclaimed)
-        if len(unshut) < len(safe):
-            grown_unshut = [g for g in grown if g in unshut]
-            tiers = [t for t in ([grown_unshut] if grown else []) + [unshut] if t]
-            if not self.movers:
-                tiers += [safe, list(np.flatnonzero(clear))]
-        # (last: only the slots each candidate covers alone)
-        for goals in tiers + [[]]:
-            movers = candidates if goals else [m for m in candidates if m in self._own_slots]
-            if not movers:
-                continue
-            # nearest candidates first (Euclidean), planned in full
-            nearest = np.array(
-                [
-                    np.linalg.norm(
-                        free_positions[goals + self._own_slots.get(m, [])] - positions[m], axis=1
-                    ).min()
-                    for m in movers
-                ]
-            )
-            for k in np.argsort(nearest)[:MAX_CANDIDATES]:
-                plan = self._reuse(movers[k], reusable)
-                if plan is None:
-                    own = goals + self._own_slots.get(movers[k], [])
-                    plan = self._plan(movers[k], own, free, free_positions, unclaimed)
-                if plan is not None:
-                    plans.append(plan)
-            if plans:
+        # the line wedge it in); tested only on the goals that planned crawls end at
+        shut: set[int] = set()
+        for strict in (True, False):
+            if not strict and (plans or self.movers or not shut):
                 break
+            # (last: only the slots each candidate covers alone)
+            for goals in tiers + [[]]:
+                goals = [g for g in goals if not strict or g not in shut]
+                movers = candidates if goals else [m for m in candidates if m in self._own_slots]
+                if not movers:
+                    continue
+                own = {
+                    m: [g for g in self._own_slots.get(m, []) if not strict or g not in shut]
+                    for m in movers
+                }
+                movers = [m for m in movers if goals or own[m]]
+                if not movers:
+                    continue
+                # nearest candidates first (Euclidean), planned in full
+                nearest = np.array(
+                    [
+                        np.linalg.norm(free_positions[goals + own[m]] - positions[m], axis=1).min()
+                        for m in movers
+                    ]
+                )
+                for k in np.argsort(nearest)[:MAX_CANDIDATES]:
+                    plan = self._reuse(movers[k], reusable)
+                    if plan is None:
+                        plan = self._plan(
+                            movers[k], goals + own[movers[k]], free, free_positions, unclaimed
+                        )
+                    if plan is not None:
+                        plans.append(plan)
+                if plans and strict:
+                    index = {int(slot): k for k, slot in enumerate(free)}
+                    plans = [p for p in plans if p.goal_slot in index]  # (a reused one's may
+                    ends = sorted({index[p.goal_slot] for p in plans})  # be taken since)
+                    unshut = set(self._closes_no_pocket(ends, free_positions, unclaimed))
+                    shut |= set(ends) - unshut
+                    plans = [p for p in plans if index[p.goal_slot] in unshut]
+                if plans:
+                    break
         if not plans and not self.movers:
             plans = self._pinned_plans(tiers, candidates, free, free_positions, unclaimed)
         if not plans and not self.movers:
@@ -704,6 +727,10 @@ class PlannerPolicy:
         )
         waits = np.zeros(len(obstacles), dtype=bool)
         waits[: len(standing)] = ~env.done_mask[standing]
+        open_slots = np.flatnonzero(unclaimed)
+        points = np.vstack([obstacles[waits], free_positions[open_slots]])
+        shut_before = enclosed(obstacles, points)  # the same for every goal
+        alone_before: dict[int, bool] = {}  # per module, tested without its own disk
         safe = []
         for g in goals:
             slot = free_positions[g]
@@ -712,15 +739,22 @@ class PlannerPolicy:
                 safe.append(g)
                 continue
             with_g = np.vstack([obstacles, slot[None]])
-            others = [h for h in np.flatnonzero(unclaimed) if h != g]
-            points = np.vstack([obstacles[waits], free_positions[others]])
-            if (enclosed(with_g, points) & ~enclosed(obstacles, points)).any():
+            newly = enclosed(with_g, points) & ~shut_before
+            newly[waits.sum() + np.flatnonzero(open_slots == g)] = False  # g itself
+            if newly.any():
                 continue
-            wedged = any(
-                enclosed(np.delete(with_g, k, axis=0), obstacles[k][None])[0]
-                and not enclosed(np.delete(obstacles, k, axis=0), obstacles[k][None])[0]
-                for k in np.flatnonzero(waits & (to_slot < POCKET_NEAR))
-            )
+            wedged = False
+            for k in np.flatnonzero(waits & (to_slot < POCKET_NEAR)):
+                if k not in alone_before:
+                    alone_before[k] = enclosed(np.delete(obstacles, k, axis=0), obstacles[k][None])[
+                        0
+                    ]
+                if (
+                    not alone_before[k]
+                    and enclosed(np.delete(with_g, k, axis=0), obstacles[k][None])[0]
+                ):
+                    wedged = True
+                    break
             if not wedged:
                 safe.append(g)
         return safe
@@ -856,26 +890,23 @@ class PlannerPolicy:
             for m in np.flatnonzero(~self.active & ~env.done_mask)
             if m not in movable and m not in self._blocked
         ]
-        for goals in tiers + [[]]:
-            if not pinned:
+        # one search each, to every clear slot and the slots it covers alone (the widest
+        # goals: a joint's moves are rare, and each costs a full search)
+        goals = list(tiers[-1]) if tiers else []
+        reach = {m: goals + self._own_slots.get(m, []) for m in pinned}
+        pinned = [m for m in pinned if reach[m]]
+        if not pinned:
+            return []
+        nearest = [
+            np.linalg.norm(free_positions[reach[m]] - positions[m], axis=1).min() for m in pinned
+        ]
+        for k in np.argsort(nearest)[:MAX_CANDIDATES]:
+            move = self._plan(pinned[k], reach[pinned[k]], free, free_positions, unclaimed)
+            if move is None:
                 continue
-            # modules covering a slot of their own first (one short roll frees and fills it)
-            pinned.sort(key=lambda m: m not in self._own_slots)
-            reach = goals or [g for m in pinned for g in self._own_slots.get(m, [])]
-            if not reach:
-                continue
-            goal_positions = free_positions[reach]
-            nearest = np.linalg.norm(
-                positions[pinned][:, None] - goal_positions[None], axis=-1
-            ).min(axis=1)
-            for k in np.argsort(nearest)[:MAX_CANDIDATES]:
-                own = goals + self._own_slots.get(pinned[k], [])
-                move = self._plan(pinned[k], own, free, free_positions, unclaimed)
-                if move is None:
-                    continue
-                move.exclusive = True
-                if self._keeps_connected(move):
-                    return [move]
+            move.exclusive = True
+            if self._keeps_connected(move):
+                return [move]
         return []
 
     def _keeps_connected(self, move: _Move) -> bool:
