@@ -32,8 +32,10 @@ from freeform_reconfig.planner import CONFLICT, STALL_CLASSES, PlannerPolicy
 
 STEP_LIMIT = "step limit"
 
-# Far above any time the planner takes on these pairs (its library times are under 100 steps
-# and 48 modules take a few hundred), so the limit is never what stops it.
+# Far above the planner's successful times (library pairs under 150 steps, random pairs of 12
+# and 24 modules under 310): an episode that fails has stalled (nothing moves and nothing can
+# start) long before; the table says when the limit did stop one (a 48-module episode still
+# starting moves, 59 of them with 17 parkings, when it came, 81% in place).
 MAX_STEPS = 2000
 SIZES = (12, 24, 48)
 SEEDS = 20

@@ -47,15 +47,29 @@ the modules already in place, in an order that encloses no free slot):
   still touching the last, which closes a cycle through the structure; unless that bond is
   in the target, the world counts a loop. The planner makes no other new bond (movers stay
   apart), but it does not trade time for fewer hops.
-* **Fill order.** A free slot is a goal only if it is reachable now and filling it does not
-  close the last opening of another free slot or of a module still to move (``is_open``, a
-  local test: a ring closing round a module far inside it is not seen); if no such goal is
-  reached, any clear slot. Among the goals the mover with the shortest crawl goes first,
-  then the next, in parallel where allowed. When nothing can move, a module that covers a
-  free slot is parked on the surface next to it, or, failing that, one is parked beside a
-  clear slot no module is beside yet, as a scaffold to roll onto it (``_parking_plans``).
+* **Fill order** (after the assembly-order rules of lattice and freeform planners: grow the
+  target from what is in place, fill inner slots before the ones round them, never shut a
+  module or a slot in). A free slot is a goal if it is clear, and first if filling it closes
+  the last opening of no other free slot or module still to move (``is_open``, local). Among
+  those, slots that will bond to a done module (or to a mover's slot) come first, so the done
+  part grows as one piece and no done module comes to hang on a module still to move. A goal
+  whose filling would shut a module still to move or another free slot in a pocket of the
+  standing modules (``enclosed``, a raster test that sees a ring closing round the middle
+  of a line, and a module wedged between done ones) is taken only when nothing else is in
+  flight. A module lying a little off a free slot that only it keeps from being clear may
+  take that slot (the deepest in the target if it covers several). Among the goals the
+  mover with the shortest crawl goes first, then the next, in parallel where allowed.
+* **Joints** (modules the still structure hangs on, the articulation points) do not move
+  with the others. When nothing else can start, one may move alone if every point of its
+  path, and its slot, keeps it bonded to every part it holds together (``_keeps_connected``).
+  Failing that, a free module builds a **bridge**: it rolls to where it bonds to every part
+  that a joint covering a free slot holds together (the exact meeting points of two
+  modules' circles), closing a cycle round the joint, which may then leave. Then, as before,
+  a module covering a free slot is parked on the surface next to it, or one is parked
+  beside a clear slot no module is beside yet, as a scaffold (``_parking_plans``).
 
-A pair the planner cannot finish leaves ``stall_reason`` set (for the benchmark's table);
+A pair the planner cannot finish leaves ``stall_reason`` set (for the benchmark's table,
+which classes it by ``STALL_CLASSES``: enclosed slot, unreachable part, deadlock, conflict);
 ``stalled`` says that nothing moves and nothing can start. Planning time (everything the
 policy computes, the shield included) is accumulated in ``planning_seconds`` per episode.
 """
