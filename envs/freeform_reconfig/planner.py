@@ -47,15 +47,29 @@ the modules already in place, in an order that encloses no free slot):
   still touching the last, which closes a cycle through the structure; unless that bond is
   in the target, the world counts a loop. The planner makes no other new bond (movers stay
   apart), but it does not trade time for fewer hops.
-* **Fill order.** A free slot is a goal only if it is reachable now and filling it does not
-  close the last opening of another free slot or of a module still to move (``is_open``, a
-  local test: a ring closing round a module far inside it is not seen); if no such goal is
-  reached, any clear slot. Among the goals the mover with the shortest crawl goes first,
-  then the next, in parallel where allowed. When nothing can move, a module that covers a
-  free slot is parked on the surface next to it, or, failing that, one is parked beside a
-  clear slot no module is beside yet, as a scaffold to roll onto it (``_parking_plans``).
+* **Fill order** (after the assembly-order rules of lattice and freeform planners: grow the
+  target from what is in place, fill inner slots before the ones round them, never shut a
+  module or a slot in). A free slot is a goal if it is clear, and first if filling it closes
+  the last opening of no other free slot or module still to move (``is_open``, local). Among
+  those, slots that will bond to a done module (or to a mover's slot) come first, so the done
+  part grows as one piece and no done module comes to hang on a module still to move. A goal
+  whose filling would shut a module still to move or another free slot in a pocket of the
+  standing modules (``enclosed``, a raster test that sees a ring closing round the middle
+  of a line, and a module wedged between done ones) is taken only when nothing else is in
+  flight. A module lying a little off a free slot that only it keeps from being clear may
+  take that slot (the deepest in the target if it covers several). Among the goals the
+  mover with the shortest crawl goes first, then the next, in parallel where allowed.
+* **Joints** (modules the still structure hangs on, the articulation points) do not move
+  with the others. When nothing else can start, one may move alone if every point of its
+  path, and its slot, keeps it bonded to every part it holds together (``_keeps_connected``).
+  Failing that, a free module builds a **bridge**: it rolls to where it bonds to every part
+  that a joint covering a free slot holds together (the exact meeting points of two
+  modules' circles), closing a cycle round the joint, which may then leave. Then, as before,
+  a module covering a free slot is parked on the surface next to it, or one is parked
+  beside a clear slot no module is beside yet, as a scaffold (``_parking_plans``).
 
-A pair the planner cannot finish leaves ``stall_reason`` set (for the benchmark's table);
+A pair the planner cannot finish leaves ``stall_reason`` set (for the benchmark's table,
+which classes it by ``STALL_CLASSES``: enclosed slot, unreachable part, deadlock, conflict);
 ``stalled`` says that nothing moves and nothing can start. Planning time (everything the
 policy computes, the shield included) is accumulated in ``planning_seconds`` per episode.
 """
@@ -66,6 +80,9 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.ndimage import label as ndimage_label
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .configuration import BOND_DISTANCE, MIN_CENTRE_DISTANCE
 from .surface import HOP_DISTANCE, shortest_crawls
@@ -104,6 +121,19 @@ MAX_CANDIDATES = 6
 # only if the half-plane on that side holds no other neighbour.
 OPEN_RADIUS = 1.2
 OPEN_GAP = np.pi - 0.15
+# The pocket test (``enclosed``): a mover's centre keeps about a diameter from every module
+# (the world stops it at 0.98); a little less, so that a passage exactly two diameters wide,
+# which the crawl rolls through touching both sides, stays open on the raster.
+POCKET_RADIUS = 0.99
+# Modules this close to a goal are tested one by one for being wedged in by it (a wedge is
+# local: the goal's neighbours and theirs).
+POCKET_NEAR = 2.2
+# Raster cell of the pocket test: fine enough that a passage of the crawl's width is resolved.
+POCKET_CELL = 0.04
+# A point (a slot, or a module centre, itself an obstacle of the test) is looked up among the
+# nearest free cells: within the first of these distances that holds any (1.1: just outside
+# a module's own disk, where it can roll to).
+POCKET_LOOKUPS = (0.08, 0.25, 0.5, 1.1)
 # Searches per mover when the world would take another pivot than a path's (collinear
 # neighbours): each retry forbids the rolls where that happens.
 PIVOT_RETRIES = 3
@@ -115,12 +145,54 @@ PIVOT_TIE = 1e-9
 MAX_PARKING_PER_MODULE = 2
 # Parking points are tried at this many angles around each still module.
 PARKING_ANGLES = 12
+# A pinned mover (one the structure hangs on) keeps its bonds along its path with this margin
+# below the bond distance: its path is checked at quarter steps, and between two samples the
+# chord's distance to a neighbour changes by well under this.
+PATH_BOND_MARGIN = 0.01
 # Times a step is played in a copy of the world, holding back the movers that would cause a
 # conflict, before the rest go (each round holds at least one back).
 SHIELD_ROUNDS = 4
 # Steps between two looks for movers to start when nothing has changed (a blocked move
 # may become possible as the movers go on).
 RECHECK_STEPS = 2
+
+
+# Why an episode stalls (nothing moves and nothing can start), and the class of each reason
+# (the benchmark's table): "enclosed slot" (a free slot no module can roll into), "unreachable
+# part" (a module still to move, or a slot, that no crawl reaches), "deadlock" (every module
+# still to move holds the structure together, or covers the slots others need), "conflict"
+# (every start would collide or split the structure).
+STALL_NO_FREE_SLOT = "no free slot"
+STALL_MODULE_SHUT_IN = "a module still to move is shut in by done modules"
+STALL_SLOT_SHUT_IN = "a free slot is shut in by done modules"
+STALL_ALL_JOINTS = "every module off its slot is an articulation point (done modules hang on it)"
+STALL_ALL_COVERED = "every free slot is covered by a module that cannot leave"
+STALL_NONE_BESIDE = (
+    "the clear free slots have no module beside them; those beside the structure are covered "
+    "by modules that cannot leave"
+)
+STALL_WOULD_ENCLOSE = "every free slot beside the structure would enclose another"
+STALL_NO_OPENING = "the free slots beside the structure are enclosed (no opening to roll in by)"
+STALL_NO_CRAWL = "no crawl of a module that may move reaches a free slot beside the structure"
+STALL_CONFLICT = "no crawl can start without a conflict"
+ENCLOSED_SLOT, UNREACHABLE, DEADLOCK, CONFLICT = (
+    "enclosed slot",
+    "unreachable part",
+    "deadlock",
+    "conflict",
+)
+STALL_CLASSES = {
+    STALL_NO_FREE_SLOT: DEADLOCK,  # the slots are all held, yet the shape is not formed
+    STALL_MODULE_SHUT_IN: UNREACHABLE,
+    STALL_SLOT_SHUT_IN: ENCLOSED_SLOT,
+    STALL_ALL_JOINTS: DEADLOCK,
+    STALL_ALL_COVERED: DEADLOCK,
+    STALL_NONE_BESIDE: DEADLOCK,
+    STALL_WOULD_ENCLOSE: ENCLOSED_SLOT,
+    STALL_NO_OPENING: ENCLOSED_SLOT,
+    STALL_NO_CRAWL: UNREACHABLE,
+    STALL_CONFLICT: CONFLICT,
+}
 
 
 @dataclass
@@ -143,6 +215,11 @@ class _Move:
     pointer: int = 0
     waited: int = 0
     pivots: set = field(default_factory=set)
+    # a module the still structure hangs on (an articulation point) that may move only
+    # because every point of its path keeps it bonded to every part it holds together: it
+    # moves alone (no other mover's part can be checked against its path)
+    exclusive: bool = False
+    bridge: bool = False  # a parking move that closes a cycle round a joint
 
     @property
     def end_time(self) -> int:
@@ -196,6 +273,58 @@ def articulation_points(adjacency: np.ndarray) -> np.ndarray:
     return cut
 
 
+def enclosed(obstacles: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Per point: no module centre can get from it to far away without coming closer than
+    ``POCKET_RADIUS`` to an obstacle centre (it lies in a bounded pocket of the free plane).
+
+    A raster test (cells of ``POCKET_CELL``): the free cells are labelled by 4-connectivity
+    and a point is outside if the free cells nearest it (``POCKET_LOOKUPS``) reach the border
+    of a box that holds every obstacle with room to go round. Global, unlike
+    :func:`is_open`: a ring of done modules closing round a module far inside it is seen.
+    """
+    points = np.asarray(points, dtype=float).reshape(-1, 2)
+    if not len(obstacles) or not len(points):
+        return np.zeros(len(points), dtype=bool)
+    low = np.minimum(obstacles.min(axis=0), points.min(axis=0)) - 2.0
+    high = np.maximum(obstacles.max(axis=0), points.max(axis=0)) + 2.0
+    shape = tuple(np.ceil((high - low) / POCKET_CELL).astype(int) + 1)
+    blocked = np.zeros(shape, dtype=bool)
+    # every disc painted at once, as a stencil of cell offsets round its nearest cell
+    di, dj = _stencil(POCKET_RADIUS)
+    cells = np.rint((np.asarray(obstacles, dtype=float) - low) / POCKET_CELL).astype(int)
+    rows = np.clip(cells[:, :1] + di[None], 0, shape[0] - 1)
+    cols = np.clip(cells[:, 1:] + dj[None], 0, shape[1] - 1)
+    blocked[rows.ravel(), cols.ravel()] = True
+    labels, _ = ndimage_label(~blocked)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    border = border[border > 0]
+    inside = np.ones(len(points), dtype=bool)
+    pending = np.arange(len(points))
+    cells = np.rint((points - low) / POCKET_CELL).astype(int)
+    # a module pressed closer than POCKET_RADIUS to a done one (it lies a little off a slot)
+    # sits in blocked cells: the free cells nearest it say where it can go
+    for lookup in POCKET_LOOKUPS:
+        if not len(pending):
+            break
+        reach = int(np.ceil(lookup / POCKET_CELL))
+        span = np.arange(-reach, reach + 1)
+        rows = np.clip(cells[pending, :1, None] + span[None, :, None], 0, shape[0] - 1)
+        cols = np.clip(cells[pending, 1:, None] + span[None, None, :], 0, shape[1] - 1)
+        window = labels[rows, cols].reshape(len(pending), -1)
+        found = (window > 0).any(axis=1)
+        inside[pending[found]] = ~np.isin(window[found], border).any(axis=1)
+        pending = pending[~found]
+    return inside
+
+
+def _stencil(radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Cell offsets of the raster cells whose centres lie within ``radius`` of a cell's."""
+    reach = int(np.ceil(radius / POCKET_CELL))
+    di, dj = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1), indexing="ij")
+    inside = (di * di + dj * dj) * POCKET_CELL**2 < radius**2
+    return di[inside], dj[inside]
+
+
 def is_open(slot: np.ndarray, occupied: np.ndarray) -> bool:
     """A module can roll into ``slot`` around one of the occupied points near it.
 
@@ -242,6 +371,10 @@ class PlannerPolicy:
         self.pivot_mismatches = 0
         self.moves_started = 0
         self.parking_moves = 0
+        # moves of a module the structure hangs on (alone, its path keeping every part
+        # bonded), and bridges built round such a joint
+        self.joint_moves = 0
+        self.bridge_moves = 0
         self._parked = np.zeros(env.num_modules, dtype=int)
         self._cache: list[_Move] = []
         self._sim: World | None = None  # the shield's copy of the world
@@ -251,6 +384,7 @@ class PlannerPolicy:
         self._only_starts = False
         self._pending: dict[int, np.ndarray] = {}
         self._blocked: set[int] = set()
+        self._own_slots: dict[int, list[int]] = {}
         self._next_look = 0
         self._version = 0
         self._looked_version = -1
@@ -353,6 +487,27 @@ class PlannerPolicy:
             to_parked = np.linalg.norm(free_positions[:, None] - np.array(parked)[None], axis=-1)
             gaps = np.hstack([gaps, to_parked])
         clear = unclaimed & (gaps.min(axis=1) >= SLOT_CLEARANCE)
+        # a slot that only one still module keeps from being clear is a goal for that module
+        # (random pairs are full of modules a little off a free slot, not within settling)
+        covering = gaps[:, : len(still_positions)] < SLOT_CLEARANCE
+        sole = unclaimed & (covering.sum(axis=1) == 1) & (gaps.min(axis=1) >= 0.0)
+        if parked:
+            sole &= (gaps[:, len(still_positions) :] >= SLOT_CLEARANCE).all(axis=1)
+        still_ids = np.flatnonzero(still)
+        self._own_slots = {}
+        for g in np.flatnonzero(sole):
+            owner = int(still_ids[np.argmax(covering[g])])
+            if not env.done_mask[owner]:
+                self._own_slots.setdefault(owner, []).append(int(g))
+        # of a module's own slots, the deepest in the target (most target neighbours): the
+        # outer ones stay reachable from outside, the inner ones may not once those are
+        # filled (square_to_blob: a column's module covers an inner and a corner slot)
+        slots = env._target_slots
+        to_slots = np.linalg.norm(free_positions[:, None] - slots[None], axis=-1)
+        depth = (to_slots <= BOND_DISTANCE).sum(axis=1)
+        for owner, own in self._own_slots.items():
+            deepest = max(depth[g] for g in own)
+            self._own_slots[owner] = [g for g in own if depth[g] == deepest]
         occupied = np.vstack(
             [still_positions] + [move.slot_position[None] for move in self.movers.values()]
         )
@@ -367,22 +522,66 @@ class PlannerPolicy:
         self._only_starts = True
         # goals that enclose no other free slot first; if none is reached, any clear slot
         tiers = [safe, list(np.flatnonzero(clear))] if len(safe) < clear.sum() else [safe]
-        for goals in tiers:
-            if not goals or not candidates:
-                continue
-            goal_positions = free_positions[goals]
-            # nearest candidates first (Euclidean), planned in full
-            nearest = np.linalg.norm(
-                positions[candidates][:, None] - goal_positions[None], axis=-1
-            ).min(axis=1)
-            for k in np.argsort(nearest)[:MAX_CANDIDATES]:
-                plan = self._reuse(candidates[k], reusable)
-                if plan is None:
-                    plan = self._plan(candidates[k], goals, free, free_positions, unclaimed)
-                if plan is not None:
-                    plans.append(plan)
-            if plans:
+        # the target grows from the done modules: a slot that will bond to a done module (or
+        # to the slot of a mover on its way) first, so that no done module comes to hang on
+        # a module still to move (that joint could then never leave)
+        anchors = np.vstack(
+            [positions[env.done_mask]]
+            + [m.slot_position[None] for m in self.movers.values() if m.goal_slot >= 0]
+        )
+        anchored = (
+            np.linalg.norm(free_positions[:, None] - anchors[None], axis=-1).min(axis=1)
+            <= BOND_DISTANCE
+        )
+        grown = [g for g in safe if anchored[g]]
+        if grown and len(grown) < len(safe):
+            tiers = [grown] + tiers
+        # a goal that shuts a module still to move, or a free slot, into a pocket comes only
+        # when nothing else is in flight (line_to_ring: the ring's slots beside the middle of
+        # the line wedge it in); tested only on the goals that planned crawls end at
+        shut: set[int] = set()
+        for strict in (True, False):
+            if not strict and (plans or self.movers or not shut):
                 break
+            # (last: only the slots each candidate covers alone)
+            for goals in tiers + [[]]:
+                goals = [g for g in goals if not strict or g not in shut]
+                movers = candidates if goals else [m for m in candidates if m in self._own_slots]
+                if not movers:
+                    continue
+                own = {
+                    m: [g for g in self._own_slots.get(m, []) if not strict or g not in shut]
+                    for m in movers
+                }
+                movers = [m for m in movers if goals or own[m]]
+                if not movers:
+                    continue
+                # nearest candidates first (Euclidean), planned in full
+                nearest = np.array(
+                    [
+                        np.linalg.norm(free_positions[goals + own[m]] - positions[m], axis=1).min()
+                        for m in movers
+                    ]
+                )
+                for k in np.argsort(nearest)[:MAX_CANDIDATES]:
+                    plan = self._reuse(movers[k], reusable)
+                    if plan is None:
+                        plan = self._plan(
+                            movers[k], goals + own[movers[k]], free, free_positions, unclaimed
+                        )
+                    if plan is not None:
+                        plans.append(plan)
+                if plans and strict:
+                    index = {int(slot): k for k, slot in enumerate(free)}
+                    plans = [p for p in plans if p.goal_slot in index]  # (a reused one's may
+                    ends = sorted({index[p.goal_slot] for p in plans})  # be taken since)
+                    unshut = set(self._closes_no_pocket(ends, free_positions, unclaimed))
+                    shut |= set(ends) - unshut
+                    plans = [p for p in plans if index[p.goal_slot] in unshut]
+                if plans:
+                    break
+        if not plans and not self.movers:
+            plans = self._pinned_plans(tiers, candidates, free, free_positions, unclaimed)
         if not plans and not self.movers:
             plans = self._parking_plans(candidates, free, free_positions, unclaimed)
         self._cache = list(plans)
@@ -393,7 +592,7 @@ class PlannerPolicy:
             return
         self._begin(plans)
         if not self.movers:
-            self.stall_reason = "no crawl can start without a conflict"
+            self.stall_reason = STALL_CONFLICT
 
     def _begin(self, plans) -> None:
         plans.sort(key=lambda move: len(move.steps))
@@ -404,13 +603,17 @@ class PlannerPolicy:
                 if move.goal_slot < 0:
                     self.parking_moves += 1
                     self._parked[move.module] += 1
+                self.joint_moves += move.exclusive
+                self.bridge_moves += move.bridge
                 self._version += 1  # a start: found crawls stay valid
                 self.stall_reason = None
 
     def _may_start(self, move: _Move) -> bool:
         """The checks of ``_compatible`` that do not depend on when it starts (cheap: a
         plan that fails them is not scheduled again)."""
-        if move.module in self.movers:
+        if move.module in self.movers or move.exclusive:
+            return False
+        if any(other.exclusive for other in self.movers.values()):
             return False
         if any(move.module in other.remaining_pivots() for other in self.movers.values()):
             return False
@@ -522,6 +725,54 @@ class PlannerPolicy:
         cut[still_ids] = articulation_points(env.world.adjacency[np.ix_(still_ids, still_ids)])
         return [int(m) for m in still_ids if not env.done_mask[m] and not cut[m]]
 
+    def _closes_no_pocket(self, goals, free_positions, unclaimed) -> list[int]:
+        """The goals whose filling shuts no module still to move, and no other free slot,
+        into a pocket of the modules that stand and the slots movers are bound for. A module
+        beside the goal is also tested without its own disk: a module wedged between done
+        ones and a filled slot is shut in, though a test with every module standing does
+        not see it."""
+        env = self.env
+        if not goals:
+            return []
+        standing = np.flatnonzero(~self.active)
+        obstacles = np.vstack(
+            [env.world.positions[standing]]
+            + [m.slot_position[None] for m in self.movers.values() if m.goal_slot >= 0]
+        )
+        waits = np.zeros(len(obstacles), dtype=bool)
+        waits[: len(standing)] = ~env.done_mask[standing]
+        open_slots = np.flatnonzero(unclaimed)
+        points = np.vstack([obstacles[waits], free_positions[open_slots]])
+        shut_before = enclosed(obstacles, points)  # the same for every goal
+        alone_before: dict[int, bool] = {}  # per module, tested without its own disk
+        safe = []
+        for g in goals:
+            slot = free_positions[g]
+            to_slot = np.linalg.norm(obstacles - slot, axis=1)
+            if (to_slot < 2 * POCKET_RADIUS).sum() < 2:  # touching one obstacle: shuts nothing
+                safe.append(g)
+                continue
+            with_g = np.vstack([obstacles, slot[None]])
+            newly = enclosed(with_g, points) & ~shut_before
+            newly[waits.sum() + np.flatnonzero(open_slots == g)] = False  # g itself
+            if newly.any():
+                continue
+            wedged = False
+            for k in np.flatnonzero(waits & (to_slot < POCKET_NEAR)):
+                if k not in alone_before:
+                    alone_before[k] = enclosed(np.delete(obstacles, k, axis=0), obstacles[k][None])[
+                        0
+                    ]
+                if (
+                    not alone_before[k]
+                    and enclosed(np.delete(with_g, k, axis=0), obstacles[k][None])[0]
+                ):
+                    wedged = True
+                    break
+            if not wedged:
+                safe.append(g)
+        return safe
+
     def _encloses(self, g, free_positions, unclaimed, occupied) -> bool:
         """Filling free slot g would close the last opening of another free slot, or of a
         module off its slot that still has to get out. (Local: a ring that closes round a
@@ -540,28 +791,33 @@ class PlannerPolicy:
         return False
 
     def _why_stalled(self, candidates, goals, clear, free) -> str:
-        """Why nothing can start (for the benchmark's table), the most specific reason."""
+        """Why nothing can start (for the benchmark's table), the most specific reason; its
+        class is ``STALL_CLASSES[reason]``."""
         env = self.env
         if not len(free):
-            return "no free slot"
-        if not candidates:
-            return "every module off its slot is an articulation point (done modules hang on it)"
+            return STALL_NO_FREE_SLOT
         free_positions = env._target_slots[free]
+        waiting = env.world.positions[~env.done_mask & ~self.active]
+        done = env.world.positions[env.done_mask]
+        # shut in for good by done modules (they never move again): global, by the raster
+        if enclosed(done, waiting).any():
+            return STALL_MODULE_SHUT_IN
+        if enclosed(done, free_positions).any():
+            return STALL_SLOT_SHUT_IN
+        if not candidates:
+            return STALL_ALL_JOINTS
         still = env.world.positions[~self.active]
         gaps = np.linalg.norm(free_positions[:, None] - still[None], axis=-1).min(axis=1)
         beside = clear & (gaps <= GOAL_REACH)
         if not clear.any():
-            return "every free slot is covered by a module that cannot leave"
+            return STALL_ALL_COVERED
         if not beside.any():
-            return (
-                "the clear free slots have no module beside them; those beside the structure "
-                "are covered by modules that cannot leave"
-            )
+            return STALL_NONE_BESIDE
         if not goals:
-            return "every free slot beside the structure would enclose another"
+            return STALL_WOULD_ENCLOSE
         if not any(is_open(free_positions[k], still) for k in np.flatnonzero(beside)):
-            return "the free slots beside the structure are enclosed (no opening to roll in by)"
-        return "no crawl of a module that may move reaches a free slot beside the structure"
+            return STALL_NO_OPENING
+        return STALL_NO_CRAWL
 
     def _pivot_set(self, module):
         """Still modules (ids, positions) and the slots of movers on their way (future pivots,
@@ -634,6 +890,57 @@ class PlannerPolicy:
                 return None
         return None
 
+    def _pinned_plans(self, tiers, candidates, free, free_positions, unclaimed) -> list[_Move]:
+        """When no module that the structure does not hang on can reach a goal: one module
+        it does hang on (an articulation point of the still modules) whose crawl to a goal
+        keeps it bonded, at every point of the path and on its slot, to every part it holds
+        together, so its move splits nothing. Random pairs need this: a module a little off a
+        free slot covers it, and the modules done at reset often hang on it."""
+        env = self.env
+        positions = env.world.positions
+        movable = set(candidates)
+        pinned = [
+            int(m)
+            for m in np.flatnonzero(~self.active & ~env.done_mask)
+            if m not in movable and m not in self._blocked
+        ]
+        # one search each, to every clear slot and the slots it covers alone (the widest
+        # goals: a joint's moves are rare, and each costs a full search)
+        goals = list(tiers[-1]) if tiers else []
+        reach = {m: goals + self._own_slots.get(m, []) for m in pinned}
+        pinned = [m for m in pinned if reach[m]]
+        if not pinned:
+            return []
+        nearest = [
+            np.linalg.norm(free_positions[reach[m]] - positions[m], axis=1).min() for m in pinned
+        ]
+        for k in np.argsort(nearest)[:MAX_CANDIDATES]:
+            move = self._plan(pinned[k], reach[pinned[k]], free, free_positions, unclaimed)
+            if move is None:
+                continue
+            move.exclusive = True
+            if self._keeps_connected(move):
+                return [move]
+        return []
+
+    def _keeps_connected(self, move: _Move) -> bool:
+        """At every sample of its path and on its slot, the mover is bonded (with a margin
+        for the chords between samples) to every part of the still structure without it."""
+        env = self.env
+        still = ~self.active
+        still[move.module] = False
+        ids = np.flatnonzero(still)
+        if not len(ids):
+            return True
+        count, part = connected_components(
+            coo_matrix(env.world.adjacency[np.ix_(ids, ids)]), directed=False
+        )
+        points = np.vstack([move.samples, move.slot_position[None]])
+        gaps = np.linalg.norm(points[:, None] - env.world.positions[ids][None], axis=-1)
+        bonded = gaps <= BOND_DISTANCE - PATH_BOND_MARGIN
+        touched = bonded.astype(int) @ np.eye(count, dtype=int)[part]
+        return bool((touched > 0).all())
+
     def _parking_plans(self, candidates, free, free_positions, unclaimed) -> list[_Move]:
         """When nothing else can move: moves that take a module off the free slots it covers
         to a point on the surface that covers none (a square's sides over a blob's slots);
@@ -642,9 +949,94 @@ class PlannerPolicy:
         plans = self._parking(candidates, free, free_positions, unclaimed, scaffold=False)
         if not plans:
             plans = self._parking(candidates, free, free_positions, unclaimed, scaffold=True)
+        if not plans:
+            plans = self._bridges(candidates, free_positions, unclaimed)
+        if not plans:
+            # a module the structure hangs on, off the slots it covers, to a point where it
+            # still holds every part together (a chain lying a little off its slots settles
+            # module by module once its first one is out of the way)
+            movable = set(candidates)
+            pinned = [
+                int(m)
+                for m in np.flatnonzero(~self.active & ~self.env.done_mask)
+                if m not in movable
+            ]
+            plans = self._parking(
+                pinned, free, free_positions, unclaimed, scaffold=False, pinned=True
+            )
         return plans
 
-    def _parking(self, candidates, free, free_positions, unclaimed, scaffold) -> list[_Move]:
+    def _bridges(self, candidates, free_positions, unclaimed) -> list[_Move]:
+        """Moves of a free module to a point of the surface where it bonds to every part
+        that a module covering a free slot holds together: it closes a cycle round that
+        module, which may then leave (a random start lies across the target's slots, and
+        the modules a little off them are the joints the rest hangs on)."""
+        env = self.env
+        positions = env.world.positions
+        still = np.flatnonzero(~self.active)
+        adjacency = env.world.adjacency
+        cut = np.zeros(env.num_modules, dtype=bool)
+        cut[still] = articulation_points(adjacency[np.ix_(still, still)])
+        open_ = unclaimed.copy()
+        covering = [
+            int(m)
+            for m in still
+            if cut[m]
+            and not env.done_mask[m]
+            and (
+                np.linalg.norm(free_positions[open_] - positions[m], axis=1) < SLOT_CLEARANCE
+            ).any()
+        ]
+        if not covering:
+            return []
+        angles = 2 * np.pi * np.arange(PARKING_ANGLES) / PARKING_ANGLES
+        ring = HOP_DISTANCE * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
+        for joint in covering:
+            for module in candidates:
+                if self._parked[module] >= MAX_PARKING_PER_MODULE:
+                    continue
+                # the parts once both the joint and the mover are gone: a leaf that hangs on
+                # the joint only needs to hang on anything else
+                rest = still[(still != joint) & (still != module)]
+                count, part = connected_components(
+                    coo_matrix(adjacency[np.ix_(rest, rest)]), directed=False
+                )
+                points = (positions[rest][:, None] + ring[None]).reshape(-1, 2)
+                if count > 1:  # a bridge sits where two modules of different parts meet it
+                    points = np.vstack([points, _bridge_points(positions[rest], part)])
+                to_rest = np.linalg.norm(points[:, None] - positions[rest][None], axis=-1)
+                # (a bridge may cover a free slot: it is parked again when that slot's turn
+                # comes)
+                fine = to_rest.min(axis=1) >= HOP_DISTANCE - 1e-6
+                fine &= np.linalg.norm(points - positions[joint], axis=1) >= HOP_DISTANCE - 1e-6
+                bonded = (to_rest <= BOND_DISTANCE - PATH_BOND_MARGIN).astype(int)
+                fine &= ((bonded @ np.eye(count, dtype=int)[part]) > 0).all(axis=1)
+                if not fine.any():
+                    continue
+                move = self._search(module, points[fine], None, None, free_positions, zones)
+                if move is not None and self._bonds_every_part(move.slot_position, module, joint):
+                    move.bridge = True
+                    return [move]
+        return []
+
+    def _bonds_every_part(self, point, module, joint) -> bool:
+        """A module at ``point`` bonds to every part of the still modules without ``joint``
+        and without ``module`` (which will have left its place)."""
+        env = self.env
+        keep = ~self.active
+        keep[[module, joint]] = False
+        rest = np.flatnonzero(keep)
+        count, part = connected_components(
+            coo_matrix(env.world.adjacency[np.ix_(rest, rest)]), directed=False
+        )
+        gaps = np.linalg.norm(env.world.positions[rest] - point, axis=1)
+        touched = set(part[gaps <= BOND_DISTANCE - PATH_BOND_MARGIN].tolist())
+        return len(touched) == count
+
+    def _parking(
+        self, candidates, free, free_positions, unclaimed, scaffold, pinned=False
+    ) -> list[_Move]:
         env = self.env
         positions = env.world.positions
         still_all = positions[~self.active]
@@ -671,12 +1063,23 @@ class PlannerPolicy:
             )
             if scaffold:
                 fine &= (to_slots[:, lonely] <= GOAL_REACH).any(axis=1)
+            if pinned:
+                count, part = connected_components(
+                    coo_matrix(env.world.adjacency[np.ix_(still, still)]), directed=False
+                )
+                bonded = to_still <= BOND_DISTANCE - PATH_BOND_MARGIN
+                fine &= ((bonded.astype(int) @ np.eye(count, dtype=int)[part]) > 0).all(axis=1)
             if not fine.any():
                 continue
             zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
             move = self._search(module, points[fine], None, free, free_positions, zones)
             if move is not None:
-                plans.append(move)
+                if not pinned:
+                    plans.append(move)
+                    continue
+                move.exclusive = True
+                if self._keeps_connected(move):
+                    return [move]
         return plans
 
     def _pivots_the_world_picks(self, module, pivot_ids) -> np.ndarray:
@@ -758,6 +1161,10 @@ class PlannerPolicy:
         """``move`` may start now beside the movers already going."""
         env = self.env
         if move.module in self.movers:
+            return False
+        if move.exclusive:
+            return not self.movers and self._keeps_connected(move)
+        if any(other.exclusive for other in self.movers.values()):
             return False
         if move.goal_slot >= 0 and any(
             other.goal_slot == move.goal_slot for other in self.movers.values()
@@ -964,6 +1371,26 @@ def _first_unpicked_step(move: _Move, pivot_ids, still_positions, picks):
     if not len(bad):
         return None
     return int(pivots[bad[0]]), here[bad[0]].copy()
+
+
+def _bridge_points(positions: np.ndarray, part: np.ndarray) -> np.ndarray:
+    """Points at the hop distance from one module and a little inside the bond distance
+    from another of a different part (both meetings of the two circles): where a module
+    bonds to both."""
+    first, second = np.nonzero(part[:, None] != part[None, :])
+    a, b = positions[first], positions[second]
+    offset = b - a
+    d = np.hypot(offset[:, 0], offset[:, 1])
+    near_radius = HOP_DISTANCE
+    far_radius = 0.5 * (HOP_DISTANCE + BOND_DISTANCE - PATH_BOND_MARGIN)
+    meet = (d < near_radius + far_radius) & (d > abs(far_radius - near_radius))
+    a, offset, d = a[meet], offset[meet], d[meet]
+    along = (near_radius**2 - far_radius**2 + d**2) / (2 * d)
+    across = np.sqrt(np.maximum(near_radius**2 - along**2, 0.0))
+    unit = offset / d[:, None]
+    normal = np.stack([-unit[:, 1], unit[:, 0]], axis=1)
+    base = a + along[:, None] * unit
+    return np.vstack([base + across[:, None] * normal, base - across[:, None] * normal])
 
 
 def _connected(adjacency: np.ndarray) -> bool:
