@@ -86,7 +86,17 @@ SHARED_POLICY_ID = "shared_policy"
 # mean reward of all robots.
 NEIGHBOUR_SIGNALS = (SIGNAL_MEAN_FIELD, SIGNAL_GLOBAL)
 
+# Multi-agent path only (see `get_rollout_fragment_length`).
 MAX_AUTO_ROLLOUT_FRAGMENT_LENGTH = 200
+# Worlds per EnvRunner when a config sets no ``num_envs_per_env_runner``. On the vector path
+# an env step's fixed costs (the batched world's numpy calls, the RLModule's forward pass, the
+# connector pipelines) are paid once for all its worlds: RLlib's default of 1 world trains the
+# comparison's configuration at about a quarter of the speed of 20
+# (benchmarks/train_throughput.py). With the family's usual 4000-world-step batch, 20 worlds
+# fill an iteration with one 200-step sample() call. The multi-agent path keeps RLlib's 1,
+# its fastest (its cost per call grows with the square of the episodes a call finishes).
+DEFAULT_VECTOR_WORLDS_PER_ENV_RUNNER = 20
+DEFAULT_MULTI_AGENT_WORLDS_PER_ENV_RUNNER = 1
 # model_config switches that make RLlib's default RLModule stateful (recurrent).
 STATEFUL_MODEL_KEYS = ("use_lstm", "use_attention")
 # One Adam step per training iteration; Adam makes the step ~lr whatever the gradient's scale.
@@ -168,6 +178,8 @@ class NeighbourPPOConfig(PPOConfig):
         self.done_row_keep_share = DEFAULT_DONE_ROW_KEEP_SHARE
 
         self.vector_sampling = self.default_vector_sampling
+        # None: the sampling path's default (see `num_envs_per_env_runner`).
+        self.num_envs_per_env_runner = None
         # The env clips out-of-range actions itself (freeform_reconfig's action space is
         # Box(-1, 1), where RLlib's unsquash would be a clip): RLlib's per-slot unsquash
         # cost a quarter of a vector sample() call and changes nothing the env does.
@@ -227,6 +239,31 @@ class NeighbourPPOConfig(PPOConfig):
                 self.gym_env_vectorize_mode = _DEFAULT_VECTORIZE_MODE
 
     @property
+    def num_envs_per_env_runner(self) -> int:
+        """Worlds per EnvRunner: as set, else the sampling path's default (20 worlds on the
+        vector path, 1 on the multi-agent path; see the constants)."""
+        worlds = self._num_envs_per_env_runner
+        if worlds is not None:
+            return worlds
+        if self.vector_sampling:
+            return DEFAULT_VECTOR_WORLDS_PER_ENV_RUNNER
+        return DEFAULT_MULTI_AGENT_WORLDS_PER_ENV_RUNNER
+
+    @num_envs_per_env_runner.setter
+    def num_envs_per_env_runner(self, value: int | None) -> None:
+        # A property so that a config that sets nothing gets its path's default whichever
+        # path it ends on, and every way of setting it (builder, config dict, YAML) counts.
+        self._num_envs_per_env_runner = value
+
+    @override(PPOConfig)
+    def to_dict(self) -> dict[str, Any]:
+        # RLlib's dict is ``vars(self)``: the setting under its public name (None: the path's
+        # default), so that `update_from_dict` and comparisons with the defaults see it.
+        config = super().to_dict()
+        config["num_envs_per_env_runner"] = config.pop("_num_envs_per_env_runner")
+        return config
+
+    @property
     def module_id(self) -> str:
         """The id of the shared policy's RLModule on this config's sampling path."""
         return DEFAULT_MODULE_ID if self.vector_sampling else SHARED_POLICY_ID
@@ -248,23 +285,25 @@ class NeighbourPPOConfig(PPOConfig):
 
     @override(PPOConfig)
     def get_rollout_fragment_length(self, worker_index: int = 0) -> int:
-        """World steps per world and `sample()` call: RLlib's "auto", capped.
+        """World steps per world and `sample()` call: RLlib's "auto" (capped on one path).
 
         "auto" is RLlib's: the train batch shared out over all worlds of all EnvRunners (in
-        world steps on both paths), capped at `MAX_AUTO_ROLLOUT_FRAGMENT_LENGTH`: RLlib 2.60's
-        MultiAgentEnvRunner numpy-izes every episode finished so far in a `sample()` call on
-        every env step, so a call's cost grows with the square of its finished episodes (once
-        a policy solves a pair in ~15 steps, one 4000-step call holds ~250 episodes). Capped
-        fragments keep that term negligible; RLlib still samples until the train batch is
-        full. An explicit ``rollout_fragment_length`` is used as given.
+        world steps on both paths), so each EnvRunner fills its share of an iteration in one
+        `sample()` call. On the multi-agent path it is capped at
+        `MAX_AUTO_ROLLOUT_FRAGMENT_LENGTH`: RLlib 2.60's MultiAgentEnvRunner numpy-izes every
+        episode finished so far in a `sample()` call on every env step, so a call's cost grows
+        with the square of its finished episodes (once a policy solves a pair in ~15 steps, one
+        4000-step call holds ~250 episodes). Capped fragments keep that term negligible; RLlib
+        still samples until the train batch is full. The SingleAgentEnvRunner of the vector
+        path numpy-izes an episode once, when it ends, so its calls need no cap. An explicit
+        ``rollout_fragment_length`` is used as given.
         """
         if self.rollout_fragment_length != "auto":
             return self.rollout_fragment_length
         if self.vector_sampling:
             worlds = self.num_envs_per_env_runner * (self.num_env_runners or 1)
-            length = max(1, -(-self.world_steps_per_iteration // worlds))
-        else:
-            length = super().get_rollout_fragment_length(worker_index)
+            return max(1, -(-self.world_steps_per_iteration // worlds))
+        length = super().get_rollout_fragment_length(worker_index)
         return min(length, MAX_AUTO_ROLLOUT_FRAGMENT_LENGTH)
 
     @property

@@ -135,6 +135,26 @@ def test_the_vector_path_is_the_default():
         validated(MFPPOConfig().learners(num_learners=2))
 
 
+def test_worlds_per_env_runner_default_to_the_sampling_paths_and_one_sample_call():
+    for config_class in (AltruismPPOConfig, IPPOConfig, MFPPOConfig, CoPOConfig):
+        config = config_class().training(train_batch_size_per_learner=8000)
+        config.env_runners(num_env_runners=1)
+        assert config.num_envs_per_env_runner == 20
+        # the vector path fills an iteration in one sample() call per EnvRunner, uncapped
+        assert config.get_rollout_fragment_length() == 8000 // 20
+        config.env_runners(vector_sampling=False)
+        assert config.num_envs_per_env_runner == 1  # RLlib's, that runner's fastest
+        assert config.get_rollout_fragment_length() == 200  # capped (see the config)
+        config.env_runners(vector_sampling=True, num_envs_per_env_runner=1)
+        assert config.num_envs_per_env_runner == 1  # a file's setting wins
+        # the config dict carries the setting by its public name, unset as unset
+        assert config.to_dict()["num_envs_per_env_runner"] == 1
+        assert config_class().to_dict()["num_envs_per_env_runner"] is None
+        restored = config_class().update_from_dict(config_class().to_dict())
+        restored.env_runners(vector_sampling=False)
+        assert restored.num_envs_per_env_runner == 1
+
+
 @pytest.mark.parametrize("worlds", [1, 3])
 def test_num_envs_per_env_runner_counts_worlds(worlds):
     config = tiny(IPPOConfig()).env_runners(num_envs_per_env_runner=worlds)
