@@ -20,15 +20,18 @@ neighbours of observation t (MFPPO's critic) then finds them for t = 0 too, on b
 
 from __future__ import annotations
 
+import contextlib
 import functools
 
 import gymnasium as gym
 import numpy as np
 from gymnasium.wrappers.vector import DictInfoToList
 from ray.rllib.callbacks.callbacks import RLlibCallback
+from ray.rllib.env import single_agent_env_runner as rllib_single_agent_env_runner
 from ray.rllib.env.multi_agent_env import MultiAgentEnv
 from ray.rllib.env.single_agent_env_runner import SingleAgentEnvRunner
 from ray.rllib.utils.annotations import override
+from ray.rllib.utils.spaces.space_utils import unbatch as rllib_unbatch
 
 import freeform_reconfig
 from rllib_altruism.connectors.columns import INFO_NEIGHBOURS
@@ -127,7 +130,8 @@ class SlotEnvRunner(SingleAgentEnvRunner):
 
     The slots' infos reach the episodes as Python values (`SlotInfoList`, in place of
     gymnasium's `DictInfoToList`, whose per-slot numpy scalars made the episodes several
-    times slower to pickle on their way to the learner).
+    times slower to pickle on their way to the learner). While it samples, RLlib's loop
+    splits the observations and actions into rows with `unbatch_rows` (see there).
     """
 
     @override(SingleAgentEnvRunner)
@@ -146,7 +150,7 @@ class SlotEnvRunner(SingleAgentEnvRunner):
     def sample(self, *args, **kwargs):
         # every slot's info dict and episode item per step: fewer collector passes over
         # them (`rllib_altruism.garbage_collection`)
-        with fewer_collections():
+        with fewer_collections(), rows_unbatched_at_once():
             return super().sample(*args, **kwargs)
 
     @override(SingleAgentEnvRunner)
@@ -165,6 +169,36 @@ class SlotEnvRunner(SingleAgentEnvRunner):
             type(callback).on_episode_step is not RLlibCallback.on_episode_step
             for callback in self._callbacks
         )
+
+
+def unbatch_rows(batch):
+    """RLlib's `unbatch` with its common case taken at once.
+
+    RLlib's `SingleAgentEnvRunner` splits every step's observations and actions into one
+    item per slot with `unbatch`, which rebuilds each item through dm-tree (two tree calls
+    per slot: an eighth of a 240-slot ``sample()`` call). For a plain array, the vector env's
+    observations and the actions, each item is the array's row, so its rows are returned as
+    they are (``list(array)``: the same views RLlib's ``array[i]`` gives); anything nested
+    goes to RLlib's `unbatch` (tested against it).
+    """
+    if type(batch) is np.ndarray and batch.ndim > 0:
+        return list(batch)
+    return rllib_unbatch(batch)
+
+
+@contextlib.contextmanager
+def rows_unbatched_at_once():
+    """RLlib's env-runner module calls `unbatch_rows` for `unbatch` inside the block.
+
+    The env runner module looks its ``unbatch`` up when a step runs (Ray 2.60; checked by
+    ``tests/rllib_altruism/test_ray_seams.py``), so this swaps it for the block only.
+    """
+    original = rllib_single_agent_env_runner.unbatch
+    rllib_single_agent_env_runner.unbatch = unbatch_rows
+    try:
+        yield
+    finally:
+        rllib_single_agent_env_runner.unbatch = original
 
 
 class SlotInfoList(gym.vector.VectorWrapper):

@@ -7,9 +7,13 @@ carry the entry, asks its subclass for all their entries at once (`entries`), an
 ``[obs, entry]`` back into each episode as its latest observation, so the episode itself
 stores what the policy saw and the learner reads it from the observation column. The env and
 its spaces stay as they are; the RLModule's observation space is the env's with one more
-entry. The per-episode work is the least RLlib's episode API allows (one read, one write per
-episode and step; everything else once per call), since it runs for every robot of every
-world on every step.
+entry. It runs for every robot of every world on every step, so the per-episode work is kept
+to the least: in the vector path's common case (`list_observations`: a `SingleAgentEpisode`
+still holding its observations as a list) the piece reads and replaces the list's last item
+directly, which is what ``get_observations(-1)`` / ``set_observations(at_indices=-1)`` do
+there through RLlib's general lookback indexing (three quarters of the piece's time), and
+builds all the extended observations with one array operation; other episodes go through the
+episode API (tested against each other).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import numpy as np
 from ray.rllib.connectors.connector_v2 import ConnectorV2
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.rl_module.multi_rl_module import MultiRLModule
+from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 from ray.rllib.utils.annotations import override
 
 
@@ -79,25 +84,31 @@ class AppendEntryToObservation(ConnectorV2):
 
     @override(ConnectorV2)
     def __call__(self, *, rl_module, batch, episodes, explore=None, shared_data=None, **kwargs):
-        pending, observations, spaces = [], [], []
+        pending, observations, spaces, lists = [], [], [], []
         for sa_episode in self.single_agent_episode_iterator(episodes):
-            observation = np.asarray(sa_episode.get_observations(-1))
+            data = list_observations(sa_episode)
+            if data is None:
+                observation = np.asarray(sa_episode.get_observations(-1))
+            else:
+                observation = np.asarray(data[-1])
             space = self._space_of(self.observation_space, sa_episode)
             if observation.shape == space.shape:
                 continue  # already carries the entry (this step was processed before)
             pending.append(sa_episode)
             observations.append(observation)
             spaces.append(space)
+            lists.append(data)
         if not pending:
             return batch
         values = self.entries(rl_module, pending, spaces)
-        for sa_episode, observation, space, value in zip(
-            pending, observations, spaces, values, strict=True
+        extended = _extended_observations(observations, values)
+        for sa_episode, data, space, observation in zip(
+            pending, lists, spaces, extended, strict=True
         ):
-            extended = np.empty(observation.shape[0] + 1, dtype=observation.dtype)
-            extended[:-1] = observation
-            extended[-1] = value
-            sa_episode.set_observations(at_indices=-1, new_data=extended)
+            if data is None:
+                sa_episode.set_observations(at_indices=-1, new_data=observation)
+            else:
+                data[-1] = observation
             if sa_episode.observation_space is not space:
                 sa_episode.observation_space = space
         return batch
@@ -107,3 +118,32 @@ class AppendEntryToObservation(ConnectorV2):
         if isinstance(space, gym.spaces.Dict):
             return space[sa_episode.agent_id]
         return space
+
+
+def list_observations(sa_episode: Any) -> list | None:
+    """The episode's observation list when ``data[-1]`` is its latest observation (a
+    `SingleAgentEpisode`, not numpy'd, holding at least one observation), else None."""
+    if type(sa_episode) is not SingleAgentEpisode or sa_episode.is_numpy:
+        return None
+    data = sa_episode.observations.data
+    return data if isinstance(data, list) and data else None
+
+
+def _extended_observations(observations: Sequence[np.ndarray], values: np.ndarray) -> list:
+    """``[obs_k, values[k]]`` for each k, in the observation's dtype; one array operation when
+    all observations share a flat shape and dtype (rows of one array), else one by one."""
+    first = observations[0]
+    if first.ndim == 1 and all(
+        o.shape == first.shape and o.dtype == first.dtype for o in observations
+    ):
+        extended = np.empty((len(observations), first.shape[0] + 1), dtype=first.dtype)
+        extended[:, :-1] = observations
+        extended[:, -1] = values
+        return list(extended)
+    rows = []
+    for observation, value in zip(observations, values, strict=True):
+        row = np.empty(observation.shape[0] + 1, dtype=observation.dtype)
+        row[:-1] = observation
+        row[-1] = value
+        rows.append(row)
+    return rows

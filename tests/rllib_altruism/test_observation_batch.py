@@ -18,10 +18,13 @@ from ray.rllib.connectors.module_to_env import (
 )
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
+from ray.rllib.utils.spaces.space_utils import unbatch as rllib_unbatch
 
 import freeform_reconfig
 from rllib_altruism import ENV_NAME, AltruismPPOConfig, CoPOConfig, IPPOConfig, MFPPOConfig
+from rllib_altruism.connectors import observation_entry
 from rllib_altruism.connectors.alpha_observation import AppendAlphaToObservation
+from rllib_altruism.connectors.columns import INFO_MODULE_INDEX
 from rllib_altruism.connectors.lcf_observation import AppendLCFToObservation
 from rllib_altruism.connectors.observation_batch import (
     MAP_STRUCTURE_KEY,
@@ -29,7 +32,8 @@ from rllib_altruism.connectors.observation_batch import (
     LatestObservationsToBatch,
 )
 from rllib_altruism.connectors.unbatch import ListifyBatchedDataForVectorEnv
-from rllib_altruism.env import SlotEnvRunner
+from rllib_altruism import env as rllib_altruism_env
+from rllib_altruism.env import SlotEnvRunner, unbatch_rows
 
 PLAIN = (AddObservationsFromEpisodesToBatch, BatchIndividualItems)
 FAST = (LatestObservationsToBatch, BatchAlreadyBatchedItems)
@@ -146,6 +150,92 @@ def test_the_family_batches_observations_through_the_fast_pieces(config, before_
         assert pieces.index(before_observations) == pieces.index(LatestObservationsToBatch) - 1
 
 
+class _AlphaModule:
+    """What the alpha piece reads from an RLModule: its unwrapped self and alpha."""
+
+    def __init__(self, alpha):
+        self.alpha = np.asarray(alpha, dtype=np.float32)
+
+    def unwrapped(self):
+        return self
+
+    def get_alpha(self):
+        return self.alpha.copy()
+
+
+def _robot_episodes(num_robots: int, steps: int, seed: int) -> list[SingleAgentEpisode]:
+    """Running slot episodes, one per robot, the odd ones chunks cut from a longer episode
+    (their first observation is lookback); every info names the robot."""
+    rng = np.random.default_rng(seed)
+    episodes = []
+    for robot in range(num_robots):
+        info = {INFO_MODULE_INDEX: robot}
+        episode = SingleAgentEpisode()
+        episode.add_env_reset(observation=rng.normal(size=5).astype(np.float32), infos=info)
+        if robot % 2:
+            episode = episode.cut(len_lookback_buffer=1)
+        for _ in range(steps):
+            episode.add_env_step(
+                observation=rng.normal(size=5).astype(np.float32),
+                action=np.zeros(3),
+                reward=0.0,
+                infos=info,
+            )
+        episodes.append(episode)
+    return episodes
+
+
+@pytest.mark.parametrize("steps", [0, 1, 3])
+def test_the_alpha_piece_writes_what_rllibs_episode_api_writes(steps, monkeypatch):
+    """The piece's list fast path against the episode API (get/set_observations), on fresh
+    episodes, running ones and cut chunks; a second call leaves extended observations be."""
+    env_space = gym.spaces.Box(-1.0, 1.0, (5,), np.float32)
+    module = _AlphaModule(np.linspace(-0.9, 0.9, 6))
+
+    def extended(fast: bool):
+        episodes = _robot_episodes(6, steps, seed=steps)
+        piece = AppendAlphaToObservation(input_observation_space=env_space)
+        with monkeypatch.context() as patch:
+            if not fast:
+                patch.setattr(observation_entry, "list_observations", lambda episode: None)
+            for _ in range(2):
+                piece(rl_module=module, batch={}, episodes=episodes, shared_data={})
+        return episodes, piece
+
+    (fast, piece), (plain, _) = extended(True), extended(False)
+    for a, b in zip(fast, plain, strict=True):
+        assert a.observation_space == b.observation_space == piece.observation_space
+        assert len(a.observations) == len(b.observations)
+        latest_a, latest_b = a.get_observations(-1), b.get_observations(-1)
+        assert latest_a.dtype == latest_b.dtype == np.float32
+        np.testing.assert_array_equal(latest_a, latest_b)
+        np.testing.assert_array_equal(a.observations.data[:-1], b.observations.data[:-1])
+    robots = [episode.get_infos(-1)[INFO_MODULE_INDEX] for episode in fast]
+    np.testing.assert_array_equal(
+        [episode.get_observations(-1)[-1] for episode in fast], module.alpha[robots]
+    )
+
+
+@pytest.mark.parametrize(
+    "batch",
+    [
+        np.arange(240 * 43, dtype=np.float32).reshape(240, 43),  # observations
+        np.ones((7, 3), dtype=np.float64),  # actions
+        np.array([1.5, -2.0, 0.0]),  # one value per slot
+        np.array([True, False]),
+        {"a": np.arange(3), "b": (np.arange(3.0), np.ones((3, 2)))},  # nested: RLlib's
+    ],
+)
+def test_unbatch_rows_gives_rllibs_items(batch):
+    fast, plain = unbatch_rows(batch), rllib_unbatch(batch)
+    assert type(fast) is type(plain) and len(fast) == len(plain)
+    for a, b in zip(fast, plain, strict=True):
+        assert type(a) is type(b)
+        tree.map_structure(np.testing.assert_array_equal, a, b)
+        if isinstance(b, np.ndarray):
+            assert a.dtype == b.dtype and a.shape == b.shape
+
+
 def _with_rllibs_pieces(runner):
     """The runner's pipelines with RLlib's pieces back in place of our fast twins."""
     for pipeline in (runner._env_to_module, runner._module_to_env):
@@ -177,6 +267,9 @@ def _sampled(config, plain: bool, monkeypatch):
             return _rllib_call(self, **kwargs)
 
         monkeypatch.setattr(rllib_piece, "__call__", counted)
+    if plain:
+        monkeypatch.setattr(observation_entry, "list_observations", lambda episode: None)
+        monkeypatch.setattr(rllib_altruism_env, "unbatch_rows", rllib_unbatch)
     runner = SlotEnvRunner(config=config)
     try:
         if plain:

@@ -201,3 +201,21 @@ def test_the_experiment_checker_and_the_population_find_the_ray_internals_they_r
     assert checkpoint_wants(member, "applied", None, None)
     assert not checkpoint_wants(member, "applied", ["other"], None)
     assert not checkpoint_wants(member, "applied", None, ["applied"])
+
+
+def test_the_env_runner_looks_its_unbatch_up_at_each_step():
+    """`rllib_altruism.env.rows_unbatched_at_once` swaps the module-level ``unbatch`` of
+    RLlib's SingleAgentEnvRunner module, which its sampling loop calls by that name."""
+    import inspect
+
+    from ray.rllib.env import single_agent_env_runner
+    from ray.rllib.utils.spaces.space_utils import unbatch
+
+    from rllib_altruism.env import rows_unbatched_at_once, unbatch_rows
+
+    assert single_agent_env_runner.unbatch is unbatch
+    source = inspect.getsource(single_agent_env_runner.SingleAgentEnvRunner._sample)
+    assert "unbatch(observations), unbatch(actions)" in source
+    with rows_unbatched_at_once():
+        assert single_agent_env_runner.unbatch is unbatch_rows
+    assert single_agent_env_runner.unbatch is unbatch
