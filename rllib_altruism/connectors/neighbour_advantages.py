@@ -47,7 +47,6 @@ from ray.rllib.evaluation.postprocessing import Postprocessing
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.framework import try_import_torch
 from ray.rllib.utils.numpy import convert_to_numpy
-from ray.rllib.utils.postprocessing.value_predictions import compute_value_targets
 
 from rllib_altruism.connectors.columns import (
     ACTED,
@@ -187,23 +186,22 @@ class NeighbourAdvantages(ConnectorV2):
         terminateds = column(Columns.TERMINATEDS).astype(np.float32)
         truncateds = column(Columns.TRUNCATEDS).astype(np.float32)
 
-        def gae(stream_values: np.ndarray, rewards: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            targets = compute_value_targets(
-                values=stream_values,
-                rewards=rewards,
-                terminateds=terminateds,
-                truncateds=truncateds,
-                gamma=self.gamma,
-                lambda_=self.lambda_,
-            )
-            return targets - stream_values, targets
-
-        own, own_targets = gae(values[VALUE_OWN], column(Columns.REWARDS))
+        streams = [(values[VALUE_OWN], column(Columns.REWARDS))]
+        has_neighbour_heads = getattr(module, "has_neighbour_value_heads", False)
+        if has_neighbour_heads:
+            streams += [
+                (values[VALUE_MEAN_FIELD], column(MEAN_FIELD_REWARDS)),
+                (values[VALUE_GLOBAL], column(GLOBAL_REWARDS)),
+            ]
+        targets = value_targets(streams, terminateds, truncateds, self.gamma, self.lambda_)
+        (own, own_targets), *neighbour_streams = [
+            (stream_targets - stream_values, stream_targets)
+            for (stream_values, _), stream_targets in zip(streams, targets, strict=True)
+        ]
         results = {OWN_ADVANTAGES: own, Postprocessing.VALUE_TARGETS: own_targets}
         neighbour = None
-        if getattr(module, "has_neighbour_value_heads", False):
-            mean_field, mf_targets = gae(values[VALUE_MEAN_FIELD], column(MEAN_FIELD_REWARDS))
-            global_, global_targets = gae(values[VALUE_GLOBAL], column(GLOBAL_REWARDS))
+        if has_neighbour_heads:
+            (mean_field, mf_targets), (global_, global_targets) = neighbour_streams
             neighbour = mean_field if self.neighbour_signal == SIGNAL_MEAN_FIELD else global_
             results.update(
                 {
@@ -254,3 +252,57 @@ class NeighbourAdvantages(ConnectorV2):
                 "AppendLCFToObservation puts it"
             )
         return (phi * (np.pi / 2)).astype(np.float32)
+
+
+def value_targets(
+    streams: list[tuple[np.ndarray, np.ndarray]],
+    terminateds: np.ndarray,
+    truncateds: np.ndarray,
+    gamma: float,
+    lambda_: float,
+) -> list[np.ndarray]:
+    """RLlib's `compute_value_targets` for several ``(values, rewards)`` streams over the same
+    rows and flags, with the same result, bit for bit (tested against it).
+
+    RLlib's GAE runs its backward recursion as a Python loop over every row (three passes
+    over a 50k-row batch: a quarter of the learner connector's time). The recursion restarts
+    after every row whose ``propagate`` flag is 0 (a chunk's end), so the rows fall into
+    independent segments; here every segment of every stream runs in step, one array
+    operation per position from the segment's end (at most a chunk's length), with RLlib's
+    arithmetic in RLlib's order and dtypes. The TD residuals are RLlib's expressions.
+    """
+    non_terminal = 1.0 - terminateds
+    propagate = non_terminal * (1.0 - truncateds)
+    num_rows = len(propagate)
+    residuals = []
+    for values, rewards in streams:
+        next_state_values = np.append(values[1:], 0.0)
+        residuals.append(rewards + gamma * non_terminal * next_state_values - values)
+    if num_rows == 0:
+        return [values.astype(np.float32) for values, _ in streams]
+
+    # Segment of each row (a segment ends at a row that does not propagate, or the last row)
+    # and its distance from its segment's end, where the backward recursion starts.
+    ends = propagate == 0
+    ends[-1] = True
+    end_rows = np.flatnonzero(ends)
+    segment = np.cumsum(ends) - ends
+    position = end_rows[segment] - np.arange(num_rows)
+    shape = (len(streams), len(end_rows), position.max() + 1)
+
+    dtype = np.result_type(*residuals)
+    padded_residuals = np.zeros(shape, dtype=dtype)
+    padded_residuals[:, segment, position] = np.stack(residuals)
+    padded_propagate = np.zeros(shape[1:], dtype=propagate.dtype)
+    padded_propagate[segment, position] = propagate
+    coefficient = gamma * lambda_  # RLlib's `gamma * lambda_ * propagate[t] * running`
+    running = np.zeros(shape[:2], dtype=dtype)
+    padded_advantages = np.zeros(shape, dtype=np.float32)
+    for k in range(shape[2]):
+        running = padded_residuals[:, :, k] + coefficient * padded_propagate[:, k] * running
+        padded_advantages[:, :, k] = running
+    advantages = padded_advantages[:, segment, position]
+    return [
+        (stream_advantages + values).astype(np.float32)
+        for stream_advantages, (values, _) in zip(advantages, streams, strict=True)
+    ]

@@ -29,6 +29,7 @@ from ray.rllib.core.rl_module.multi_rl_module import MultiRLModuleSpec
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.env.multi_agent_episode import MultiAgentEpisode
 from ray.rllib.evaluation.postprocessing import Postprocessing
+from ray.rllib.utils.postprocessing.value_predictions import compute_value_targets
 
 from rllib_altruism.connectors import (
     AddNeighbourSignalsToBatch,
@@ -47,6 +48,7 @@ from rllib_altruism.connectors.columns import (
     OWN_ADVANTAGES,
     ROBOT_INDEX,
 )
+from rllib_altruism.connectors.neighbour_advantages import value_targets
 from rllib_altruism.connectors.neighbour_signals import neighbour_mean_obs_actions
 from rllib_altruism.mixing import (
     MIX_ALTRUISM,
@@ -496,3 +498,51 @@ def test_robot_index():
     assert robot_index("module_11") == 11
     with pytest.raises(ValueError, match="'robot'"):
         robot_index("robot")
+
+
+def _chunked_flags(rng, num_chunks: int, max_length: int):
+    """Terminated / truncated flags as AddOneTsToEpisodesAndTruncate lays chunks out: each
+    chunk's last real row terminated or truncated, then its bootstrap row."""
+    terminateds, truncateds = [], []
+    for _ in range(num_chunks):
+        length = int(rng.integers(1, max_length + 1))
+        terminated = bool(rng.integers(2))
+        terminateds += [False] * (length - 1) + [terminated, False]
+        truncateds += [False] * (length - 1) + [not terminated, True]
+    return np.array(terminateds, np.float32), np.array(truncateds, np.float32)
+
+
+@pytest.mark.parametrize("num_chunks, max_length", [(1, 1), (1, 40), (30, 25), (300, 201)])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_value_targets_are_rllibs_bit_for_bit(num_chunks, max_length, dtype):
+    rng = np.random.default_rng(num_chunks + max_length)
+    terminateds, truncateds = _chunked_flags(rng, num_chunks, max_length)
+    rows = len(terminateds)
+    streams = [
+        (rng.normal(size=rows).astype(dtype), rng.normal(size=rows).astype(dtype)) for _ in range(3)
+    ]
+    targets = value_targets(streams, terminateds, truncateds, gamma=0.99, lambda_=0.95)
+    for (values, rewards), fast in zip(streams, targets, strict=True):
+        plain = compute_value_targets(
+            values=values,
+            rewards=rewards,
+            terminateds=terminateds,
+            truncateds=truncateds,
+            gamma=0.99,
+            lambda_=0.95,
+        )
+        assert fast.dtype == plain.dtype
+        np.testing.assert_array_equal(fast, plain)
+
+
+def test_value_targets_of_no_rows_and_of_a_row_mid_recursion():
+    empty = np.zeros(0, np.float32)
+    (targets,) = value_targets([(empty, empty)], empty, empty, gamma=0.99, lambda_=0.95)
+    assert targets.shape == (0,) and targets.dtype == np.float32
+    # no flag anywhere: one segment that ends at the last row, as RLlib's loop starts there
+    values, rewards = np.arange(5, dtype=np.float32), np.ones(5, np.float32)
+    flags = np.zeros(5, np.float32)
+    (fast,) = value_targets([(values, rewards)], flags, flags, gamma=0.9, lambda_=0.8)
+    np.testing.assert_array_equal(
+        fast, compute_value_targets(values, rewards, flags, flags, gamma=0.9, lambda_=0.8)
+    )

@@ -22,6 +22,7 @@ from ray.rllib.utils.spaces.space_utils import unbatch as rllib_unbatch
 
 import freeform_reconfig
 from rllib_altruism import ENV_NAME, AltruismPPOConfig, CoPOConfig, IPPOConfig, MFPPOConfig
+from rllib_altruism import env as rllib_altruism_env
 from rllib_altruism.connectors import observation_entry
 from rllib_altruism.connectors.alpha_observation import AppendAlphaToObservation
 from rllib_altruism.connectors.columns import INFO_MODULE_INDEX
@@ -32,7 +33,6 @@ from rllib_altruism.connectors.observation_batch import (
     LatestObservationsToBatch,
 )
 from rllib_altruism.connectors.unbatch import ListifyBatchedDataForVectorEnv
-from rllib_altruism import env as rllib_altruism_env
 from rllib_altruism.env import SlotEnvRunner, unbatch_rows
 
 PLAIN = (AddObservationsFromEpisodesToBatch, BatchIndividualItems)
