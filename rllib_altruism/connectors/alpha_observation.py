@@ -49,12 +49,18 @@ class AppendAlphaToObservation(AppendEntryToObservation):
     def entries(
         self, rl_module: Any, sa_episodes: Sequence[Any], spaces: Sequence[gym.Space]
     ) -> np.ndarray:
-        alphas: dict[Any, np.ndarray] = {}  # each acting module's alpha vector, read once
-        values = np.empty(len(sa_episodes))
+        # each acting module's alpha vector, read once; then one gather per module
+        rows: dict[Any, tuple[np.ndarray, list[int], list[int]]] = {}
         for k, sa_episode in enumerate(sa_episodes):
-            if sa_episode.module_id not in alphas:
-                alphas[sa_episode.module_id] = acting_module(rl_module, sa_episode).get_alpha()
-            values[k] = alphas[sa_episode.module_id][self._robot_index(sa_episode)]
+            module_rows = rows.get(sa_episode.module_id)
+            if module_rows is None:
+                alpha = acting_module(rl_module, sa_episode).get_alpha()
+                module_rows = rows[sa_episode.module_id] = (alpha, [], [])
+            module_rows[1].append(k)
+            module_rows[2].append(self._robot_index(sa_episode))
+        values = np.empty(len(sa_episodes))
+        for alpha, positions, robots in rows.values():
+            values[positions] = alpha[robots]
         return values
 
     def _robot_index(self, sa_episode: Any) -> int:

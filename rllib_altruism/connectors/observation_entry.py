@@ -85,13 +85,16 @@ class AppendEntryToObservation(ConnectorV2):
     @override(ConnectorV2)
     def __call__(self, *, rl_module, batch, episodes, explore=None, shared_data=None, **kwargs):
         pending, observations, spaces, lists = [], [], [], []
+        space = self.observation_space
+        per_agent = isinstance(space, gym.spaces.Dict)  # the multi-agent path's spaces
         for sa_episode in self.single_agent_episode_iterator(episodes):
             data = list_observations(sa_episode)
             if data is None:
                 observation = np.asarray(sa_episode.get_observations(-1))
             else:
                 observation = np.asarray(data[-1])
-            space = self._space_of(self.observation_space, sa_episode)
+            if per_agent:
+                space = self.observation_space[sa_episode.agent_id]
             if observation.shape == space.shape:
                 continue  # already carries the entry (this step was processed before)
             pending.append(sa_episode)
@@ -112,12 +115,6 @@ class AppendEntryToObservation(ConnectorV2):
             if sa_episode.observation_space is not space:
                 sa_episode.observation_space = space
         return batch
-
-    @staticmethod
-    def _space_of(space: gym.Space, sa_episode: Any) -> gym.Space:
-        if isinstance(space, gym.spaces.Dict):
-            return space[sa_episode.agent_id]
-        return space
 
 
 def list_observations(sa_episode: Any) -> list | None:

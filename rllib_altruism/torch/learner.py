@@ -234,10 +234,14 @@ class NeighbourPPOTorchLearner(NeighbourPPOLearner, PPOTorchLearner):
     def _meta_step_for_module(self, module_id: str, module: Any, batch: Any) -> None:
         config = self.config.get_config_for_module(module_id)
         batch = {k: v for k, v in batch.items() if isinstance(v, torch.Tensor)}
-        sensitivity = self.policy_sensitivity_to_global_objective(
-            module, batch, self._parameters_before_update[module_id], config.clip_param
-        )
         valid = _valid_rows(batch)
+        # The objective reads the sensitivity of the rows that train the policy only, and a
+        # row's sensitivity does not depend on the other rows': its three passes over the
+        # network run on those rows (the same values, tested against the whole batch's).
+        acting_rows = {k: v[valid] for k, v in batch.items() if v.shape[:1] == valid.shape}
+        sensitivity = self.policy_sensitivity_to_global_objective(
+            module, acting_rows, self._parameters_before_update[module_id], config.clip_param
+        )
         mix = config.advantage_mix
 
         parameter, optimiser = self._meta_optimiser(module_id, module, mix, config.meta_lr)
@@ -245,7 +249,7 @@ class NeighbourPPOTorchLearner(NeighbourPPOLearner, PPOTorchLearner):
             parameter.copy_(self._current_meta_values(module, mix))
         optimiser.zero_grad()
         mixed = _standardised(self._mixed_advantage(mix, parameter, batch), valid)
-        objective = (sensitivity * mixed)[valid].mean()
+        objective = (sensitivity * mixed[valid]).mean()
         objective.backward()
         gradient_norm = parameter.grad.norm()
         optimiser.step()

@@ -433,6 +433,26 @@ def test_policy_sensitivity_matches_a_per_row_gradient_loop():
         torch.testing.assert_close(sensitivity[row], expected, atol=1e-5, rtol=1e-4)
 
 
+def test_the_meta_step_on_the_acting_rows_is_the_whole_batchs_on_them():
+    """The meta step computes the sensitivity on the rows that train the policy only: a row's
+    value is the one the whole batch gives it, and the step moves alpha alike."""
+    module = small_module()
+    batch = meta_batch(module)
+    before = [p.detach().clone() for p in module.parameters()]
+    with torch.no_grad():
+        for parameter in module.parameters():
+            parameter.add_(0.05 * torch.randn_like(parameter))
+    valid = batch[Columns.LOSS_MASK]
+    assert not valid.all()
+    whole = NeighbourPPOTorchLearner.policy_sensitivity_to_global_objective(
+        module, batch, before, 0.2
+    )
+    acting = NeighbourPPOTorchLearner.policy_sensitivity_to_global_objective(
+        module, {k: v[valid] for k, v in batch.items()}, before, 0.2
+    )
+    torch.testing.assert_close(acting, whole[valid], atol=1e-6, rtol=1e-5)
+
+
 def test_alpha_meta_gradient_is_each_robots_share():
     module = small_module()
     batch = meta_batch(module)
