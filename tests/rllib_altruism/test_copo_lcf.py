@@ -45,7 +45,8 @@ def copo(vector_sampling: bool, **training) -> CoPOConfig:
     return (
         CoPOConfig()
         .environment("FreeformReconfig-v1", env_config=ENV_CONFIG)
-        .env_runners(num_env_runners=0, vector_sampling=vector_sampling)
+        # one world, as the draws below are counted for (the family's default is 20)
+        .env_runners(num_env_runners=0, vector_sampling=vector_sampling, num_envs_per_env_runner=1)
         .training(
             train_batch_size=100,
             minibatch_size=100,
