@@ -25,10 +25,14 @@ after (other processes on the machine share its cores).
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib.util
 import json
 import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -47,6 +51,12 @@ TUNED_EXAMPLES = {
     "MFPPO": "mfppo",
 }
 VECTOR, MULTI_AGENT = "vector", "multi_agent"
+# The comparison's row: AltruismPPO as `rllib-altruism compare tuned_examples/comparison.yaml`
+# trains it (the file's `config:` block and AltruismPPO entry, its seven training pairs).
+COMPARISON_FILE = REPO / "tuned_examples" / "comparison.yaml"
+COMPARISON_ALGORITHM = "AltruismPPO"
+COMPARISON = "comparison"
+LINE_TO_L = "line_to_L"
 
 
 def tuned_config(algorithm: str):
@@ -57,7 +67,26 @@ def tuned_config(algorithm: str):
     return module.config.copy(copy_frozen=False)
 
 
-def build(algorithm: str, path: str, *, multi_agent_worlds: int, seed: int):
+def comparison_config(worlds: int | None = None):
+    """AltruismPPO's config as the comparison's trials get it: the trial's Tune param space
+    applied to the algorithm's defaults (what Tune does), nothing else set; ``worlds``
+    overrides ``num_envs_per_env_runner`` (None: the file's, else the family's default)."""
+    from ray.tune.registry import get_trainable_cls
+
+    from rllib_altruism.studies.comparison.spec import load_comparison_file
+
+    comparison = load_comparison_file(COMPARISON_FILE)
+    trial = next(t for t in comparison.trials if t.label == COMPARISON_ALGORITHM)
+    config = get_trainable_cls(trial.experiment.run).get_default_config()
+    config.update_from_dict(copy.deepcopy(trial.experiment.config))
+    if worlds is not None:
+        config.env_runners(num_envs_per_env_runner=worlds)
+    return config
+
+
+def build(algorithm: str, path: str, task: str, *, multi_agent_worlds: int, seed: int):
+    if task == COMPARISON:
+        return comparison_config().debugging(seed=seed).build_algo()
     config = tuned_config(algorithm).debugging(seed=seed)
     if path == MULTI_AGENT:
         config.env_runners(vector_sampling=False, num_envs_per_env_runner=multi_agent_worlds)
@@ -86,7 +115,7 @@ def train_interleaved(algorithms: dict, rounds: int, stopwatch: Stopwatch) -> di
     rounds, so the machine's noise falls on all alike. Per key: seconds of ``train()``, its
     sampling and learning seconds, and the agent-steps (robot rows) sampled."""
     totals = {
-        key: {"seconds": 0.0, "sampling": 0.0, "learning": 0.0, "agent_steps": 0}
+        key: {"seconds": 0.0, "sampling": 0.0, "learning": 0.0, "agent_steps": 0, "cpu": 0.0}
         for key in algorithms
     }
     for algorithm in algorithms.values():
@@ -94,10 +123,11 @@ def train_interleaved(algorithms: dict, rounds: int, stopwatch: Stopwatch) -> di
     for _ in range(rounds):
         for key, algorithm in algorithms.items():
             stopwatch.sampling = stopwatch.learning = 0.0
-            start = time.perf_counter()
+            start, cpu_start = time.perf_counter(), time.process_time()
             result = algorithm.train()
             total = totals[key]
             total["seconds"] += time.perf_counter() - start
+            total["cpu"] += time.process_time() - cpu_start
             total["sampling"] += stopwatch.sampling
             total["learning"] += stopwatch.learning
             total["agent_steps"] += sum(
@@ -118,10 +148,29 @@ def _parser() -> argparse.ArgumentParser:
         default=1,
         help="num_envs_per_env_runner on the multi-agent path",
     )
+    parser.add_argument(
+        "--no-comparison-row",
+        action="store_true",
+        help="leave out the comparison's row (AltruismPPO, tuned_examples/comparison.yaml)",
+    )
+    parser.add_argument(
+        "--code",
+        nargs="+",
+        default=[],
+        metavar="LABEL=TREE[@WORLDS]",
+        help="also time the comparison's row with the code of other source trees (e.g. a "
+        "worktree of an older commit; '.' is this one), each run in its own process with "
+        "TREE/envs:TREE first on PYTHONPATH, WORLDS overriding num_envs_per_env_runner; the "
+        "variants alternate --alternations times",
+    )
+    parser.add_argument("--alternations", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "train_throughput.json"
     )
+    # internal: one --code variant's process
+    parser.add_argument("--comparison-row-only", type=Path, help=argparse.SUPPRESS)
+    parser.add_argument("--worlds", type=int, help=argparse.SUPPRESS)
     return parser
 
 
@@ -139,24 +188,28 @@ def config_settings(config) -> dict:
 
 
 def measure_variants(args) -> tuple[dict, dict]:
-    """Every (algorithm, path) variant trained interleaved on one local Ray: their totals
-    (agent steps, seconds, sampling and learning time) and settings."""
-    variants = [(name, path) for name in args.algorithms for path in (VECTOR, MULTI_AGENT)]
+    """Every (algorithm, path, task) variant trained interleaved on one local Ray: their
+    totals (agent steps, seconds, sampling and learning time) and settings."""
+    variants = [
+        (name, path, LINE_TO_L) for name in args.algorithms for path in (VECTOR, MULTI_AGENT)
+    ]
+    if not args.no_comparison_row:
+        variants.append((COMPARISON_ALGORITHM, VECTOR, COMPARISON))
     start_local_ray(num_cpus=len(variants))
     stopwatch = Stopwatch()
     rllib_ppo.synchronous_parallel_sample = stopwatch.wrap(
         rllib_ppo.synchronous_parallel_sample, "sampling"
     )
     algorithms = {}
-    for name, path in variants:
-        algo = build(name, path, multi_agent_worlds=args.multi_agent_worlds, seed=args.seed)
+    for name, path, task in variants:
+        algo = build(name, path, task, multi_agent_worlds=args.multi_agent_worlds, seed=args.seed)
         algo.learner_group.update = stopwatch.wrap(algo.learner_group.update, "learning")
-        algorithms[(name, path)] = algo
+        algorithms[(name, path, task)] = algo
     try:
         totals = train_interleaved(algorithms, args.rounds, stopwatch)
         settings = {
-            f"{name}/{path}": config_settings(algorithm.config)
-            for (name, path), algorithm in algorithms.items()
+            "/".join(key): config_settings(algorithm.config)
+            for key, algorithm in algorithms.items()
         }
     finally:
         for algorithm in algorithms.values():
@@ -165,23 +218,122 @@ def measure_variants(args) -> tuple[dict, dict]:
     return totals, settings
 
 
+def comparison_row_only(args) -> None:
+    """One `--code` variant's process: the comparison's row alone, its totals and settings
+    written as JSON to ``args.comparison_row_only``."""
+    start_local_ray(num_cpus=2)  # the driver (and its learner) and the one remote EnvRunner
+    stopwatch = Stopwatch()
+    rllib_ppo.synchronous_parallel_sample = stopwatch.wrap(
+        rllib_ppo.synchronous_parallel_sample, "sampling"
+    )
+    algo = comparison_config(args.worlds).debugging(seed=args.seed).build_algo()
+    algo.learner_group.update = stopwatch.wrap(algo.learner_group.update, "learning")
+    try:
+        (total,) = train_interleaved({COMPARISON: algo}, args.rounds, stopwatch).values()
+        settings = config_settings(algo.config)
+        # where the driver and the remote EnvRunners imported the package from
+        code = {_package_tree()} | set(
+            algo.env_runner_group.foreach_env_runner(
+                lambda runner: _package_tree(), local_env_runner=False
+            )
+        )
+    finally:
+        algo.stop()
+        ray.shutdown()
+    args.comparison_row_only.write_text(
+        json.dumps({"total": total, "settings": settings, "code": sorted(code)})
+    )
+
+
+def _package_tree() -> str:
+    import rllib_altruism as package
+
+    return str(Path(package.__file__).resolve().parent.parent)
+
+
+def measure_code_variants(args) -> tuple[dict, dict]:
+    """The comparison's row for each `--code` variant, in a process of its own per run, the
+    variants alternating: totals per label (summed over the alternations) and settings."""
+    variants = []
+    for spec in args.code:
+        label, _, where = spec.partition("=")
+        tree, _, worlds = where.partition("@")
+        variants.append((label, Path(tree).resolve(), int(worlds) if worlds else None))
+    totals, settings = {}, {}
+    with tempfile.TemporaryDirectory() as folder:
+        for alternation in range(args.alternations):
+            for label, tree, worlds in variants:
+                out = Path(folder) / f"{label}_{alternation}.json"
+                command = [
+                    sys.executable,
+                    str(Path(__file__).resolve()),
+                    f"--comparison-row-only={out}",
+                    f"--rounds={args.rounds}",
+                    f"--seed={args.seed}",
+                ]
+                if worlds is not None:
+                    command.append(f"--worlds={worlds}")
+                path = os.pathsep.join([str(tree / "envs"), str(tree)])
+                env = os.environ | {"PYTHONPATH": path}
+                print(f"== {label} ({tree}, run {alternation + 1}/{args.alternations})")
+                # Ray's workers put the driver's working directory on their path: the tree's
+                subprocess.run(command, check=True, env=env, cwd=tree)
+                run = json.loads(out.read_text())
+                if run["code"] != [str(tree)]:
+                    raise RuntimeError(f"{label} ran the code in {run['code']}, not {tree}")
+                total = totals.setdefault(
+                    label, dict.fromkeys(("seconds", "sampling", "learning", "cpu"), 0.0)
+                )
+                for key, value in run["total"].items():
+                    total[key] = total.get(key, 0) + value
+                total["runs"] = total.get("runs", 0) + 1
+                settings[label] = run["settings"] | {"code": str(tree)}
+    return totals, settings
+
+
 def throughput_rows(totals: dict, rounds: int) -> list[dict]:
     rows = [
         {
             "algorithm": name,
             "path": path,
+            "task": task,
             "agent_steps": total["agent_steps"],
             "seconds": total["seconds"],
             "agent_steps_per_s": total["agent_steps"] / total["seconds"],
             "sampling_s_per_iteration": total["sampling"] / rounds,
             "learning_s_per_iteration": total["learning"] / rounds,
+            "driver_cpu_s_per_iteration": total["cpu"] / rounds,
         }
-        for (name, path), total in totals.items()
+        for (name, path, task), total in totals.items()
     ]
-    by_key = {(r["algorithm"], r["path"]): r for r in rows}
+    by_key = {(r["algorithm"], r["path"], r["task"]): r for r in rows}
     for row in rows:
-        multi_agent = by_key.get((row["algorithm"], MULTI_AGENT))
-        row["ratio_to_multi_agent"] = row["agent_steps_per_s"] / multi_agent["agent_steps_per_s"]
+        multi_agent = by_key.get((row["algorithm"], MULTI_AGENT, row["task"]))
+        row["ratio_to_multi_agent"] = (
+            row["agent_steps_per_s"] / multi_agent["agent_steps_per_s"] if multi_agent else None
+        )
+    return rows
+
+
+def code_rows(totals: dict, rounds: int) -> list[dict]:
+    """The `--code` variants' rows, each with its speed relative to the first variant."""
+    rows = []
+    for label, total in totals.items():
+        iterations = rounds * total["runs"]
+        rows.append(
+            {
+                "code": label,
+                "runs": total["runs"],
+                "agent_steps": total["agent_steps"],
+                "seconds": total["seconds"],
+                "agent_steps_per_s": total["agent_steps"] / total["seconds"],
+                "sampling_s_per_iteration": total["sampling"] / iterations,
+                "learning_s_per_iteration": total["learning"] / iterations,
+                "driver_cpu_s_per_iteration": total["cpu"] / iterations,
+            }
+        )
+    for row in rows:
+        row["ratio_to_first"] = row["agent_steps_per_s"] / rows[0]["agent_steps_per_s"]
     return rows
 
 
@@ -189,28 +341,53 @@ def main(argv=None) -> dict:
     args = _parser().parse_args(argv)
     # this process holds the learners: one torch thread, as the learner sets it anyway
     torch.set_num_threads(1)
+    if args.comparison_row_only:
+        comparison_row_only(args)
+        return {}
     load_before = os.getloadavg()
     totals, settings = measure_variants(args)
     rows = throughput_rows(totals, args.rounds)
+    code_totals, code_settings = measure_code_variants(args) if args.code else ({}, {})
+    by_code = code_rows(code_totals, args.rounds)
     print(
-        f"{'algorithm':>12} {'path':>12} {'agent-steps/s':>14} {'x multi-agent':>14} "
-        f"{'sampling s/it':>14} {'learning s/it':>14}"
+        f"{'algorithm':>12} {'path':>12} {'task':>11} {'agent-steps/s':>14} "
+        f"{'x multi-agent':>14} {'sampling s/it':>14} {'learning s/it':>14}"
     )
     for row in rows:
+        ratio = row["ratio_to_multi_agent"]
         print(
-            f"{row['algorithm']:>12} {row['path']:>12} {row['agent_steps_per_s']:>14.0f} "
-            f"{row['ratio_to_multi_agent']:>14.2f} {row['sampling_s_per_iteration']:>14.2f} "
-            f"{row['learning_s_per_iteration']:>14.2f}"
+            f"{row['algorithm']:>12} {row['path']:>12} {row['task']:>11} "
+            f"{row['agent_steps_per_s']:>14.0f} {'' if ratio is None else f'{ratio:.2f}':>14} "
+            f"{row['sampling_s_per_iteration']:>14.2f} {row['learning_s_per_iteration']:>14.2f}"
         )
+    if by_code:
+        print(f"\nthe comparison's row by code ({args.alternations} alternating runs each)")
+        print(
+            f"{'code':>16} {'agent-steps/s':>14} {'x first':>8} {'sampling s/it':>14} "
+            f"{'learning s/it':>14}"
+        )
+        for row in by_code:
+            print(
+                f"{row['code']:>16} {row['agent_steps_per_s']:>14.0f} "
+                f"{row['ratio_to_first']:>8.2f} {row['sampling_s_per_iteration']:>14.2f} "
+                f"{row['learning_s_per_iteration']:>14.2f}"
+            )
     result = {
         "benchmark": "train_throughput",
         "python": platform.python_version(),
+        "command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) if argv is None else argv,
         "rounds": args.rounds,
         "load_average_before": load_before,
         "load_average_after": os.getloadavg(),
         "settings": settings,
         "rows": rows,
     }
+    if by_code:
+        result |= {
+            "alternations": args.alternations,
+            "code_settings": code_settings,
+            "comparison_row_by_code": by_code,
+        }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")
