@@ -1,7 +1,8 @@
 """Training throughput of the two sampling paths, side by side in one run.
 
     python benchmarks/train_throughput.py [--rounds 3] [--algorithms IPPO AltruismPPO]
-        [--multi-agent-worlds 1] [--out FILE]
+        [--multi-agent-worlds 1] [--no-comparison-row] [--out FILE]
+        [--code LABEL=TREE[@WORLDS] ... [--alternations 2]]
 
 Each algorithm is built from its tuned example (``tuned_examples/<algorithm>/line_to_L.py``:
 12 robots, line_to_L, 120-step episodes, 4000 env steps = 48,000 rows per iteration, 6 epochs
@@ -20,6 +21,34 @@ Ray is given one logical CPU per algorithm so that every EnvRunner can exist at 
 one algorithm runs at a time. Prints a table and writes JSON (default
 ``benchmarks/results/train_throughput.json``), with the machine's load average before and
 after (other processes on the machine share its cores).
+
+The comparison's row (task ``comparison``) is AltruismPPO as ``rllib-altruism compare
+tuned_examples/comparison.yaml`` trains it: the file's ``config:`` block and AltruismPPO
+entry (meta step, alpha in the observation) applied to the defaults as Tune applies a trial's
+param space, on its seven training pairs with 200-step episodes; nothing else is set, so it
+runs with the family's defaults (20 worlds per EnvRunner, one ``sample()`` call per
+iteration). ``--code`` times that row with the code of other source trees (``git worktree add
+/tmp/old COMMIT``): each variant runs in a process of its own (one warm-up and ``--rounds``
+iterations), with the tree first on PYTHONPATH and as working directory (Ray's workers import
+from there; the run checks that the driver and its EnvRunner did), the variants alternating
+``--alternations`` times, so that old and new code share the machine's load alike.
+
+Where an iteration of the comparison's row goes (pyinstrument and per-phase CPU seconds,
+one iteration, the EnvRunner in the driver, on the loaded 2-core machine), with this code:
+about 60% of the CPU is learning (``learner_group.update``), 40% sampling. Learning: the
+six epochs of 2000-row minibatches of the 128x128 actor and critic (forward, backward and
+Adam; about three quarters of it, single-threaded torch matrix products and tanh), the learner
+connector (about 12%: one no-grad critic pass over the batch, the neighbour signals,
+RLlib's bootstrap-row piece) and the meta step (about 10%: three passes over the rows that
+act). Sampling (200 steps of 240 slots): RLlib's per-slot episode bookkeeping in its
+SingleAgentEnvRunner (``add_env_step``, the episode checks and the module-to-env pieces for
+every slot at every step: about 40%), the batched worlds' step (about a quarter), the
+env-to-module pieces (the alpha entry and the observation batch: a fifth) and the RLModule's
+forward pass. Against the code before (``b9166ae``): RLlib's default of one world per EnvRunner,
+which the file left in place, made sampling take most of an iteration (about 20 ``sample()``
+calls of 200 single-world steps); with 20 worlds the alpha piece's per-episode episode-API
+calls, RLlib's per-slot ``unbatch`` and its per-row GAE loop were the largest costs of our
+own making, now array operations (each tested against the code it replaces).
 """
 
 from __future__ import annotations

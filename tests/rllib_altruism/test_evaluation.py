@@ -39,6 +39,7 @@ tiny_ippo:
   config:
     env_config: {num_modules: 12, pair: line_to_L, max_steps: 15}
     num_env_runners: 0
+    num_envs_per_env_runner: 1  # one world: its 30 steps finish two 15-step episodes
     train_batch_size_per_learner: 30
     minibatch_size: 30
     num_epochs: 1
