@@ -90,11 +90,12 @@ NEIGHBOUR_SIGNALS = (SIGNAL_MEAN_FIELD, SIGNAL_GLOBAL)
 MAX_AUTO_ROLLOUT_FRAGMENT_LENGTH = 200
 # Worlds per EnvRunner when a config sets no ``num_envs_per_env_runner``. On the vector path
 # an env step's fixed costs (the batched world's numpy calls, the RLModule's forward pass, the
-# connector pipelines) are paid once for all its worlds: RLlib's default of 1 world trains the
-# comparison's configuration at about a quarter of the speed of 20
-# (benchmarks/train_throughput.py). With the family's usual 4000-world-step batch, 20 worlds
-# fill an iteration with one 200-step sample() call. The multi-agent path keeps RLlib's 1,
-# its fastest (its cost per call grows with the square of the episodes a call finishes).
+# connector pipelines) are paid once for all its worlds: RLlib's default of 1 world trained the
+# comparison's configuration at under a third of the speed of 20 (661 against 2246
+# agent-steps/s side by side, benchmarks/results/train_throughput_comparison.json). With the
+# family's usual 4000-world-step batch, 20 worlds fill an iteration with one 200-step
+# sample() call. The multi-agent path keeps RLlib's 1, its fastest (its cost per call grows
+# with the square of the episodes a call finishes).
 DEFAULT_VECTOR_WORLDS_PER_ENV_RUNNER = 20
 DEFAULT_MULTI_AGENT_WORLDS_PER_ENV_RUNNER = 1
 # model_config switches that make RLlib's default RLModule stateful (recurrent).
