@@ -37,11 +37,11 @@ floors: [hold_still]
 env_config: {max_steps: 10}
 config:
   num_env_runners: 0
-  num_envs_per_env_runner: 1   # one world: an iteration is exactly its 30 steps
   train_batch_size_per_learner: 30
   minibatch_size: 30
   num_epochs: 1
   model_config: {fcnet_hiddens: [8]}
+  num_envs_per_env_runner: 1   # one world: an iteration is exactly its 30 steps
 """
 
 
