@@ -33,9 +33,12 @@ iterations), with the tree first on PYTHONPATH and as working directory (Ray's w
 from there; the run checks that the driver and its EnvRunner did), the variants alternating
 ``--alternations`` times, so that old and new code share the machine's load alike.
 
-Where an iteration of the comparison's row goes (pyinstrument and per-phase CPU seconds,
-one iteration, the EnvRunner in the driver, on the loaded 2-core machine), with this code:
-about 60% of the CPU is learning (``learner_group.update``), 40% sampling. Learning: the
+Where an iteration of the comparison's row goes (one pyinstrument run of an iteration with
+the EnvRunner in the driver, ``num_env_runners=0``, on the loaded 2-core machine), with this
+code: about 60% of the CPU is learning (``learner_group.update``, 3.9 CPU s), 40% sampling
+(2.3 CPU s; 3.6 with the code before and 20 worlds). With the remote EnvRunner, the
+wall-clock split this script reports is about half and half (the episodes' transfer counts as
+sampling). Learning: the
 six epochs of 2000-row minibatches of the 128x128 actor and critic (forward, backward and
 Adam; about three quarters of it, single-threaded torch matrix products and tanh), the learner
 connector (about 12%: one no-grad critic pass over the batch, the neighbour signals,
