@@ -135,6 +135,26 @@ def test_the_vector_path_is_the_default():
         validated(MFPPOConfig().learners(num_learners=2))
 
 
+def test_worlds_per_env_runner_default_to_the_sampling_paths_and_one_sample_call():
+    for config_class in (AltruismPPOConfig, IPPOConfig, MFPPOConfig, CoPOConfig):
+        config = config_class().training(train_batch_size_per_learner=8000)
+        config.env_runners(num_env_runners=1)
+        assert config.num_envs_per_env_runner == 20
+        # the vector path fills an iteration in one sample() call per EnvRunner, uncapped
+        assert config.get_rollout_fragment_length() == 8000 // 20
+        config.env_runners(vector_sampling=False)
+        assert config.num_envs_per_env_runner == 1  # RLlib's, that runner's fastest
+        assert config.get_rollout_fragment_length() == 200  # capped (see the config)
+        config.env_runners(vector_sampling=True, num_envs_per_env_runner=1)
+        assert config.num_envs_per_env_runner == 1  # a file's setting wins
+        # the config dict carries the setting by its public name, unset as unset
+        assert config.to_dict()["num_envs_per_env_runner"] == 1
+        assert config_class().to_dict()["num_envs_per_env_runner"] is None
+        restored = config_class().update_from_dict(config_class().to_dict())
+        restored.env_runners(vector_sampling=False)
+        assert restored.num_envs_per_env_runner == 1
+
+
 @pytest.mark.parametrize("worlds", [1, 3])
 def test_num_envs_per_env_runner_counts_worlds(worlds):
     config = tiny(IPPOConfig()).env_runners(num_envs_per_env_runner=worlds)
@@ -411,6 +431,26 @@ def test_policy_sensitivity_matches_a_per_row_gradient_loop():
             if g is not None and v is not None
         )
         torch.testing.assert_close(sensitivity[row], expected, atol=1e-5, rtol=1e-4)
+
+
+def test_the_meta_step_on_the_acting_rows_is_the_whole_batchs_on_them():
+    """The meta step computes the sensitivity on the rows that train the policy only: a row's
+    value is the one the whole batch gives it, and the step moves alpha alike."""
+    module = small_module()
+    batch = meta_batch(module)
+    before = [p.detach().clone() for p in module.parameters()]
+    with torch.no_grad():
+        for parameter in module.parameters():
+            parameter.add_(0.05 * torch.randn_like(parameter))
+    valid = batch[Columns.LOSS_MASK]
+    assert not valid.all()
+    whole = NeighbourPPOTorchLearner.policy_sensitivity_to_global_objective(
+        module, batch, before, 0.2
+    )
+    acting = NeighbourPPOTorchLearner.policy_sensitivity_to_global_objective(
+        module, {k: v[valid] for k, v in batch.items()}, before, 0.2
+    )
+    torch.testing.assert_close(acting, whole[valid], atol=1e-6, rtol=1e-5)
 
 
 def test_alpha_meta_gradient_is_each_robots_share():

@@ -41,6 +41,7 @@ config:
   minibatch_size: 30
   num_epochs: 1
   model_config: {fcnet_hiddens: [8]}
+  num_envs_per_env_runner: 1   # one world: an iteration is exactly its 30 steps
 """
 
 
