@@ -164,7 +164,8 @@ def run_training_soak(iterations: int, seed: int = 0) -> dict:
             rllib_altruism.ENV_NAME,
             env_config={"pair": TRAIN_PAIR, "max_steps": TRAIN_MAX_STEPS},
         )
-        .env_runners(num_env_runners=1)
+        # one world, as the committed soak.json was measured (the family's default is now 20)
+        .env_runners(num_env_runners=1, num_envs_per_env_runner=1)
         .training(train_batch_size=TRAIN_BATCH, minibatch_size=MINIBATCH, num_epochs=1)
         .debugging(seed=seed)
     )
