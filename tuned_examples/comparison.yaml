@@ -11,9 +11,10 @@
 #   rllib-altruism compare tuned_examples/comparison.yaml --dry-run # check it, list the trials
 #
 # Results: benchmarks/results/comparison/ (comparison.md, comparison.json, *.png, trials/).
-# Budget: 500,000 world steps per trial; the table states it. On this 2-core machine, with two
-# trials at a time, a trial trained 26-56 min (435 min over the 12) and its evaluation took
-# about 20 min more.
+# Budget: 500,000 world steps per trial; the table states it. The committed (v0) run sampled one
+# world per EnvRunner, two trials at a time: a trial trained 26-56 min (435 min over the 12) and
+# its evaluation took about 20 min more. The family now samples 20 worlds per EnvRunner by
+# default (benchmarks/results/train_throughput_comparison.json: 4.4x this file's old speed).
 name: comparison
 out_dir: ../benchmarks/results/comparison   # relative to this file, as held_out_pairs_file
 algorithms:
