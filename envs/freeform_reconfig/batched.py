@@ -51,6 +51,7 @@ import pymunk.batch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
+from . import kernels
 from .configuration import BOND_DISTANCE, MODULE_RADIUS
 from .world import (
     COLLISION_MARGIN,
@@ -160,8 +161,11 @@ def _geometry(positions: np.ndarray):
 class BatchedWorld:
     """Positions (B, N, 2) of B worlds of N modules, their bond graphs, one pymunk space."""
 
-    def __init__(self, num_worlds: int, num_modules: int):
+    def __init__(self, num_worlds: int, num_modules: int, compiled: bool = True):
+        """``compiled``: step with the compiled kernels of :mod:`freeform_reconfig.kernels`
+        (the default), else with the plain numpy path that the tests hold them to."""
         self.num_worlds, self.num_modules = num_worlds, num_modules
+        self.compiled = compiled
         self.positions = np.zeros((num_worlds, num_modules, 2))
         self.target_adjacency = np.zeros((num_worlds, num_modules, num_modules), dtype=bool)
         self._row_starts = num_modules * np.arange(num_worlds * num_modules)  # of (B, N, N)
@@ -284,6 +288,8 @@ class BatchedWorld:
 
     def step(self, velocities: np.ndarray, wants_to_move: np.ndarray) -> BatchedStepOutcome:
         """Roll every module that wants to move and has a pivot, in all worlds at once."""
+        if self.compiled:
+            return self._compiled_step(velocities, wants_to_move)
         shape = (self.num_worlds, self.num_modules)
         pivots, speeds = self.choose_pivots(velocities, wants_to_move)
         worlds, movers = np.nonzero(pivots >= 0)
@@ -306,16 +312,62 @@ class BatchedWorld:
         pivots[~moving] = -1
         return BatchedStepOutcome(moving, pivots, collisions, loops, breaks, contacts)
 
-    def _roll(self, worlds, movers, pivots, speeds, collisions, contacts) -> None:
-        """Roll the movers (flat lists of (world, module)) in SUBSTEPS, stopping colliders."""
-        n = self.num_modules
+    def _compiled_step(self, velocities, wants_to_move) -> BatchedStepOutcome:
+        """:meth:`step` by the kernels: the pivots, the arcs' goals (numpy: see the kernels'
+        docstring on trigonometry), then the substeps, the geometry and the conflicts."""
+        shape = (self.num_worlds, self.num_modules)
+        pivots, speeds = np.empty(shape, dtype=np.int64), np.empty(shape)
+        kernels.choose_pivots(
+            self.offsets,
+            self.distances,
+            self.adjacency,
+            np.ascontiguousarray(velocities, dtype=np.float64),
+            np.ascontiguousarray(wants_to_move, dtype=bool),
+            pivots,
+            speeds,
+        )
+        worlds, movers = np.nonzero(pivots >= 0)
+        moving = np.zeros(shape, dtype=bool)
+        collisions = np.zeros(shape, dtype=np.int64)
+        loops, breaks = np.zeros(shape, dtype=np.int64), np.zeros(shape, dtype=np.int64)
+        contacts = np.zeros((*shape, self.num_modules), dtype=bool)
+        if len(movers):
+            goals = self._goals(worlds, movers, pivots[worlds, movers], speeds[worlds, movers])
+            mover_starts = np.zeros(self.num_worlds + 1, dtype=np.int64)
+            np.cumsum(np.bincount(worlds, minlength=self.num_worlds), out=mover_starts[1:])
+            kernels.roll_worlds(
+                self.positions,
+                self.offsets,
+                self.distances,
+                self.adjacency,
+                self.target_adjacency,
+                mover_starts,
+                movers,
+                np.ascontiguousarray(goals),
+                pivots,
+                moving,
+                collisions,
+                loops,
+                breaks,
+                contacts,
+            )
+        return BatchedStepOutcome(moving, pivots, collisions, loops, breaks, contacts)
+
+    def _goals(self, worlds, movers, pivots, speeds) -> np.ndarray:
+        """(SUBSTEPS, M, 2): each mover's place after each substep of its arc, if unstopped
+        (the arithmetic of ``World._roll``, so the places are the same bit for bit)."""
         centres = self.positions[worlds, pivots]
         arms = self.positions[worlds, movers] - centres
         radii = np.hypot(arms[:, 0], arms[:, 1])
         angles = np.arctan2(arms[:, 1], arms[:, 0])
         turn_per_substep = speeds * MAX_STEP_DISTANCE / radii / SUBSTEPS
         thetas = angles + turn_per_substep * np.arange(1, SUBSTEPS + 1)[:, None]
-        goals = centres + radii[:, None] * np.stack([np.cos(thetas), np.sin(thetas)], axis=-1)
+        return centres + radii[:, None] * np.stack([np.cos(thetas), np.sin(thetas)], axis=-1)
+
+    def _roll(self, worlds, movers, pivots, speeds, collisions, contacts) -> None:
+        """Roll the movers (flat lists of (world, module)) in SUBSTEPS, stopping colliders."""
+        n = self.num_modules
+        goals = self._goals(worlds, movers, pivots, speeds)
         rolling = np.ones(len(movers), dtype=bool)
         current = self.positions[worlds, movers].copy()
         state = self.positions.copy()

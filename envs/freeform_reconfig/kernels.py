@@ -1,0 +1,307 @@
+"""Compiled loops (numba) for the batched worlds' hot paths: the same rules as the numpy code
+they replace, one world at a time in plain loops.
+
+At N = 12 the batched world's numpy path spends most of its time on the fixed cost of some
+hundred numpy calls per step on arrays of a few dozen entries (the substep loop, its contact
+judgement, stops and landings, the connectivity closures). A loop over the worlds that does
+the same arithmetic scalar by scalar has no such cost. Each kernel here has a plain numpy
+twin that stays in the code (``BatchedWorld(..., compiled=False)``, the vector env's
+``compiled`` flag) and that the tests compare it with step by step, bit for bit.
+
+Bit for bit, because every floating-point operation is the one numpy does, in the same
+order: ``a * b - c * d``, ``sqrt(x * x + y * y)`` (numba compiles without fast-math, so no
+fused multiply-adds and no reordering), comparisons and minima, which round nothing. The
+trigonometry of the rolling arcs (``arctan2``, ``hypot``, ``cos``, ``sin``) is not here: numpy
+and the C library may differ there in the last bit, so the arcs' substep goals are computed by
+numpy, as ``World`` computes them, and handed to :func:`roll_worlds`.
+
+``cache=True``: the compiled code is kept beside this file (``__pycache__``), so only the first
+process after a change pays the compilation (a few seconds for all kernels).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from .configuration import BOND_DISTANCE
+from .world import MIN_ROLLING_SPEED, PENETRATION_DISTANCE, ROUNDING_SLACK
+
+_compile = numba.njit(cache=True, nogil=True)
+
+
+@_compile
+def choose_pivots(offsets, distances, adjacency, velocities, wants_to_move, pivots, speeds):
+    """As :meth:`freeform_reconfig.world.World.choose_pivots`, for (B, N) modules: fills
+    ``pivots`` (-1: none) and ``speeds`` (signed tangential speed)."""
+    num_worlds, n = wants_to_move.shape
+    tangential = np.empty(n)
+    movers = np.zeros(n, dtype=np.bool_)
+    for b in range(num_worlds):
+        for i in range(n):
+            movers[i] = False
+            if not wants_to_move[b, i]:
+                continue
+            vx, vy = velocities[b, i, 0], velocities[b, i, 1]
+            reachable = 0.0
+            for j in range(n):
+                if adjacency[b, i, j]:
+                    t = abs((offsets[b, i, j, 1] * vx - offsets[b, i, j, 0] * vy) / distances[b, i, j])
+                    if t > reachable:
+                        reachable = t
+            movers[i] = reachable >= MIN_ROLLING_SPEED
+        for i in range(n):
+            pivots[b, i] = -1
+            speeds[b, i] = 0.0
+            if not movers[i]:
+                continue
+            vx, vy = velocities[b, i, 0], velocities[b, i, 1]
+            best, pivot = -1.0, 0
+            for j in range(n):
+                tangential[j] = (offsets[b, i, j, 1] * vx - offsets[b, i, j, 0] * vy) / distances[
+                    b, i, j
+                ]
+                score = abs(tangential[j]) if adjacency[b, i, j] and not movers[j] else -1.0
+                if score > best:  # the first of equal maxima, as np.argmax
+                    best, pivot = score, j
+            if best >= MIN_ROLLING_SPEED:
+                pivots[b, i] = pivot
+                speeds[b, i] = tangential[pivot]
+
+
+@_compile
+def _gap(ax, ay, bx, by):
+    """The distance of two points, as ``np.sqrt(d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1])``."""
+    dx, dy = ax - bx, ay - by
+    return np.sqrt(dx * dx + dy * dy)
+
+
+@_compile
+def _labels(adjacency, b, skip_u, skip_v, labels, queue):
+    """Connected components of world b's bond graph (without the bond skip_u - skip_v, if
+    skip_u >= 0), by breadth-first search: ``labels[i]`` is the first module of i's part."""
+    n = labels.shape[0]
+    for i in range(n):
+        labels[i] = -1
+    for root in range(n):
+        if labels[root] >= 0:
+            continue
+        labels[root] = root
+        queue[0], head, tail = root, 0, 1
+        while head < tail:
+            i = queue[head]
+            head += 1
+            for j in range(n):
+                if labels[j] < 0 and adjacency[b, i, j]:
+                    if (i == skip_u and j == skip_v) or (i == skip_v and j == skip_u):
+                        continue
+                    labels[j] = root
+                    queue[tail] = j
+                    tail += 1
+
+
+@_compile
+def roll_worlds(
+    positions,
+    offsets,
+    distances,
+    adjacency,
+    target_adjacency,
+    mover_starts,
+    movers,
+    goals,
+    pivots,
+    moving,
+    collisions,
+    loops,
+    breaks,
+    contacts,
+):
+    """Roll every world's movers through the substeps and count the step's conflicts, as
+    ``BatchedWorld.step``'s numpy path does after the pivots (see ``World`` for the rules).
+
+    ``movers``: the rolling modules of all worlds, world by world and ascending within a
+    world (``np.nonzero``'s order), world b's being ``movers[mover_starts[b]:mover_starts[b +
+    1]]``; ``goals[s, k]``: mover k's place after substep s if nothing stops it. Updates
+    ``positions``, ``offsets``, ``distances`` and ``adjacency`` in place, sets ``pivots`` of
+    the modules that did not move to -1, and fills the (zeroed) outcome arrays.
+    """
+    num_worlds, n = moving.shape
+    num_substeps = goals.shape[0]
+    state = np.empty((n, 2))
+    before = np.empty((n, 2))
+    current = np.empty((n, 2))  # row k: mover k of the world (local numbering)
+    rolling = np.zeros(n, dtype=np.bool_)
+    culprit = np.zeros(n, dtype=np.bool_)  # per module of the world
+    struck = np.zeros(n, dtype=np.bool_)
+    blocked = np.zeros(n, dtype=np.bool_)  # per local mover
+    stopping = np.zeros(n, dtype=np.bool_)
+    pair_first = np.empty(n * n, dtype=np.int64)
+    pair_second = np.empty(n * n, dtype=np.int64)
+    old_adjacency = np.empty((n, n), dtype=np.bool_)
+    labels = np.empty(n, dtype=np.int64)
+    queue = np.empty(n, dtype=np.int64)
+    for b in range(num_worlds):
+        first_mover, end = mover_starts[b], mover_starts[b + 1]
+        count = end - first_mover
+        if count == 0:
+            continue
+        for i in range(n):
+            state[i, 0], state[i, 1] = positions[b, i, 0], positions[b, i, 1]
+            before[i, 0], before[i, 1] = state[i, 0], state[i, 1]
+        for k in range(count):
+            m = movers[first_mover + k]
+            current[k, 0], current[k, 1] = positions[b, m, 0], positions[b, m, 1]
+            rolling[k] = True
+        # --- the substeps: move, find the contacts, judge them, stop colliders and landers
+        for s in range(num_substeps):
+            for k in range(count):
+                m = movers[first_mover + k]
+                if rolling[k]:
+                    state[m, 0], state[m, 1] = goals[s, first_mover + k, 0], goals[
+                        s, first_mover + k, 1
+                    ]
+                else:
+                    state[m, 0], state[m, 1] = current[k, 0], current[k, 1]
+            num_pairs = 0
+            for k in range(count):
+                if not rolling[k]:
+                    continue
+                a = movers[first_mover + k]
+                for j in range(n):
+                    if j != a and _gap(state[j, 0], state[j, 1], state[a, 0], state[a, 1]) < (
+                        PENETRATION_DISTANCE
+                    ):
+                        pair_first[num_pairs], pair_second[num_pairs] = a, j
+                        num_pairs += 1
+            if num_pairs:
+                # collision_culprits: each end judged against the other's place before
+                for i in range(n):
+                    culprit[i] = struck[i] = False
+                for p in range(num_pairs):
+                    f, g = pair_first[p], pair_second[p]
+                    gap_before = (
+                        _gap(before[f, 0], before[f, 1], before[g, 0], before[g, 1])
+                        - ROUNDING_SLACK
+                    )
+                    first_closes = (
+                        _gap(state[f, 0], state[f, 1], before[g, 0], before[g, 1]) < gap_before
+                    )
+                    second_closes = (
+                        _gap(before[f, 0], before[f, 1], state[g, 0], state[g, 1]) < gap_before
+                    )
+                    pair_closes = (
+                        _gap(state[f, 0], state[f, 1], state[g, 0], state[g, 1]) < gap_before
+                    )
+                    neither = pair_closes and not first_closes and not second_closes
+                    if first_closes or neither:
+                        culprit[f] = True
+                    if second_closes or neither:
+                        culprit[g] = True
+                any_blocked = False
+                for p in range(num_pairs):
+                    f, g = pair_first[p], pair_second[p]
+                    if culprit[f] or culprit[g]:
+                        contacts[b, f, g] = contacts[b, g, f] = True
+                    if culprit[f]:
+                        struck[g] = True
+                    if culprit[g]:
+                        struck[f] = True
+                for k in range(count):
+                    m = movers[first_mover + k]
+                    blocked[k] = culprit[m] and rolling[k]
+                    stopping[k] = blocked[k] or (struck[m] and rolling[k])
+                    any_blocked = any_blocked or blocked[k]
+                # the stops, then whoever landed on a stopped mover, until nobody does
+                while any_blocked:
+                    any_stopping = False
+                    for k in range(count):
+                        if stopping[k]:
+                            rolling[k] = False
+                            m = movers[first_mover + k]
+                            if blocked[k]:
+                                collisions[b, m] += 1
+                            state[m, 0], state[m, 1] = current[k, 0], current[k, 1]
+                    for k in range(count):
+                        blocked[k] = False
+                        if not rolling[k]:
+                            continue
+                        a = movers[first_mover + k]
+                        for r in range(count):
+                            if rolling[r]:
+                                continue
+                            c = movers[first_mover + r]
+                            near = _gap(state[a, 0], state[a, 1], state[c, 0], state[c, 1])
+                            if near < PENETRATION_DISTANCE:
+                                contacts[b, a, c] = contacts[b, c, a] = True
+                                blocked[k] = True
+                    for k in range(count):
+                        stopping[k] = blocked[k]
+                        any_stopping = any_stopping or blocked[k]
+                    any_blocked = any_stopping
+            still_rolling = False
+            for k in range(count):
+                if rolling[k]:
+                    current[k, 0], current[k, 1] = goals[s, first_mover + k, 0], goals[
+                        s, first_mover + k, 1
+                    ]
+                    still_rolling = True
+            if not still_rolling:
+                break
+            for k in range(count):
+                m = movers[first_mover + k]
+                before[m, 0], before[m, 1] = current[k, 0], current[k, 1]
+        # --- the movers' new geometry (rows and columns), as BatchedWorld._update_modules
+        for i in range(n):
+            for j in range(n):
+                old_adjacency[i, j] = adjacency[b, i, j]
+        for k in range(count):
+            m = movers[first_mover + k]
+            moved = current[k, 0] != positions[b, m, 0] or current[k, 1] != positions[b, m, 1]
+            moving[b, m] = moved
+            positions[b, m, 0], positions[b, m, 1] = current[k, 0], current[k, 1]
+        for k in range(count):
+            m = movers[first_mover + k]
+            if not moving[b, m]:
+                continue  # unchanged: its rows hold its geometry already
+            for j in range(n):
+                if j == m:
+                    continue
+                dx = positions[b, j, 0] - positions[b, m, 0]
+                dy = positions[b, j, 1] - positions[b, m, 1]
+                offsets[b, m, j, 0], offsets[b, m, j, 1] = dx, dy
+                offsets[b, j, m, 0] = positions[b, m, 0] - positions[b, j, 0]
+                offsets[b, j, m, 1] = positions[b, m, 1] - positions[b, j, 1]
+                distance = np.sqrt(dx * dx + dy * dy)
+                distances[b, m, j] = distances[b, j, m] = distance
+                adjacency[b, m, j] = adjacency[b, j, m] = distance <= BOND_DISTANCE
+        # --- breaks: a mover that lost a bond whose ends now lie in different parts
+        lost_any = False
+        for i in range(n):
+            for j in range(n):
+                if old_adjacency[i, j] and not adjacency[b, i, j]:
+                    lost_any = True
+        if lost_any:
+            _labels(adjacency, b, -1, -1, labels, queue)
+            for i in range(n):
+                if not moving[b, i]:
+                    continue
+                for j in range(n):
+                    if old_adjacency[i, j] and not adjacency[b, i, j] and labels[i] != labels[j]:
+                        breaks[b, i] = 1
+                        break
+        # --- loops: a new bond the target lacks whose ends were joined without it
+        for u in range(n):
+            for v in range(u + 1, n):
+                if not adjacency[b, u, v] or old_adjacency[u, v] or target_adjacency[b, u, v]:
+                    continue
+                _labels(adjacency, b, u, v, labels, queue)
+                if labels[u] == labels[v]:
+                    if moving[b, u]:
+                        loops[b, u] += 1
+                    if moving[b, v]:
+                        loops[b, v] += 1
+        for k in range(count):
+            m = movers[first_mover + k]
+            if not moving[b, m]:
+                pivots[b, m] = -1
