@@ -305,3 +305,88 @@ def roll_worlds(
             m = movers[first_mover + k]
             if not moving[b, m]:
                 pivots[b, m] = -1
+
+
+@_compile
+def slot_costs(positions, slots, worlds, costs):
+    """``costs[b, i, j]``: the distance from module i to slot j of world b (the worlds of the
+    mask), as ``np.sqrt(np.einsum("bijk,bijk->bij", gaps, gaps))`` of the gaps."""
+    num_worlds, n = positions.shape[0], positions.shape[1]
+    for b in range(num_worlds):
+        if worlds[b]:
+            for i in range(n):
+                for j in range(n):
+                    dx = positions[b, i, 0] - slots[b, j, 0]
+                    dy = positions[b, i, 1] - slots[b, j, 1]
+                    costs[b, i, j] = np.sqrt(dx * dx + dy * dy)
+
+
+@_compile
+def uncertified_sharings(costs, free, worlds, margin, max_rounds, unique_up_to):
+    """(B,) bool: the worlds of the mask ``worlds`` with a free module whose sharing of the
+    free modules' slots neither certificate of :func:`freeform_reconfig.env.sharing_is_optimal`
+    proves optimal, so that the solver must run: ``~sharing_is_optimal(costs, free & worlds)``
+    where a module is free.
+
+    ``costs[b, i, j]``: from module i to the slot module j holds. The certificates: every
+    free module holds the nearest free slot; or (up to ``unique_up_to`` modules) no cycle of
+    slot exchanges among the free modules gains more than ``margin`` per exchange, by
+    ``max_rounds`` rounds of Bellman-Ford (synchronous rounds, as the numpy version's, so the
+    verdict is the same).
+    """
+    num_worlds, n = free.shape
+    potentials = np.empty(n)
+    relaxed = np.empty(n)
+    weights = np.empty((n, n))
+    uncertified = np.zeros(num_worlds, dtype=np.bool_)
+    for b in range(num_worlds):
+        if not worlds[b]:
+            continue
+        # each free module holds the nearest free slot (vacuous without a free module)
+        nearest_held = True
+        for i in range(n):
+            if not free[b, i]:
+                continue
+            for j in range(n):
+                if free[b, j] and costs[b, i, j] < costs[b, i, i]:
+                    nearest_held = False
+        if nearest_held:
+            continue
+        if n > unique_up_to:
+            uncertified[b] = True
+            continue
+        # weights[i, j]: the change of the total when i takes j's slot; inf off the free
+        # modules and on the diagonal
+        for i in range(n):
+            for j in range(n):
+                if i != j and free[b, i] and free[b, j]:
+                    weights[i, j] = costs[b, i, j] - costs[b, j, j] - margin
+                else:
+                    weights[i, j] = np.inf
+        certified = True
+        for i in range(n):
+            for j in range(n):
+                if weights[i, j] + weights[j, i] < 0:  # a cheaper swap of two slots
+                    certified = False
+        if certified:
+            for j in range(n):
+                potentials[j] = 0.0
+            settled = False
+            for _ in range(min(n, max_rounds)):
+                dropped = False
+                for j in range(n):
+                    best = potentials[j]
+                    for i in range(n):
+                        through = potentials[i] + weights[i, j]
+                        if through < best:
+                            best = through
+                    relaxed[j] = best
+                    dropped = dropped or best < potentials[j]
+                if not dropped:
+                    settled = True
+                    break
+                for j in range(n):
+                    potentials[j] = relaxed[j]
+            certified = settled
+        uncertified[b] = not certified
+    return uncertified

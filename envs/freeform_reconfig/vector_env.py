@@ -71,7 +71,7 @@ from gymnasium.vector.utils import batch_space
 from scipy.optimize import linear_sum_assignment
 
 from . import infos as keys
-from . import library
+from . import kernels, library
 from .batched import BatchedWorld
 from .configuration import Configuration, bonds_of
 from .env import (
@@ -79,6 +79,9 @@ from .env import (
     CONFLICT_KINDS,
     EPISODE_CONGRUENCE_REFINEMENTS,
     SHAPE_CHECK_TOLERANCES,
+    SHARING_CERTIFICATE_MAX_MODULES,
+    SHARING_MARGIN,
+    SHARING_ROUNDS,
     FreeformReconfigEnv,
     _place_target,
     _require_int,
@@ -102,7 +105,9 @@ WORLD_EPISODE_ID_BOUND = 2**62
 class FreeformReconfigVectorEnv(VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
-    def __init__(self, num_worlds: int = 1, **env_kwargs):
+    def __init__(self, num_worlds: int = 1, compiled: bool = True, **env_kwargs):
+        """``compiled``: the hot paths by the kernels of :mod:`freeform_reconfig.kernels`
+        (the default), else by the plain numpy code that the tests hold them to."""
         _require_int("num_worlds", num_worlds, minimum=1)
         if num_worlds > MAX_WORLDS:
             raise ValueError(f"num_worlds must be at most {MAX_WORLDS}, got {num_worlds}")
@@ -118,7 +123,8 @@ class FreeformReconfigVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.render_mode = None
-        self.world = BatchedWorld(self.num_worlds, self.num_modules)
+        self.compiled = bool(compiled)
+        self.world = BatchedWorld(self.num_worlds, self.num_modules, compiled=self.compiled)
         self._generators = [np.random.default_rng() for _ in range(self.num_worlds)]
         # world episode ids: unseeded on purpose (see the module docstring)
         self._episode_id_generator = np.random.default_rng()
@@ -331,12 +337,25 @@ class FreeformReconfigVectorEnv(VectorEnv):
         changed = np.zeros(self.num_worlds, dtype=bool)
         free = ~self._done
         held = self._slots_of_modules()
-        gaps = self.world.positions[:, :, None, :] - held[:, None, :, :]
-        distances = np.sqrt(np.einsum("bijk,bijk->bij", gaps, gaps))
         # as reassign_free_slots: the solver runs only where the certificate fails, and the
         # sharing changes only where it found another optimum
-        unsettled = worlds & free.any(axis=-1)
-        unsettled &= ~sharing_is_optimal(distances, free & unsettled[:, None])
+        if self.compiled:
+            distances = np.empty((self.num_worlds, self.num_modules, self.num_modules))
+            worlds = np.ascontiguousarray(worlds, dtype=bool)
+            kernels.slot_costs(self.world.positions, np.ascontiguousarray(held), worlds, distances)
+            unsettled = kernels.uncertified_sharings(
+                distances,
+                free,
+                worlds,
+                SHARING_MARGIN,
+                SHARING_ROUNDS,
+                SHARING_CERTIFICATE_MAX_MODULES,
+            )
+        else:
+            gaps = self.world.positions[:, :, None, :] - held[:, None, :, :]
+            distances = np.sqrt(np.einsum("bijk,bijk->bij", gaps, gaps))
+            unsettled = worlds & free.any(axis=-1)
+            unsettled &= ~sharing_is_optimal(distances, free & unsettled[:, None])
         everyone = free.all(axis=-1)
         for b in np.flatnonzero(unsettled):
             free_modules = np.flatnonzero(free[b])
@@ -482,6 +501,7 @@ def _short_repr(value, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def vector_env(num_worlds: int = 1, **env_kwargs) -> FreeformReconfigVectorEnv:
-    """B worlds, a slot per module; other arguments as :func:`freeform_reconfig.parallel_env`."""
-    return FreeformReconfigVectorEnv(num_worlds=num_worlds, **env_kwargs)
+def vector_env(num_worlds: int = 1, compiled: bool = True, **env_kwargs) -> FreeformReconfigVectorEnv:
+    """B worlds, a slot per module; other arguments as :func:`freeform_reconfig.parallel_env`
+    (``compiled=False``: the plain numpy path, the compiled kernels' reference)."""
+    return FreeformReconfigVectorEnv(num_worlds=num_worlds, compiled=compiled, **env_kwargs)
