@@ -390,3 +390,74 @@ def uncertified_sharings(costs, free, worlds, margin, max_rounds, unique_up_to):
             certified = settled
         uncertified[b] = not certified
     return uncertified
+
+
+@_compile
+def raster_nearest(slots, origin, shape, cell_size, nearest, distances):
+    """Per cell of a grid (row-major, ``shape`` cells from ``origin``, ``cell_size`` wide):
+    the nearest slot to the cell's centre and its distance, by trying every slot. Returns the
+    mask of cells where two slots are equally near (the caller asks the k-d tree of the plain
+    path there, so that ties fall as they always fell)."""
+    columns = shape[1]
+    tied = np.zeros(shape[0] * columns, dtype=np.bool_)
+    for row in range(shape[0]):
+        x = origin[0] + (row + 0.5) * cell_size
+        for column in range(columns):
+            y = origin[1] + (column + 0.5) * cell_size
+            cell = row * columns + column
+            best, second, index = np.inf, np.inf, 0
+            for k in range(slots.shape[0]):
+                dx, dy = x - slots[k, 0], y - slots[k, 1]
+                squared = dx * dx + dy * dy
+                if squared < best:
+                    best, second, index = squared, best, k
+                elif squared < second:
+                    second = squared
+            nearest[cell] = index
+            distances[cell] = np.sqrt(best)
+            tied[cell] = second == best
+    return tied
+
+
+@_compile
+def nearest_slots(
+    rotations,
+    translations,
+    points,
+    world_of_row,
+    origins,
+    shapes,
+    columns,
+    cell_bases,
+    cell_nearest,
+    slots,
+    cell_size,
+    cap,
+    distances,
+    nearest,
+):
+    """For every row h (a motion of search ``world_of_row[h]``) and module: the module taken
+    into the target's frame, R^T (p - t), and its raster cell's nearest slot (``nearest``) at
+    ``distances`` (inf beyond ``cap`` or outside the raster), as ``_inverse_apply`` then
+    ``_BatchRows.nearest`` compute them. ``points`` (W, N, 2): each search's modules."""
+    num_rows, n = nearest.shape
+    for h in range(num_rows):
+        w = world_of_row[h]
+        r00, r01 = rotations[h, 0, 0], rotations[h, 0, 1]
+        r10, r11 = rotations[h, 1, 0], rotations[h, 1, 1]
+        tx, ty = translations[h, 0], translations[h, 1]
+        for i in range(n):
+            x = points[w, i, 0] - tx
+            y = points[w, i, 1] - ty
+            local_x = r00 * x + r10 * y
+            local_y = r01 * x + r11 * y
+            cell_x = np.floor((local_x - origins[w, 0]) / cell_size)
+            cell_y = np.floor((local_y - origins[w, 1]) / cell_size)
+            inside = 0 <= cell_x < shapes[w, 0] and 0 <= cell_y < shapes[w, 1]
+            flat = int(cell_x) * columns[w] + int(cell_y) if inside else 0
+            slot = cell_nearest[flat + cell_bases[w]]
+            gx = local_x - slots[slot + w * n, 0]
+            gy = local_y - slots[slot + w * n, 1]
+            distance = np.sqrt(gx * gx + gy * gy)
+            nearest[h, i] = slot
+            distances[h, i] = distance if inside and distance <= cap else np.inf

@@ -64,6 +64,7 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
+from . import kernels
 from .configuration import MIN_CENTRE_DISTANCE, Configuration
 
 # A module counts as in place within a quarter diameter of its slot: well above the numerical
@@ -156,6 +157,7 @@ def congruence_many(
     *,
     tolerance: float = CONGRUENCE_TOLERANCE,
     max_refinements: int | None = None,
+    compiled: bool = False,
 ) -> list[CongruenceResult]:
     """``[congruence(c, t, ...) for c, t in pairs]``, bit for bit, the searches run side by side.
 
@@ -165,6 +167,10 @@ def congruence_many(
     pending in one call over all their rows (a refinement's row depends on its own start
     motion and search alone), so the numpy calls of a round are paid once, not per search.
     The vector env scores the worlds that end on the same step with it.
+
+    ``compiled``: the slot look-ups of the refinements and the searches' slot rasters by the
+    compiled kernels of :mod:`freeform_reconfig.kernels` (the same results bit for bit; the
+    tests compare the two paths).
     """
     pairs = [
         (_as_configuration(c, "configuration"), _as_configuration(t, "target")) for c, t in pairs
@@ -180,8 +186,11 @@ def congruence_many(
             f"congruence_many: all configurations and targets must hold the same number of "
             f"modules, got {sorted(sizes)}"
         )
-    searches = [_Search(c.positions, t.positions, tolerance, max_refinements) for c, t in pairs]
-    batch = _SearchBatch(searches)
+    searches = [
+        _Search(c.positions, t.positions, tolerance, max_refinements, compiled=compiled)
+        for c, t in pairs
+    ]
+    batch = _SearchBatch(searches, compiled=compiled)
     requests = [search.requests() for search in searches]
     pending = {}
     for w, request in enumerate(requests):
@@ -307,13 +316,32 @@ def _pair_radius(gap: np.ndarray, from_midpoint: np.ndarray, tolerance: float) -
 class _SlotRaster:
     """The nearest slot of every cell of a grid over the target (plus a margin)."""
 
-    def __init__(self, slots: np.ndarray, margin: float):
+    def __init__(self, slots: np.ndarray, margin: float, compiled: bool = False):
+        """``compiled``: each cell's nearest slot by the kernel that tries every slot (the
+        k-d tree's answer where two slots tie, so the raster is the same), else by the k-d
+        tree alone (the plain path)."""
         self.slots, self.margin = slots, margin
         self.origin = slots.min(axis=0) - margin
         self.shape = np.ceil((slots.max(axis=0) + margin - self.origin) / RASTER_CELL).astype(int)
         self._unsigned_shape = self.shape.astype(np.uintp)
-        cells = np.indices(self.shape).reshape(2, -1).T
-        distances, nearest = cKDTree(slots).query(self.origin + (cells + 0.5) * RASTER_CELL)
+        if compiled:
+            nearest = np.empty(int(np.prod(self.shape)), dtype=np.intp)
+            distances = np.empty(len(nearest))
+            tied = kernels.raster_nearest(
+                np.ascontiguousarray(slots, dtype=np.float64),
+                self.origin,
+                self.shape.astype(np.intp),
+                RASTER_CELL,
+                nearest,
+                distances,
+            )
+            if tied.any():
+                cells = np.stack(np.unravel_index(np.flatnonzero(tied), self.shape), axis=-1)
+                centres = self.origin + (cells + 0.5) * RASTER_CELL
+                distances[tied], nearest[tied] = cKDTree(slots).query(centres)
+        else:
+            cells = np.indices(self.shape).reshape(2, -1).T
+            distances, nearest = cKDTree(slots).query(self.origin + (cells + 0.5) * RASTER_CELL)
         self.cell_nearest = nearest.astype(np.intp)
         # no point of a cell is nearer to any slot than its centre less half the diagonal
         self.cell_lower = np.maximum(distances - RASTER_CELL / np.sqrt(2), 0.0)
@@ -349,12 +377,14 @@ _RASTER_CACHE: collections.OrderedDict = collections.OrderedDict()
 _RASTER_CACHE_SIZE = 64
 
 
-def _slot_raster(slots: np.ndarray, margin: float) -> _SlotRaster:
-    """`_SlotRaster(slots, margin)`, shared between calls with the same slots and margin."""
+def _slot_raster(slots: np.ndarray, margin: float, compiled: bool = False) -> _SlotRaster:
+    """`_SlotRaster(slots, margin, compiled)`, shared between calls with the same slots and
+    margin (both ways of building it give the same raster)."""
     key = (slots.shape, slots.dtype.str, slots.tobytes(), float(margin))
     raster = _RASTER_CACHE.get(key)
     if raster is None:
-        raster = _SlotRaster(slots.copy(), margin)  # a copy: the caller may change its array
+        # a copy: the caller may change its array
+        raster = _SlotRaster(slots.copy(), margin, compiled=compiled)
         _RASTER_CACHE[key] = raster
         if len(_RASTER_CACHE) > _RASTER_CACHE_SIZE:
             _RASTER_CACHE.popitem(last=False)
@@ -366,12 +396,20 @@ def _slot_raster(slots: np.ndarray, margin: float) -> _SlotRaster:
 class _Search:
     """Best-first search over pair hypotheses, pruned by upper bounds (module docstring)."""
 
-    def __init__(self, points, slots, tolerance: float, max_refinements: int | None = None):
+    def __init__(
+        self,
+        points,
+        slots,
+        tolerance: float,
+        max_refinements: int | None = None,
+        compiled: bool = False,
+    ):
         self.points, self.slots, self.tolerance = points, slots, tolerance
         self.n = len(points)
         self.refinements_left = np.inf if max_refinements is None else max_refinements
         self.exhausted = False  # the budget stopped the search before the bounds did
-        self.raster = _slot_raster(slots, margin=REFINE_CAPS[0] * tolerance + 1.0)
+        margin = REFINE_CAPS[0] * tolerance + 1.0
+        self.raster = _slot_raster(slots, margin=margin, compiled=compiled)
         self.best_count = 0
         self.best_motion = (np.eye(2), np.zeros(2))
 
@@ -402,6 +440,10 @@ class _Search:
 
     def nearest(self, local: np.ndarray, cap: float):
         return self.raster.nearest(local, cap)
+
+    def locate(self, rotations, translations, cap: float):
+        """(distance, slot) of each module's nearest slot under each motion, (H, N) each."""
+        return self.raster.nearest(_inverse_apply(rotations, translations, self.points), cap)
 
     def source(self, nearest: np.ndarray) -> np.ndarray:
         return self.slots[np.minimum(nearest, self.n - 1)]
@@ -555,8 +597,8 @@ class _SearchBatch:
     """The searches of :func:`congruence_many` side by side: their modules, slots and slot
     rasters stacked, so that one refinement serves rows of all of them."""
 
-    def __init__(self, searches):
-        self.searches = searches
+    def __init__(self, searches, compiled: bool = False):
+        self.searches, self.compiled = searches, compiled
         self.tolerance, self.n = searches[0].tolerance, searches[0].n
         self.points = np.stack([search.points for search in searches])  # (W, N, 2)
         self.slots = np.concatenate([search.slots for search in searches])  # row w * N + slot
@@ -564,6 +606,7 @@ class _SearchBatch:
         self.origins = np.stack([raster.origin for raster in rasters])
         self.unsigned_shapes = np.stack([raster._unsigned_shape for raster in rasters])
         self.columns = np.array([raster.shape[1] for raster in rasters])
+        self.signed_shapes = np.stack([raster.shape for raster in rasters]).astype(np.intp)
         cells = [len(raster.cell_nearest) for raster in rasters]
         self.cell_bases = np.cumsum([0, *cells[:-1]])
         self.cell_nearest = np.concatenate([raster.cell_nearest for raster in rasters])
@@ -599,6 +642,32 @@ class _BatchRows:
         inside &= distance <= cap
         return np.where(inside, distance, np.inf), slot
 
+    def locate(self, rotations, translations, cap: float):
+        """As :meth:`_Search.locate`, each row in its own search: by the compiled kernel
+        (the same arithmetic, without the temporaries) unless the batch is plain."""
+        batch = self.batch
+        if not batch.compiled:
+            return self.nearest(_inverse_apply(rotations, translations, self.motion_points), cap)
+        distances = np.empty((len(self.world), self.n))
+        nearest = np.empty((len(self.world), self.n), dtype=np.intp)
+        kernels.nearest_slots(
+            np.ascontiguousarray(rotations),
+            np.ascontiguousarray(translations),
+            batch.points,
+            self.world,
+            batch.origins,
+            batch.signed_shapes,
+            batch.columns,
+            batch.cell_bases,
+            batch.cell_nearest,
+            batch.slots,
+            RASTER_CELL,
+            float(cap),
+            distances,
+            nearest,
+        )
+        return distances, nearest
+
     def source(self, nearest: np.ndarray) -> np.ndarray:
         return self.batch.slots[np.minimum(nearest, self.n - 1) + self._slot_base]
 
@@ -612,8 +681,7 @@ class _BatchRows:
         """As :meth:`_Search._offer_best` for each search: its first row with the most
         modules within tolerance."""
         if gaps is None:
-            local = _inverse_apply(rotations, translations, self.motion_points)
-            gaps, _ = self.nearest(local, self.tolerance)
+            gaps, _ = self.locate(rotations, translations, self.tolerance)
         counts = (gaps <= self.tolerance).sum(axis=1)
         searches = self.batch.searches
         most = np.full(len(searches), -1)
@@ -645,17 +713,13 @@ def _refine(rows, rotations: np.ndarray, translations: np.ndarray) -> None:
     """
     tol = rows.tolerance
     for cap in REFINE_CAPS:
-        gaps, nearest = rows.nearest(
-            _inverse_apply(rotations, translations, rows.motion_points), tol * cap
-        )
+        gaps, nearest = rows.locate(rotations, translations, tol * cap)
         rows.offer_best(rotations, translations, gaps)
         weights = np.isfinite(gaps).astype(float)
         rotations, translations = _fit(rows, weights, nearest, rotations, translations)
     # on in several ways: least squares on the modules within tolerance, and minimax on
     # the modules within each of MINIMAX_CAPS, each followed by the same least-squares pass
-    gaps, nearest = rows.nearest(
-        _inverse_apply(rotations, translations, rows.motion_points), tol * max(MINIMAX_CAPS)
-    )
+    gaps, nearest = rows.locate(rotations, translations, tol * max(MINIMAX_CAPS))
     rows.offer_best(rotations, translations, gaps)
     trimmed, branches = (rotations, translations), len(MINIMAX_CAPS)
     trimmed_rows, rows = rows, rows.tiled(branches)
@@ -672,7 +736,7 @@ def _refine(rows, rotations: np.ndarray, translations: np.ndarray) -> None:
         # residual of each module from its slot: |p - (R s + t)| = |R^T (p - t) - s|
         local = _inverse_apply(rotations, translations, rows.motion_points)
         if step % MINIMAX_COUNT_EVERY == 0:  # the count of these motions, from that too
-            rows.offer_best(rotations, translations, rows.nearest(local, tol)[0])
+            rows.offer_best(rotations, translations, rows.locate(rotations, translations, tol)[0])
         residual = local - source
         weights = weights * np.sqrt(
             residual[..., 0] * residual[..., 0] + residual[..., 1] * residual[..., 1]
@@ -681,7 +745,7 @@ def _refine(rows, rotations: np.ndarray, translations: np.ndarray) -> None:
     rows = trimmed_rows.joined(rows)
     rotations = np.concatenate([trimmed[0], rotations])
     translations = np.concatenate([trimmed[1], translations])
-    gaps, nearest = rows.nearest(_inverse_apply(rotations, translations, rows.motion_points), tol)
+    gaps, nearest = rows.locate(rotations, translations, tol)
     rotations, translations = _fit(
         rows, np.isfinite(gaps).astype(float), nearest, rotations, translations
     )

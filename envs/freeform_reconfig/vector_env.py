@@ -399,7 +399,9 @@ class FreeformReconfigVectorEnv(VectorEnv):
             for b in ending
         ]
         # the worlds that end together are scored side by side (the same results as one by one)
-        results = congruence_many(pairs, max_refinements=EPISODE_CONGRUENCE_REFINEMENTS)
+        results = congruence_many(
+            pairs, max_refinements=EPISODE_CONGRUENCE_REFINEMENTS, compiled=self.compiled
+        )
         for b, (configuration, target), result in zip(ending, pairs, results, strict=True):
             values = episode_metrics(
                 configuration,
