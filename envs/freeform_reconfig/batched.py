@@ -550,6 +550,18 @@ class BatchedWorld:
         pay for the break test, on their world's bonds with just their row changed.
         Returns the (B, N) mask of modules that settled.
         """
+        if self.compiled:
+            settled = np.zeros(arrivals.shape, dtype=bool)
+            kernels.settle_worlds(
+                self.positions,
+                self.offsets,
+                self.distances,
+                self.adjacency,
+                np.ascontiguousarray(arrivals, dtype=bool),
+                np.ascontiguousarray(slots, dtype=np.float64),
+                settled,
+            )
+            return settled
         settled = np.zeros_like(arrivals)
         order = np.cumsum(arrivals, axis=-1) - 1  # rank of each arrival within its world
         for rank in range(int(arrivals.sum(axis=-1).max(initial=0))):

@@ -461,3 +461,71 @@ def nearest_slots(
             distance = np.sqrt(gx * gx + gy * gy)
             nearest[h, i] = slot
             distances[h, i] = distance if inside and distance <= cap else np.inf
+
+
+@_compile
+def settle_worlds(positions, offsets, distances, adjacency, arrivals, slots, settled):
+    """As ``BatchedWorld.settle``'s numpy path: each world's arriving modules (mask
+    ``arrivals``), in module order, put onto their slots where that is a legal end of a move
+    (something to roll on, no overlap, a bond at the slot, no bond given up whose two ends
+    fall apart); fills ``settled`` and updates the geometry of those that settled in place."""
+    num_worlds, n = arrivals.shape
+    bonds = np.zeros(n, dtype=np.bool_)
+    labels = np.empty(n, dtype=np.int64)
+    queue = np.empty(n, dtype=np.int64)
+    for b in range(num_worlds):
+        any_settled = False
+        for m in range(n):
+            if not arrivals[b, m]:
+                continue
+            gx, gy = slots[b, m, 0], slots[b, m, 1]
+            clear, bonded, has_bond = True, False, False
+            for j in range(n):
+                has_bond = has_bond or adjacency[b, m, j]
+                if j == m:
+                    bonds[j] = False
+                    continue
+                dx, dy = positions[b, j, 0] - gx, positions[b, j, 1] - gy
+                gap = np.sqrt(dx * dx + dy * dy)
+                if gap < PENETRATION_DISTANCE:
+                    clear = False
+                bonds[j] = gap <= BOND_DISTANCE
+                bonded = bonded or bonds[j]
+            if not (clear and bonded and has_bond):
+                continue
+            # the bond graph with m at its slot; the bonds it gives up must stay joined
+            lost_any = False
+            for j in range(n):
+                lost_any = lost_any or (adjacency[b, m, j] and not bonds[j])
+            old_row = adjacency[b, m].copy()
+            for j in range(n):
+                adjacency[b, m, j] = adjacency[b, j, m] = bonds[j]
+            legal = True
+            if lost_any:
+                _labels(adjacency, b, -1, -1, labels, queue)
+                for j in range(n):
+                    if old_row[j] and not bonds[j] and labels[j] != labels[m]:
+                        legal = False
+            if not legal:
+                for j in range(n):
+                    adjacency[b, m, j] = adjacency[b, j, m] = old_row[j]
+                continue
+            positions[b, m, 0], positions[b, m, 1] = gx, gy
+            settled[b, m] = any_settled = True
+        if not any_settled:
+            continue
+        # the settled modules' rows and columns, as BatchedWorld._update_modules
+        for m in range(n):
+            if not settled[b, m]:
+                continue
+            for j in range(n):
+                if j == m:
+                    continue
+                dx = positions[b, j, 0] - positions[b, m, 0]
+                dy = positions[b, j, 1] - positions[b, m, 1]
+                offsets[b, m, j, 0], offsets[b, m, j, 1] = dx, dy
+                offsets[b, j, m, 0] = positions[b, m, 0] - positions[b, j, 0]
+                offsets[b, j, m, 1] = positions[b, m, 1] - positions[b, j, 1]
+                distance = np.sqrt(dx * dx + dy * dy)
+                distances[b, m, j] = distances[b, j, m] = distance
+                adjacency[b, m, j] = adjacency[b, j, m] = distance <= BOND_DISTANCE

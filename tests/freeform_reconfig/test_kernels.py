@@ -1,0 +1,179 @@
+"""The compiled kernels (:mod:`freeform_reconfig.kernels`) against the plain numpy paths they
+replace, step by step and bit for bit: the batched world's step and settling, the slot-sharing
+certificate, the congruence search's rasters and slot look-ups, and the whole vector env."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as npst
+
+import freeform_reconfig
+from freeform_reconfig import kernels, library, metrics
+from freeform_reconfig.batched import BatchedWorld
+from freeform_reconfig.env import (
+    SHARING_CERTIFICATE_MAX_MODULES,
+    SHARING_MARGIN,
+    SHARING_ROUNDS,
+    sharing_is_optimal,
+)
+from freeform_reconfig.library import random_configuration
+
+OUTCOME_FIELDS = ("moving", "pivots", "collisions", "loops", "breaks", "contacts")
+GEOMETRY_FIELDS = ("positions", "offsets", "distances", "adjacency")
+
+
+def _twin_worlds(num_worlds, num_modules, rng):
+    compiled, plain = BatchedWorld(num_worlds, num_modules), BatchedWorld(
+        num_worlds, num_modules, compiled=False
+    )
+    for b in range(num_worlds):
+        positions = random_configuration(num_modules, rng).positions
+        target = np.zeros((num_modules, num_modules), dtype=bool)
+        compiled.set_world(b, positions, target)
+        plain.set_world(b, positions, target)
+    return compiled, plain
+
+
+@pytest.mark.parametrize("num_modules", [12, 40])
+def test_compiled_step_is_the_numpy_step_bit_for_bit(num_modules):
+    """Crowded scenes (every module pushed toward the centre, and random requests every third
+    step): collisions, struck movers, landings, breaks and loops, all as the numpy path."""
+    rng = np.random.default_rng(3)
+    compiled, plain = _twin_worlds(4, num_modules, rng)
+    conflicts = np.zeros(3)
+    for step in range(50):
+        toward = compiled.positions.mean(axis=1, keepdims=True) - compiled.positions
+        velocities = toward / np.linalg.norm(toward, axis=-1, keepdims=True)
+        velocities += rng.normal(scale=0.5, size=velocities.shape)
+        if step % 3 == 0:
+            velocities = rng.uniform(-1, 1, velocities.shape)
+        wants = rng.random(velocities.shape[:2]) < 0.7
+        fast, slow = compiled.step(velocities, wants), plain.step(velocities, wants)
+        for field in OUTCOME_FIELDS:
+            assert np.array_equal(getattr(fast, field), getattr(slow, field)), (field, step)
+        for field in GEOMETRY_FIELDS:
+            assert np.array_equal(getattr(compiled, field), getattr(plain, field)), (field, step)
+        conflicts += [slow.collisions.sum(), slow.loops.sum(), slow.breaks.sum()]
+    assert (conflicts > 0).all(), f"the scenes must exercise every conflict rule: {conflicts}"
+
+
+def test_compiled_settling_is_the_numpy_settling():
+    """Slots near the modules (some covered, some that would split the structure): the same
+    modules settle, and the geometry after it is the same."""
+    rng = np.random.default_rng(4)
+    num_modules = 12
+    refused = accepted = 0
+    for _ in range(30):
+        compiled, plain = _twin_worlds(6, num_modules, rng)
+        slots = compiled.positions + rng.normal(scale=0.6, size=compiled.positions.shape)
+        arrivals = rng.random((6, num_modules)) < 0.5
+        fast, slow = compiled.settle(arrivals, slots), plain.settle(arrivals, slots)
+        assert np.array_equal(fast, slow)
+        for field in GEOMETRY_FIELDS:
+            assert np.array_equal(getattr(compiled, field), getattr(plain, field)), field
+        accepted += int(slow.sum())
+        refused += int((arrivals & ~slow).sum())
+    assert accepted > 20 and refused > 20
+
+
+def _sharing_problems():
+    """Batches of square cost matrices with free masks: continuous costs, or small integers
+    (ties everywhere, the certificates' edge)."""
+
+    def build(batch, size, integers):
+        elements = (
+            st.integers(0, 3).map(float)
+            if integers
+            else st.floats(0, 10, allow_nan=False, allow_infinity=False)
+        )
+        return st.tuples(
+            npst.arrays(np.float64, (batch, size, size), elements=elements),
+            npst.arrays(bool, (batch, size)),
+        )
+
+    return st.tuples(st.integers(1, 4), st.integers(1, 7), st.booleans()).flatmap(
+        lambda shape: build(*shape)
+    )
+
+
+@settings(max_examples=200, deadline=None)
+@given(problem=_sharing_problems())
+def test_compiled_sharing_certificate_is_sharing_is_optimal(problem):
+    costs, free = problem
+    worlds = np.ones(len(costs), dtype=bool)
+    uncertified = kernels.uncertified_sharings(
+        np.ascontiguousarray(costs),
+        free,
+        worlds,
+        SHARING_MARGIN,
+        SHARING_ROUNDS,
+        SHARING_CERTIFICATE_MAX_MODULES,
+    )
+    expected = free.any(axis=-1) & ~sharing_is_optimal(costs, free)
+    assert np.array_equal(uncertified, expected)
+
+
+def test_compiled_rasters_and_congruence_search_are_the_plain_ones():
+    """Rasters of random and lattice shapes (the lattice's cells tie between slots), then
+    congruence searches side by side with and without a budget: every result the same."""
+    rng = np.random.default_rng(1)
+    shapes = [random_configuration(n, rng).positions for n in (3, 12, 24, 48)]
+    shapes += [library.shape(name).positions for name in sorted(library.SHAPES)]
+    shapes += [slots + rng.uniform(-3, 3, 2) for slots in shapes]
+    for slots in shapes:
+        fast = metrics._SlotRaster(slots, 1.75, compiled=True)
+        slow = metrics._SlotRaster(slots, 1.75)
+        assert np.array_equal(fast.cell_nearest, slow.cell_nearest)
+        assert np.array_equal(fast.cell_lower, slow.cell_lower)
+    for num_modules, budget in ((12, 64), (12, None), (20, 40)):
+        pairs = [library.random_pair(num_modules, rng) for _ in range(5)]
+        metrics._RASTER_CACHE.clear()
+        fast = metrics.congruence_many(pairs, max_refinements=budget, compiled=True)
+        metrics._RASTER_CACHE.clear()
+        slow = metrics.congruence_many(pairs, max_refinements=budget)
+        for a, b in zip(fast, slow, strict=True):
+            assert (a.congruence, a.topological_congruence, a.exact) == (
+                b.congruence,
+                b.topological_congruence,
+                b.exact,
+            )
+            assert np.array_equal(a.rotation, b.rotation)
+            assert np.array_equal(a.translation, b.translation)
+            assert np.array_equal(a.assignment, b.assignment)
+
+
+def _same(fast, slow, where):
+    if isinstance(fast, dict):
+        assert fast.keys() == slow.keys(), where
+        for key in fast:
+            if key != "world_episode_id":  # drawn from the OS's entropy on purpose
+                _same(fast[key], slow[key], f"{where}/{key}")
+    elif isinstance(fast, tuple):
+        for k, (a, b) in enumerate(zip(fast, slow, strict=True)):
+            _same(a, b, f"{where}[{k}]")
+    else:
+        assert np.array_equal(np.asarray(fast), np.asarray(slow), equal_nan=True), where
+
+
+@pytest.mark.parametrize(
+    "kwargs", [{"pair": "random", "max_steps": 40}, {"num_modules": 9, "max_steps": 30}]
+)
+def test_compiled_vector_env_is_the_numpy_vector_env(kwargs):
+    """Everything a step returns (observations, rewards, ends, infos with the episode
+    metrics), the slot assignment and the positions, over several episodes."""
+    envs = [
+        freeform_reconfig.vector_env(num_worlds=5, compiled=compiled, **kwargs)
+        for compiled in (True, False)
+    ]
+    outputs = [env.reset(seed=3) for env in envs]
+    _same(*outputs, "reset")
+    rng = np.random.default_rng(0)
+    for step in range(100):
+        actions = rng.uniform(-1, 1, (envs[0].num_envs, 3)).astype(np.float32)
+        fast, slow = (
+            env.step(actions) + (env._assignment.copy(), env.world.positions.copy())
+            for env in envs
+        )
+        _same(fast, slow, f"step {step}")
+
