@@ -529,3 +529,24 @@ def settle_worlds(positions, offsets, distances, adjacency, arrivals, slots, set
                 distance = np.sqrt(dx * dx + dy * dy)
                 distances[b, m, j] = distances[b, j, m] = distance
                 adjacency[b, m, j] = adjacency[b, j, m] = distance <= BOND_DISTANCE
+
+
+@_compile
+def slot_geometry(positions, slots, adjacency, target_adjacency, offsets, distances, shares):
+    """Each module's offset to its slot (``slots - positions``), its distance, and the share
+    of its target bonds that hold (1 with none), as the vector env's ``_refresh_geometry``
+    and :func:`freeform_reconfig.rewards.target_bond_share` compute them."""
+    num_worlds, n = distances.shape
+    for b in range(num_worlds):
+        for i in range(n):
+            dx = slots[b, i, 0] - positions[b, i, 0]
+            dy = slots[b, i, 1] - positions[b, i, 1]
+            offsets[b, i, 0], offsets[b, i, 1] = dx, dy
+            distances[b, i] = np.sqrt(dx * dx + dy * dy)
+            wanted = held = 0
+            for j in range(n):
+                if target_adjacency[b, i, j]:
+                    wanted += 1
+                    if adjacency[b, i, j]:
+                        held += 1
+            shares[b, i] = held / wanted if wanted > 0 else 1.0

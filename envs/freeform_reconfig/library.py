@@ -9,9 +9,20 @@ curricula and benchmarks have rungs; ``PAIR_DIFFICULTY`` records the order.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from .configuration import CONTACT_DISTANCE, MIN_CENTRE_DISTANCE, Configuration
+from .configuration import (
+    CONTACT_DISTANCE,
+    MAX_COORDINATE,
+    MIN_CENTRE_DISTANCE,
+    Configuration,
+    bond_matrix,
+    bonds_of,
+)
+
+FULL_TURN = 2 * np.pi
 
 ROW_HEIGHT = np.sqrt(3) / 2  # vertical spacing of hexagonally packed rows of touching disks
 
@@ -146,18 +157,32 @@ def random_configuration(num_modules: int, rng: np.random.Generator) -> Configur
     """
     if num_modules < 1:
         raise ValueError(f"num_modules must be >= 1, got {num_modules}")
-    positions = np.zeros((num_modules, 2))
-    placed = 1
-    while placed < num_modules:
-        anchor = positions[rng.integers(placed)]
-        angle = rng.uniform(0, 2 * np.pi)
-        candidate = anchor + CONTACT_DISTANCE * np.array([np.cos(angle), np.sin(angle)])
-        gaps = np.linalg.norm(positions[:placed] - candidate, axis=1)
-        # a margin above the overlap limit keeps grown shapes clearly valid
-        if gaps.min() >= MIN_CENTRE_DISTANCE + 0.5 * (CONTACT_DISTANCE - MIN_CENTRE_DISTANCE):
-            positions[placed] = candidate
-            placed += 1
-    return Configuration.from_positions(positions, source="random configuration")
+    # a margin above the overlap limit keeps grown shapes clearly valid
+    closest = MIN_CENTRE_DISTANCE + 0.5 * (CONTACT_DISTANCE - MIN_CENTRE_DISTANCE)
+    # Python floats, not small arrays: some 26 draws make a shape of 12, and numpy's cost per
+    # call on arrays of a few rows was most of a reset of the vector env. The same draws
+    # (``2 pi * random()`` is ``uniform(0, 2 pi)``'s arithmetic on the same double) and the
+    # same arithmetic (numpy's cos and sin, each gap the root of x * x + y * y), so the same
+    # shapes bit for bit (tests/freeform_reconfig/test_kernels.py pins them).
+    xs, ys = [0.0], [0.0]
+    while len(xs) < num_modules:
+        anchor = int(rng.integers(len(xs)))
+        angle = FULL_TURN * rng.random()
+        x = xs[anchor] + float(CONTACT_DISTANCE * np.cos(angle))
+        y = ys[anchor] + float(CONTACT_DISTANCE * np.sin(angle))
+        if all(
+            math.sqrt((px - x) * (px - x) + (py - y) * (py - y)) >= closest
+            for px, py in zip(xs, ys)
+        ):
+            xs.append(x)
+            ys.append(y)
+    positions = np.stack([np.array(xs), np.array(ys)], axis=-1)
+    if num_modules > MAX_COORDINATE:  # beyond this, a shape may reach past the limit
+        return Configuration.from_positions(positions, source="random configuration")
+    # valid by construction (validating was a third of the time): every module touches its
+    # anchor and keeps ``closest`` from the others, and a shape of N modules lies within N
+    # diameters of the origin
+    return Configuration(positions=positions, bonds=bonds_of(bond_matrix(positions)))
 
 
 def random_pair(num_modules: int, rng: np.random.Generator) -> tuple[Configuration, Configuration]:

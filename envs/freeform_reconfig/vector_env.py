@@ -309,6 +309,20 @@ class FreeformReconfigVectorEnv(VectorEnv):
         )
 
     def _refresh_geometry(self) -> None:
+        if self.compiled:
+            shape = self._module_slots.shape[:-1]
+            self._slot_offsets, self._slot_distance = np.empty((*shape, 2)), np.empty(shape)
+            self._bond_share = np.empty(shape)
+            kernels.slot_geometry(
+                self.world.positions,
+                self._module_slots,
+                self.world.adjacency,
+                self.world.target_adjacency,
+                self._slot_offsets,
+                self._slot_distance,
+                self._bond_share,
+            )
+            return
         self._slot_offsets = offsets = self._module_slots - self.world.positions
         # np.linalg.norm(offsets, axis=-1): the same sum and root, without its wrapper
         self._slot_distance = np.sqrt(

@@ -2,6 +2,8 @@
 replace, step by step and bit for bit: the batched world's step and settling, the slot-sharing
 certificate, the congruence search's rasters and slot look-ups, and the whole vector env."""
 
+import hashlib
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -177,3 +179,19 @@ def test_compiled_vector_env_is_the_numpy_vector_env(kwargs):
         )
         _same(fast, slow, f"step {step}")
 
+
+
+# sha256 of random_configuration(n, default_rng(seed)).positions for n in (12, 24), seeds 0-7,
+# by the implementation before its loop moved to Python floats (commit 816d1bd)
+RANDOM_SHAPES_DIGEST = "1f64579d341085cf3171d954ae6bb9bbdf51256dcc85ad5c8c9e9f7eb420bf7e"
+
+
+def test_random_configurations_are_the_shapes_they_always_were():
+    digest = hashlib.sha256()
+    for num_modules in (12, 24):
+        for seed in range(8):
+            shape = random_configuration(num_modules, np.random.default_rng(seed))
+            digest.update(shape.positions.tobytes())
+            assert shape == library.Configuration.from_positions(shape.positions)  # valid
+            assert shape.bonds == library.Configuration.from_positions(shape.positions).bonds
+    assert digest.hexdigest() == RANDOM_SHAPES_DIGEST
