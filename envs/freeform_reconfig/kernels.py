@@ -550,3 +550,73 @@ def slot_geometry(positions, slots, adjacency, target_adjacency, offsets, distan
                     if adjacency[b, i, j]:
                         held += 1
             shares[b, i] = held / wanted if wanted > 0 else 1.0
+
+
+# numpy sums a contiguous row of up to this many entries with eight accumulators; beyond, it
+# halves the row first (the kernels leave longer rows to numpy: the congruence of more than
+# 128 modules keeps the numpy fit)
+PAIRWISE_BLOCK = 128
+
+
+@_compile
+def _pairwise_sum(values, count):
+    """numpy's sum of a contiguous row of at most ``PAIRWISE_BLOCK`` entries
+    (``np.add.reduce``): eight accumulators, the rest one by one, the reduction started from
+    0.0 (so that -0.0 sums to +0.0, as numpy's does)."""
+    if count < 8:
+        total = 0.0
+        for i in range(count):
+            total += values[i]
+        return 0.0 + total
+    r0, r1, r2, r3 = values[0], values[1], values[2], values[3]
+    r4, r5, r6, r7 = values[4], values[5], values[6], values[7]
+    i = 8
+    while i < count - count % 8:
+        r0 += values[i]
+        r1 += values[i + 1]
+        r2 += values[i + 2]
+        r3 += values[i + 3]
+        r4 += values[i + 4]
+        r5 += values[i + 5]
+        r6 += values[i + 6]
+        r7 += values[i + 7]
+        i += 8
+    total = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < count:
+        total += values[i]
+        i += 1
+    return 0.0 + total
+
+
+@_compile
+def fit_moments(weights, source, points, point_row, epsilon, means, products):
+    """The sums of a weighted rigid fit, per row h, as ``metrics._fit`` computes them with
+    numpy: ``means[h]`` = (source mean x, y, destination mean x, y), ``products[h]`` = (dot,
+    cross) of the centred pairs. ``points[point_row[h]]``: row h's modules (N, 2), N at most
+    ``PAIRWISE_BLOCK``; the weighted means sum the modules in order, as numpy's einsum, the
+    rest as its add.reduce."""
+    num_rows, n = weights.shape
+    terms = np.empty(n)
+    for h in range(num_rows):
+        p = point_row[h]
+        for i in range(n):
+            terms[i] = weights[h, i]
+        total = max(_pairwise_sum(terms, n), epsilon)
+        sx = sy = dx = dy = 0.0
+        for i in range(n):
+            sx += weights[h, i] * source[h, i, 0]
+            sy += weights[h, i] * source[h, i, 1]
+            dx += weights[h, i] * points[p, i, 0]
+            dy += weights[h, i] * points[p, i, 1]
+        sx, sy, dx, dy = sx / total, sy / total, dx / total, dy / total
+        means[h, 0], means[h, 1], means[h, 2], means[h, 3] = sx, sy, dx, dy
+        for i in range(n):
+            a0, a1 = source[h, i, 0] - sx, source[h, i, 1] - sy
+            b0, b1 = points[p, i, 0] - dx, points[p, i, 1] - dy
+            terms[i] = weights[h, i] * ((0.0 + a0 * b0) + a1 * b1)
+        products[h, 0] = _pairwise_sum(terms, n)
+        for i in range(n):
+            a0, a1 = source[h, i, 0] - sx, source[h, i, 1] - sy
+            b0, b1 = points[p, i, 0] - dx, points[p, i, 1] - dy
+            terms[i] = weights[h, i] * (a0 * b1 - a1 * b0)
+        products[h, 1] = _pairwise_sum(terms, n)

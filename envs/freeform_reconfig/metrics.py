@@ -622,6 +622,7 @@ class _BatchRows:
 
     def __init__(self, batch: _SearchBatch, world: np.ndarray):
         self.batch, self.world = batch, world
+        self.compiled = batch.compiled
         self.tolerance, self.n = batch.tolerance, batch.n
         self.motion_points = batch.points[world]  # (H, N, 2)
         self._origin = batch.origins[world][:, None, :]
@@ -758,20 +759,35 @@ def _fit(rows, weights, nearest, rotations, translations, source=None):
     ``source``: slots[nearest] when the caller has it already."""
     points = rows.motion_points  # (1 or H, N, 2)
     enough = _sum((weights > 0), 1) >= 2
-    total = np.maximum(_sum(weights, 1, keepdims=True), EPSILON)
     if source is None:
         source = rows.source(nearest)
-    # the weighted means: einsum's sums run over the modules in order, as the reduction of
-    # the weighted products along axis 1 does (the same values, without the products array)
-    source_mean = np.einsum("hn,hnk->hk", weights, source) / total
-    if len(points) == 1:
-        destination_mean = np.einsum("hn,nk->hk", weights, points[0]) / total
+    if getattr(rows, "compiled", False) and weights.shape[1] <= kernels.PAIRWISE_BLOCK:
+        means, products = np.empty((len(weights), 4)), np.empty((len(weights), 2))
+        point_row = np.arange(len(weights)) if len(points) > 1 else np.zeros(len(weights), int)
+        kernels.fit_moments(
+            np.ascontiguousarray(weights),
+            np.ascontiguousarray(source),
+            points,
+            point_row,
+            EPSILON,
+            means,
+            products,
+        )
+        source_mean, destination_mean = means[:, :2], means[:, 2:]
+        dot, cross = products[:, 0], products[:, 1]
     else:
-        destination_mean = np.einsum("hn,hnk->hk", weights, points) / total
-    src = source - source_mean[:, None]
-    dst = points - destination_mean[:, None]
-    dot = _sum(weights * _sum(src * dst, 2), 1)
-    cross = _sum(weights * (src[..., 0] * dst[..., 1] - src[..., 1] * dst[..., 0]), 1)
+        total = np.maximum(_sum(weights, 1, keepdims=True), EPSILON)
+        # the weighted means: einsum's sums run over the modules in order, as the reduction
+        # of the weighted products along axis 1 does (the same values, without the products)
+        source_mean = np.einsum("hn,hnk->hk", weights, source) / total
+        if len(points) == 1:
+            destination_mean = np.einsum("hn,nk->hk", weights, points[0]) / total
+        else:
+            destination_mean = np.einsum("hn,hnk->hk", weights, points) / total
+        src = source - source_mean[:, None]
+        dst = points - destination_mean[:, None]
+        dot = _sum(weights * _sum(src * dst, 2), 1)
+        cross = _sum(weights * (src[..., 0] * dst[..., 1] - src[..., 1] * dst[..., 0]), 1)
     fitted = _rotations(np.arctan2(cross, dot))
     fitted_t = destination_mean - np.einsum("hij,hj->hi", fitted, source_mean)
     if enough.all():
