@@ -79,6 +79,10 @@ def measure_vector_env(num_modules: int, num_worlds: int, seconds: float, seed: 
     env.reset(seed=seed)
     env.action_space.seed(seed)
     actions = [env.action_space.sample() for _ in range(ACTION_BANK // 8)]
+    # one whole episode untimed, its end and the autoreset included: every path has run once
+    # (numba loads its compiled kernels from the cache on first use), on both trees alike
+    for k in range(env.reference.max_steps + 1):
+        env.step(actions[k % len(actions)])
     calls = 0
     start, cpu_start = time.perf_counter(), time.process_time()
     while time.perf_counter() - start < seconds:
