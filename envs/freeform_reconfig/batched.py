@@ -25,13 +25,19 @@ so only the pairs whose centres start within ``PENETRATION_DISTANCE`` plus twice
 arc of the step can touch (a handful per mover instead of N; ``prune_pairs`` off tests every
 pair, the plain path the tests compare it with).
 
-Where the time goes (N = 12, B = 32, random actions; CPU shares of a world step of 1.4 ms for
-the 32 worlds, measured in the vector env): the substeps 58% (judging the contacts'
-culprits 16%, stops and landings 16%, the contact test 7%, the candidate pairs 3%, the
-rest moving the arrays of movers), loops 12% and breaks 11% (their connectivity closures
-where no triangle settles them), the modules' new geometry 8%, pivots 8%. Before (8734e36,
-2.5 ms): the substeps 72%, a third of it pymunk (positions written, the space stepped, its
-arbiters read and mapped back) and a grid per world for the landing checks.
+Where the time goes (N = 12, B = 32, random actions in the vector env; CPU time per vector
+step, measured on the project's shared 2-core machine at a load of 6-12, so read the shares
+and ratios rather than the absolute figures). The step runs by the compiled kernels of
+:mod:`freeform_reconfig.kernels` (``compiled=True``, the default): 0.28 ms for the 32 worlds,
+of which the arcs' substep goals (numpy's trigonometry, kept in numpy so that the places are
+``World``'s bit for bit) some 35%, the substeps, the movers' geometry, breaks and loops
+(:func:`kernels.roll_worlds`, one loop per world) 20%, the pivots 10%, the rest the calls
+and arrays around them. Settling arrivals (:func:`kernels.settle_worlds`) costs 0.06 ms. The
+numpy path (``compiled=False``, kept as the kernels' reference, and the tests hold the two to
+each other bit for bit) takes 2.1 ms for the same step and 0.54 ms for settling: about a
+hundred numpy calls per substep on arrays of a few dozen entries (the contacts' culprits,
+stops and landings, the candidate pairs), then the connectivity closures of loops and breaks.
+Before that (8734e36, 2.5 ms in a quieter hour), a third of the substeps was pymunk.
 
 Cheaper than ``World`` where it can be, with the same outcome bit for bit (the tests hold each
 shortcut to the plain computation): the pairwise geometry is recomputed only in the rows and

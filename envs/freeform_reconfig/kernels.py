@@ -15,8 +15,19 @@ trigonometry of the rolling arcs (``arctan2``, ``hypot``, ``cos``, ``sin``) is n
 and the C library may differ there in the last bit, so the arcs' substep goals are computed by
 numpy, as ``World`` computes them, and handed to :func:`roll_worlds`.
 
+Each kernel's numpy twin, for the record of what it replaces: :func:`choose_pivots` and
+:func:`roll_worlds` ``BatchedWorld.choose_pivots``/``_roll``/``_update_modules``/
+``_count_breaks``/``_count_loops``; :func:`settle_worlds` ``BatchedWorld.settle``;
+:func:`slot_costs` and :func:`uncertified_sharings` the vector env's distances and
+:func:`freeform_reconfig.env.sharing_is_optimal`; :func:`slot_geometry` the vector env's
+``_refresh_geometry``; :func:`raster_nearest` the k-d tree query of
+``metrics._SlotRaster``; :func:`nearest_slots` ``metrics._inverse_apply`` then
+``_BatchRows.nearest``; :func:`fit_moments` the sums of ``metrics._fit``.
+
 ``cache=True``: the compiled code is kept beside this file (``__pycache__``), so only the first
-process after a change pays the compilation (a few seconds for all kernels).
+process after a change of this file pays the compilation (all kernels: some 10 s on an idle
+core of the project's machine, 20 s under load); later processes load it in a fraction of a
+second. ``nogil``: nothing here needs the interpreter.
 """
 
 from __future__ import annotations

@@ -24,20 +24,24 @@ rewards, conflicts, termination, the episode metrics. The worlds are stepped tog
 :class:`freeform_reconfig.batched.BatchedWorld`; world b follows exactly what
 ``parallel_env(**env_kwargs)`` does with the same seed and actions (the tests compare them).
 
-Where the time goes (measured with random actions on ``pair="random"``, N = 12, B = 32: CPU
-time of one process, shares of a vector step of 4.5 ms, i.e. ~7k world-steps/s on the
-project's shared 2-core machine at a load of 4-6; ``benchmarks/env_throughput.py`` times it
-beside the parallel env): the batched world's step 31% (its substeps 18%, of which the
-collision judgement 5%, the stops and landings 5%, the contact test 2%; loops and breaks 7%,
-pivots 2.5%, the moved modules' geometry 2.5%), re-sharing the free slots 19% (the
-optimality certificate some 11%, the solver for the few worlds it cannot certify 2%), the
-episode metrics 19% (the congruence search at the episode ends: the 32 worlds, which end on
-the same step, are scored side by side by ``metrics.congruence_many``), resets 8% (random
-pairs and target placement), settling arrivals 8%, observations 7%, the rest (rewards, mean
-fields, infos, action checks, slot distances) 9%. Before (commit 8734e36, 7.05 ms a vector
-step): the world's step 35% (its substeps 25%: a shared pymunk space written, stepped and
-read in every substep), the metrics 27% (one congruence search after the other),
-re-sharing 13%, observations 6.5%, settling 6.4%, resets 5%.
+Where the time goes (random actions on ``pair="random"``, N = 12, B = 32, episodes of 200
+steps: CPU time of one process per vector step, on the project's shared 2-core machine at a
+load of 6-12, where ``benchmarks/env_throughput.py`` times it beside the parallel env). With
+the compiled kernels of :mod:`freeform_reconfig.kernels` (``compiled=True``, the default;
+``compiled=False`` is the plain numpy path that the tests hold them to, bit for bit): 3.1 ms
+a vector step (10k world-steps per CPU second at that load), of which the episode metrics
+25% (the congruence search of the 32 worlds that end together, once per 200 steps: some
+150 ms then, side by side in ``metrics.congruence_many``, its slot look-ups, rasters and fit
+sums compiled, its hypotheses, rotations and ICP bookkeeping still numpy), re-sharing the
+free slots 14% (the certificate is a kernel; the solver for the two or three worlds a step
+that it cannot certify, and the bookkeeping of changed assignments), observations 14%
+(:func:`freeform_reconfig.observations.observe`), resets 13% (random pairs 5%, the target
+placement ``env._place_target`` 6%), the world's step 9%, infos and their neighbour lists
+7%, action checks 4%, slot geometry, rewards, mean fields and settling the rest. The plain
+path in the same conditions: 7.1 ms (the world's step 29%, re-sharing 20%, the metrics 19%,
+settling 7.5%, observations 7%, resets 6%). So the remaining cost is the end of an episode
+(congruence and the new pairs, together some 40% of the time) and observations, which are
+no longer small-array overhead of the world.
 
 Infos (a gymnasium vector info dict: arrays with a leading slot axis, with ``_key`` masks):
 ``mean_field_reward``, ``global_reward`` (floats), ``module_index`` (int: i of slot b*N+i),
