@@ -631,3 +631,23 @@ def fit_moments(weights, source, points, point_row, epsilon, means, products):
             b0, b1 = points[p, i, 0] - dx, points[p, i, 1] - dy
             terms[i] = weights[h, i] * (a0 * b1 - a1 * b0)
         products[h, 1] = _pairwise_sum(terms, n)
+
+
+@_compile
+def neighbour_ids(adjacency, distances, radius, ids):
+    """Each module's neighbours (bonded, or within ``radius``) as world-local ids, ascending,
+    in row b * N + i of ``ids`` (B * N, N), padded with -1; returns the largest count, the
+    width that :func:`freeform_reconfig.vector_env.padded_neighbour_ids` gives its rows."""
+    num_worlds, n = adjacency.shape[0], adjacency.shape[1]
+    widest = 0
+    for b in range(num_worlds):
+        for i in range(n):
+            row, count = b * n + i, 0
+            for j in range(n):
+                if adjacency[b, i, j] or distances[b, i, j] <= radius:
+                    ids[row, count] = j
+                    count += 1
+            for j in range(count, n):
+                ids[row, j] = -1
+            widest = max(widest, count)
+    return widest

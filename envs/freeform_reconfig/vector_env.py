@@ -296,7 +296,10 @@ class FreeformReconfigVectorEnv(VectorEnv):
             )
         np.clip(commands, -1.0, 1.0, out=commands)
         velocities = commands[:, :2]
-        norms = np.linalg.norm(velocities, axis=1, keepdims=True)
+        # np.linalg.norm(velocities, axis=1, keepdims=True): the same sum and root, without
+        # its wrapper
+        x, y = velocities[:, 0], velocities[:, 1]
+        norms = np.sqrt(x * x + y * y)[:, None]
         np.divide(velocities, np.maximum(norms, 1.0), out=velocities)
         return commands.reshape(self.num_worlds, self.num_modules, ACTION_SIZE)
 
@@ -456,6 +459,17 @@ class FreeformReconfigVectorEnv(VectorEnv):
         world = self.world
         return world.adjacency | (world.distances <= self.reference.neighbour_radius)
 
+    def _neighbour_ids(self) -> np.ndarray:
+        """(slots, K): :func:`padded_neighbour_ids` of :meth:`_neighbours`."""
+        if not self.compiled:
+            return padded_neighbour_ids(self._neighbours().reshape(self.num_envs, -1))
+        world = self.world
+        ids = np.empty((self.num_envs, self.num_modules), dtype=np.int64)
+        widest = kernels.neighbour_ids(
+            world.adjacency, world.distances, float(self.reference.neighbour_radius), ids
+        )
+        return np.ascontiguousarray(ids[:, :widest])
+
     def _infos(self, ending: np.ndarray, metrics: dict | None = None) -> dict:
         slots = np.ones(self.num_envs, dtype=bool)
         infos = {
@@ -463,7 +477,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
             f"_{keys.MODULE_INDEX}": slots,
             keys.DONE: self._done.reshape(-1).copy(),
             f"_{keys.DONE}": slots,
-            keys.NEIGHBOURS: padded_neighbour_ids(self._neighbours().reshape(self.num_envs, -1)),
+            keys.NEIGHBOURS: self._neighbour_ids(),
             f"_{keys.NEIGHBOURS}": slots,
             keys.WORLD_EPISODE_ID: np.repeat(self._world_episode_ids, self.num_modules),
             f"_{keys.WORLD_EPISODE_ID}": slots,
