@@ -12,7 +12,8 @@ episode, at its end.
 Runs on one core (affinity pinned where the OS allows). Prints a table and writes JSON
 (default ``benchmarks/results/env_throughput.json``). The vector env is timed by the wall clock
 and by the process's CPU time (on a loaded machine the CPU time is the fairer figure: it leaves
-out the time other jobs held the core).
+out the time other jobs held the core); so is the parallel env, and the vector env's ratio to it
+is given both ways.
 
 ``--baseline DIR`` times the vector env of another source tree as well, for a before/after
 ratio measured side by side: DIR is a checkout of the repository (for an older commit,
@@ -59,7 +60,7 @@ def measure_env(num_modules: int, seconds: float, seed: int = 0) -> dict:
         for _ in range(ACTION_BANK)
     ]
     steps = resets = 0
-    start = time.perf_counter()
+    start, cpu_start = time.perf_counter(), time.process_time()
     while time.perf_counter() - start < seconds:
         for _ in range(100):
             if not env.agents:
@@ -68,7 +69,12 @@ def measure_env(num_modules: int, seconds: float, seed: int = 0) -> dict:
             env.step(actions[steps % ACTION_BANK])
             steps += 1
     elapsed = time.perf_counter() - start
-    return {"steps": steps, "resets": resets, "seconds": elapsed}
+    return {
+        "steps": steps,
+        "resets": resets,
+        "seconds": elapsed,
+        "cpu_seconds": time.process_time() - cpu_start,
+    }
 
 
 def measure_vector_env(num_modules: int, num_worlds: int, seconds: float, seed: int = 0) -> dict:
@@ -260,6 +266,10 @@ def measure_sizes(sizes, slots: int, seconds: float) -> tuple[list[dict], list[d
                 "agent_steps_per_s": n * world_steps_per_s,
                 "us_per_agent_step": 1e6 / (n * world_steps_per_s),
                 "vs_parallel_env": world_steps_per_s / (env["steps"] / env["seconds"]),
+                # the same ratio per CPU second of each: on a loaded machine the wall-clock
+                # ratio swings with the load of the two moments, this one much less
+                "vs_parallel_env_cpu": (vector["world_steps"] / vector["cpu_seconds"])
+                / (env["steps"] / env["cpu_seconds"]),
             }
         )
         us_per_step = 1e6 * env["seconds"] / env["steps"]
@@ -299,13 +309,15 @@ def print_size_tables(rows: list[dict], vector_rows: list[dict]) -> None:
         )
     print(
         f"\n{'N':>4} {'worlds':>7} {'vector world-steps/s':>21} {'agent-steps/s':>14} "
-        f"{'us/agent-step':>14} {'x parallel env':>15} {'cost vs N0':>11}"
+        f"{'us/agent-step':>14} {'x parallel env':>15} {'cpu world-steps/s':>18} "
+        f"{'x parallel (cpu)':>17} {'cost vs N0':>11}"
     )
     for r in vector_rows:
         print(
             f"{r['num_modules']:>4} {r['num_worlds']:>7} {r['world_steps_per_s']:>21.0f} "
             f"{r['agent_steps_per_s']:>14.0f} {r['us_per_agent_step']:>14.2f} "
-            f"{r['vs_parallel_env']:>15.1f} {r['agent_step_cost_vs_first']:>11.2f}"
+            f"{r['vs_parallel_env']:>15.1f} {r['world_steps_per_s_cpu']:>18.0f} "
+            f"{r['vs_parallel_env_cpu']:>17.1f} {r['agent_step_cost_vs_first']:>11.2f}"
         )
 
 
