@@ -57,7 +57,8 @@ def choose_pivots(offsets, distances, adjacency, velocities, wants_to_move, pivo
             reachable = 0.0
             for j in range(n):
                 if adjacency[b, i, j]:
-                    t = abs((offsets[b, i, j, 1] * vx - offsets[b, i, j, 0] * vy) / distances[b, i, j])
+                    t = offsets[b, i, j, 1] * vx - offsets[b, i, j, 0] * vy
+                    t = abs(t / distances[b, i, j])
                     if t > reachable:
                         reachable = t
             movers[i] = reachable >= MIN_ROLLING_SPEED
@@ -169,9 +170,10 @@ def roll_worlds(
             for k in range(count):
                 m = movers[first_mover + k]
                 if rolling[k]:
-                    state[m, 0], state[m, 1] = goals[s, first_mover + k, 0], goals[
-                        s, first_mover + k, 1
-                    ]
+                    state[m, 0], state[m, 1] = (
+                        goals[s, first_mover + k, 0],
+                        goals[s, first_mover + k, 1],
+                    )
                 else:
                     state[m, 0], state[m, 1] = current[k, 0], current[k, 1]
             num_pairs = 0
@@ -253,9 +255,10 @@ def roll_worlds(
             still_rolling = False
             for k in range(count):
                 if rolling[k]:
-                    current[k, 0], current[k, 1] = goals[s, first_mover + k, 0], goals[
-                        s, first_mover + k, 1
-                    ]
+                    current[k, 0], current[k, 1] = (
+                        goals[s, first_mover + k, 0],
+                        goals[s, first_mover + k, 1],
+                    )
                     still_rolling = True
             if not still_rolling:
                 break

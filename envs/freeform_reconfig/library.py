@@ -172,7 +172,7 @@ def random_configuration(num_modules: int, rng: np.random.Generator) -> Configur
         y = ys[anchor] + float(CONTACT_DISTANCE * np.sin(angle))
         if all(
             math.sqrt((px - x) * (px - x) + (py - y) * (py - y)) >= closest
-            for px, py in zip(xs, ys)
+            for px, py in zip(xs, ys, strict=True)
         ):
             xs.append(x)
             ys.append(y)

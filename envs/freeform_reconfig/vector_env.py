@@ -535,7 +535,9 @@ def _short_repr(value, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def vector_env(num_worlds: int = 1, compiled: bool = True, **env_kwargs) -> FreeformReconfigVectorEnv:
+def vector_env(
+    num_worlds: int = 1, compiled: bool = True, **env_kwargs
+) -> FreeformReconfigVectorEnv:
     """B worlds, a slot per module; other arguments as :func:`freeform_reconfig.parallel_env`
     (``compiled=False``: the plain numpy path, the compiled kernels' reference)."""
     return FreeformReconfigVectorEnv(num_worlds=num_worlds, compiled=compiled, **env_kwargs)

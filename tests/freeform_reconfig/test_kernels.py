@@ -26,8 +26,9 @@ GEOMETRY_FIELDS = ("positions", "offsets", "distances", "adjacency")
 
 
 def _twin_worlds(num_worlds, num_modules, rng):
-    compiled, plain = BatchedWorld(num_worlds, num_modules), BatchedWorld(
-        num_worlds, num_modules, compiled=False
+    compiled, plain = (
+        BatchedWorld(num_worlds, num_modules),
+        BatchedWorld(num_worlds, num_modules, compiled=False),
     )
     for b in range(num_worlds):
         positions = random_configuration(num_modules, rng).positions
@@ -174,11 +175,9 @@ def test_compiled_vector_env_is_the_numpy_vector_env(kwargs):
     for step in range(100):
         actions = rng.uniform(-1, 1, (envs[0].num_envs, 3)).astype(np.float32)
         fast, slow = (
-            env.step(actions) + (env._assignment.copy(), env.world.positions.copy())
-            for env in envs
+            env.step(actions) + (env._assignment.copy(), env.world.positions.copy()) for env in envs
         )
         _same(fast, slow, f"step {step}")
-
 
 
 # sha256 of random_configuration(n, default_rng(seed)).positions for n in (12, 24), seeds 0-7,
