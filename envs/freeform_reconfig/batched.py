@@ -25,13 +25,19 @@ so only the pairs whose centres start within ``PENETRATION_DISTANCE`` plus twice
 arc of the step can touch (a handful per mover instead of N; ``prune_pairs`` off tests every
 pair, the plain path the tests compare it with).
 
-Where the time goes (N = 12, B = 32, random actions; CPU shares of a world step of 1.4 ms for
-the 32 worlds, measured in the vector env): the substeps 58% (judging the contacts'
-culprits 16%, stops and landings 16%, the contact test 7%, the candidate pairs 3%, the
-rest moving the arrays of movers), loops 12% and breaks 11% (their connectivity closures
-where no triangle settles them), the modules' new geometry 8%, pivots 8%. Before (8734e36,
-2.5 ms): the substeps 72%, a third of it pymunk (positions written, the space stepped, its
-arbiters read and mapped back) and a grid per world for the landing checks.
+Where the time goes (N = 12, B = 32, random actions in the vector env; CPU time per vector
+step, measured on the project's shared 2-core machine at a load of 6-12, so read the shares
+and ratios rather than the absolute figures). The step runs by the compiled kernels of
+:mod:`freeform_reconfig.kernels` (``compiled=True``, the default): 0.28 ms for the 32 worlds,
+of which the arcs' substep goals (numpy's trigonometry, kept in numpy so that the places are
+``World``'s bit for bit) some 35%, the substeps, the movers' geometry, breaks and loops
+(:func:`kernels.roll_worlds`, one loop per world) 20%, the pivots 10%, the rest the calls
+and arrays around them. Settling arrivals (:func:`kernels.settle_worlds`) costs 0.06 ms. The
+numpy path (``compiled=False``, kept as the kernels' reference, and the tests hold the two to
+each other bit for bit) takes 2.1 ms for the same step and 0.54 ms for settling: about a
+hundred numpy calls per substep on arrays of a few dozen entries (the contacts' culprits,
+stops and landings, the candidate pairs), then the connectivity closures of loops and breaks.
+Before that (8734e36, 2.5 ms in a quieter hour), a third of the substeps was pymunk.
 
 Cheaper than ``World`` where it can be, with the same outcome bit for bit (the tests hold each
 shortcut to the plain computation): the pairwise geometry is recomputed only in the rows and
@@ -51,6 +57,7 @@ import pymunk.batch
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
+from . import kernels
 from .configuration import BOND_DISTANCE, MODULE_RADIUS
 from .world import (
     COLLISION_MARGIN,
@@ -160,8 +167,11 @@ def _geometry(positions: np.ndarray):
 class BatchedWorld:
     """Positions (B, N, 2) of B worlds of N modules, their bond graphs, one pymunk space."""
 
-    def __init__(self, num_worlds: int, num_modules: int):
+    def __init__(self, num_worlds: int, num_modules: int, compiled: bool = True):
+        """``compiled``: step with the compiled kernels of :mod:`freeform_reconfig.kernels`
+        (the default), else with the plain numpy path that the tests hold them to."""
         self.num_worlds, self.num_modules = num_worlds, num_modules
+        self.compiled = compiled
         self.positions = np.zeros((num_worlds, num_modules, 2))
         self.target_adjacency = np.zeros((num_worlds, num_modules, num_modules), dtype=bool)
         self._row_starts = num_modules * np.arange(num_worlds * num_modules)  # of (B, N, N)
@@ -284,6 +294,8 @@ class BatchedWorld:
 
     def step(self, velocities: np.ndarray, wants_to_move: np.ndarray) -> BatchedStepOutcome:
         """Roll every module that wants to move and has a pivot, in all worlds at once."""
+        if self.compiled:
+            return self._compiled_step(velocities, wants_to_move)
         shape = (self.num_worlds, self.num_modules)
         pivots, speeds = self.choose_pivots(velocities, wants_to_move)
         worlds, movers = np.nonzero(pivots >= 0)
@@ -306,16 +318,62 @@ class BatchedWorld:
         pivots[~moving] = -1
         return BatchedStepOutcome(moving, pivots, collisions, loops, breaks, contacts)
 
-    def _roll(self, worlds, movers, pivots, speeds, collisions, contacts) -> None:
-        """Roll the movers (flat lists of (world, module)) in SUBSTEPS, stopping colliders."""
-        n = self.num_modules
+    def _compiled_step(self, velocities, wants_to_move) -> BatchedStepOutcome:
+        """:meth:`step` by the kernels: the pivots, the arcs' goals (numpy: see the kernels'
+        docstring on trigonometry), then the substeps, the geometry and the conflicts."""
+        shape = (self.num_worlds, self.num_modules)
+        pivots, speeds = np.empty(shape, dtype=np.int64), np.empty(shape)
+        kernels.choose_pivots(
+            self.offsets,
+            self.distances,
+            self.adjacency,
+            np.ascontiguousarray(velocities, dtype=np.float64),
+            np.ascontiguousarray(wants_to_move, dtype=bool),
+            pivots,
+            speeds,
+        )
+        worlds, movers = np.nonzero(pivots >= 0)
+        moving = np.zeros(shape, dtype=bool)
+        collisions = np.zeros(shape, dtype=np.int64)
+        loops, breaks = np.zeros(shape, dtype=np.int64), np.zeros(shape, dtype=np.int64)
+        contacts = np.zeros((*shape, self.num_modules), dtype=bool)
+        if len(movers):
+            goals = self._goals(worlds, movers, pivots[worlds, movers], speeds[worlds, movers])
+            mover_starts = np.zeros(self.num_worlds + 1, dtype=np.int64)
+            np.cumsum(np.bincount(worlds, minlength=self.num_worlds), out=mover_starts[1:])
+            kernels.roll_worlds(
+                self.positions,
+                self.offsets,
+                self.distances,
+                self.adjacency,
+                self.target_adjacency,
+                mover_starts,
+                movers,
+                np.ascontiguousarray(goals),
+                pivots,
+                moving,
+                collisions,
+                loops,
+                breaks,
+                contacts,
+            )
+        return BatchedStepOutcome(moving, pivots, collisions, loops, breaks, contacts)
+
+    def _goals(self, worlds, movers, pivots, speeds) -> np.ndarray:
+        """(SUBSTEPS, M, 2): each mover's place after each substep of its arc, if unstopped
+        (the arithmetic of ``World._roll``, so the places are the same bit for bit)."""
         centres = self.positions[worlds, pivots]
         arms = self.positions[worlds, movers] - centres
         radii = np.hypot(arms[:, 0], arms[:, 1])
         angles = np.arctan2(arms[:, 1], arms[:, 0])
         turn_per_substep = speeds * MAX_STEP_DISTANCE / radii / SUBSTEPS
         thetas = angles + turn_per_substep * np.arange(1, SUBSTEPS + 1)[:, None]
-        goals = centres + radii[:, None] * np.stack([np.cos(thetas), np.sin(thetas)], axis=-1)
+        return centres + radii[:, None] * np.stack([np.cos(thetas), np.sin(thetas)], axis=-1)
+
+    def _roll(self, worlds, movers, pivots, speeds, collisions, contacts) -> None:
+        """Roll the movers (flat lists of (world, module)) in SUBSTEPS, stopping colliders."""
+        n = self.num_modules
+        goals = self._goals(worlds, movers, pivots, speeds)
         rolling = np.ones(len(movers), dtype=bool)
         current = self.positions[worlds, movers].copy()
         state = self.positions.copy()
@@ -498,6 +556,18 @@ class BatchedWorld:
         pay for the break test, on their world's bonds with just their row changed.
         Returns the (B, N) mask of modules that settled.
         """
+        if self.compiled:
+            settled = np.zeros(arrivals.shape, dtype=bool)
+            kernels.settle_worlds(
+                self.positions,
+                self.offsets,
+                self.distances,
+                self.adjacency,
+                np.ascontiguousarray(arrivals, dtype=bool),
+                np.ascontiguousarray(slots, dtype=np.float64),
+                settled,
+            )
+            return settled
         settled = np.zeros_like(arrivals)
         order = np.cumsum(arrivals, axis=-1) - 1  # rank of each arrival within its world
         for rank in range(int(arrivals.sum(axis=-1).max(initial=0))):

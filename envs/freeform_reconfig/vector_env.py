@@ -24,20 +24,24 @@ rewards, conflicts, termination, the episode metrics. The worlds are stepped tog
 :class:`freeform_reconfig.batched.BatchedWorld`; world b follows exactly what
 ``parallel_env(**env_kwargs)`` does with the same seed and actions (the tests compare them).
 
-Where the time goes (measured with random actions on ``pair="random"``, N = 12, B = 32: CPU
-time of one process, shares of a vector step of 4.5 ms, i.e. ~7k world-steps/s on the
-project's shared 2-core machine at a load of 4-6; ``benchmarks/env_throughput.py`` times it
-beside the parallel env): the batched world's step 31% (its substeps 18%, of which the
-collision judgement 5%, the stops and landings 5%, the contact test 2%; loops and breaks 7%,
-pivots 2.5%, the moved modules' geometry 2.5%), re-sharing the free slots 19% (the
-optimality certificate some 11%, the solver for the few worlds it cannot certify 2%), the
-episode metrics 19% (the congruence search at the episode ends: the 32 worlds, which end on
-the same step, are scored side by side by ``metrics.congruence_many``), resets 8% (random
-pairs and target placement), settling arrivals 8%, observations 7%, the rest (rewards, mean
-fields, infos, action checks, slot distances) 9%. Before (commit 8734e36, 7.05 ms a vector
-step): the world's step 35% (its substeps 25%: a shared pymunk space written, stepped and
-read in every substep), the metrics 27% (one congruence search after the other),
-re-sharing 13%, observations 6.5%, settling 6.4%, resets 5%.
+Where the time goes (random actions on ``pair="random"``, N = 12, B = 32, episodes of 200
+steps: CPU time of one process per vector step, on the project's shared 2-core machine at a
+load of 6-12, where ``benchmarks/env_throughput.py`` times it beside the parallel env). With
+the compiled kernels of :mod:`freeform_reconfig.kernels` (``compiled=True``, the default;
+``compiled=False`` is the plain numpy path that the tests hold them to, bit for bit): 3.1 ms
+a vector step (10k world-steps per CPU second at that load), of which the episode metrics
+25% (the congruence search of the 32 worlds that end together, once per 200 steps: some
+150 ms then, side by side in ``metrics.congruence_many``, its slot look-ups, rasters and fit
+sums compiled, its hypotheses, rotations and ICP bookkeeping still numpy), re-sharing the
+free slots 14% (the certificate is a kernel; the solver for the two or three worlds a step
+that it cannot certify, and the bookkeeping of changed assignments), observations 14%
+(:func:`freeform_reconfig.observations.observe`), resets 13% (random pairs 5%, the target
+placement ``env._place_target`` 6%), the world's step 9%, infos and their neighbour lists
+7%, action checks 4%, slot geometry, rewards, mean fields and settling the rest. The plain
+path in the same conditions: 7.1 ms (the world's step 29%, re-sharing 20%, the metrics 19%,
+settling 7.5%, observations 7%, resets 6%). So the remaining cost is the end of an episode
+(congruence and the new pairs, together some 40% of the time) and observations, which are
+no longer small-array overhead of the world.
 
 Infos (a gymnasium vector info dict: arrays with a leading slot axis, with ``_key`` masks):
 ``mean_field_reward``, ``global_reward`` (floats), ``module_index`` (int: i of slot b*N+i),
@@ -71,7 +75,7 @@ from gymnasium.vector.utils import batch_space
 from scipy.optimize import linear_sum_assignment
 
 from . import infos as keys
-from . import library
+from . import kernels, library
 from .batched import BatchedWorld
 from .configuration import Configuration, bonds_of
 from .env import (
@@ -79,6 +83,9 @@ from .env import (
     CONFLICT_KINDS,
     EPISODE_CONGRUENCE_REFINEMENTS,
     SHAPE_CHECK_TOLERANCES,
+    SHARING_CERTIFICATE_MAX_MODULES,
+    SHARING_MARGIN,
+    SHARING_ROUNDS,
     FreeformReconfigEnv,
     _place_target,
     _require_int,
@@ -104,7 +111,9 @@ WORLD_EPISODE_ID_BOUND = 2**62
 class FreeformReconfigVectorEnv(VectorEnv):
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
-    def __init__(self, num_worlds: int = 1, **env_kwargs):
+    def __init__(self, num_worlds: int = 1, compiled: bool = True, **env_kwargs):
+        """``compiled``: the hot paths by the kernels of :mod:`freeform_reconfig.kernels`
+        (the default), else by the plain numpy code that the tests hold them to."""
         _require_int("num_worlds", num_worlds, minimum=1)
         if num_worlds > MAX_WORLDS:
             raise ValueError(f"num_worlds must be at most {MAX_WORLDS}, got {num_worlds}")
@@ -120,7 +129,8 @@ class FreeformReconfigVectorEnv(VectorEnv):
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.render_mode = None
-        self.world = BatchedWorld(self.num_worlds, self.num_modules)
+        self.compiled = bool(compiled)
+        self.world = BatchedWorld(self.num_worlds, self.num_modules, compiled=self.compiled)
         self._generators = [np.random.default_rng() for _ in range(self.num_worlds)]
         # world episode ids: unseeded on purpose (see the module docstring)
         self._episode_id_generator = np.random.default_rng()
@@ -301,7 +311,10 @@ class FreeformReconfigVectorEnv(VectorEnv):
             )
         np.clip(commands, -1.0, 1.0, out=commands)
         velocities = commands[:, :2]
-        norms = np.linalg.norm(velocities, axis=1, keepdims=True)
+        # np.linalg.norm(velocities, axis=1, keepdims=True): the same sum and root, without
+        # its wrapper
+        x, y = velocities[:, 0], velocities[:, 1]
+        norms = np.sqrt(x * x + y * y)[:, None]
         np.divide(velocities, np.maximum(norms, 1.0), out=velocities)
         return commands.reshape(self.num_worlds, self.num_modules, ACTION_SIZE)
 
@@ -318,6 +331,20 @@ class FreeformReconfigVectorEnv(VectorEnv):
         )
 
     def _refresh_geometry(self) -> None:
+        if self.compiled:
+            shape = self._module_slots.shape[:-1]
+            self._slot_offsets, self._slot_distance = np.empty((*shape, 2)), np.empty(shape)
+            self._bond_share = np.empty(shape)
+            kernels.slot_geometry(
+                self.world.positions,
+                self._module_slots,
+                self.world.adjacency,
+                self.world.target_adjacency,
+                self._slot_offsets,
+                self._slot_distance,
+                self._bond_share,
+            )
+            return
         self._slot_offsets = offsets = self._module_slots - self.world.positions
         # np.linalg.norm(offsets, axis=-1): the same sum and root, without its wrapper
         self._slot_distance = np.sqrt(
@@ -346,12 +373,25 @@ class FreeformReconfigVectorEnv(VectorEnv):
         changed = np.zeros(self.num_worlds, dtype=bool)
         free = ~self._done
         held = self._slots_of_modules()
-        gaps = self.world.positions[:, :, None, :] - held[:, None, :, :]
-        distances = np.sqrt(np.einsum("bijk,bijk->bij", gaps, gaps))
         # as reassign_free_slots: the solver runs only where the certificate fails, and the
         # sharing changes only where it found another optimum
-        unsettled = worlds & free.any(axis=-1)
-        unsettled &= ~sharing_is_optimal(distances, free & unsettled[:, None])
+        if self.compiled:
+            distances = np.empty((self.num_worlds, self.num_modules, self.num_modules))
+            worlds = np.ascontiguousarray(worlds, dtype=bool)
+            kernels.slot_costs(self.world.positions, np.ascontiguousarray(held), worlds, distances)
+            unsettled = kernels.uncertified_sharings(
+                distances,
+                free,
+                worlds,
+                SHARING_MARGIN,
+                SHARING_ROUNDS,
+                SHARING_CERTIFICATE_MAX_MODULES,
+            )
+        else:
+            gaps = self.world.positions[:, :, None, :] - held[:, None, :, :]
+            distances = np.sqrt(np.einsum("bijk,bijk->bij", gaps, gaps))
+            unsettled = worlds & free.any(axis=-1)
+            unsettled &= ~sharing_is_optimal(distances, free & unsettled[:, None])
         everyone = free.all(axis=-1)
         for b in np.flatnonzero(unsettled):
             free_modules = np.flatnonzero(free[b])
@@ -395,7 +435,9 @@ class FreeformReconfigVectorEnv(VectorEnv):
             for b in ending
         ]
         # the worlds that end together are scored side by side (the same results as one by one)
-        results = congruence_many(pairs, max_refinements=EPISODE_CONGRUENCE_REFINEMENTS)
+        results = congruence_many(
+            pairs, max_refinements=EPISODE_CONGRUENCE_REFINEMENTS, compiled=self.compiled
+        )
         for b, (configuration, target), result in zip(ending, pairs, results, strict=True):
             values = episode_metrics(
                 configuration,
@@ -434,6 +476,17 @@ class FreeformReconfigVectorEnv(VectorEnv):
         world = self.world
         return world.adjacency | (world.distances <= self.reference.neighbour_radius)
 
+    def _neighbour_ids(self) -> np.ndarray:
+        """(slots, K): :func:`padded_neighbour_ids` of :meth:`_neighbours`."""
+        if not self.compiled:
+            return padded_neighbour_ids(self._neighbours().reshape(self.num_envs, -1))
+        world = self.world
+        ids = np.empty((self.num_envs, self.num_modules), dtype=np.int64)
+        widest = kernels.neighbour_ids(
+            world.adjacency, world.distances, float(self.reference.neighbour_radius), ids
+        )
+        return np.ascontiguousarray(ids[:, :widest])
+
     def _infos(self, ending: np.ndarray, metrics: dict | None = None) -> dict:
         slots = np.ones(self.num_envs, dtype=bool)
         infos = {
@@ -441,7 +494,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
             f"_{keys.MODULE_INDEX}": slots,
             keys.DONE: self._done.reshape(-1).copy(),
             f"_{keys.DONE}": slots,
-            keys.NEIGHBOURS: padded_neighbour_ids(self._neighbours().reshape(self.num_envs, -1)),
+            keys.NEIGHBOURS: self._neighbour_ids(),
             f"_{keys.NEIGHBOURS}": slots,
             keys.WORLD_EPISODE_ID: np.repeat(self._world_episode_ids, self.num_modules),
             f"_{keys.WORLD_EPISODE_ID}": slots,
@@ -499,6 +552,9 @@ def _short_repr(value, limit: int = 80) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
-def vector_env(num_worlds: int = 1, **env_kwargs) -> FreeformReconfigVectorEnv:
-    """B worlds, a slot per module; other arguments as :func:`freeform_reconfig.parallel_env`."""
-    return FreeformReconfigVectorEnv(num_worlds=num_worlds, **env_kwargs)
+def vector_env(
+    num_worlds: int = 1, compiled: bool = True, **env_kwargs
+) -> FreeformReconfigVectorEnv:
+    """B worlds, a slot per module; other arguments as :func:`freeform_reconfig.parallel_env`
+    (``compiled=False``: the plain numpy path, the compiled kernels' reference)."""
+    return FreeformReconfigVectorEnv(num_worlds=num_worlds, compiled=compiled, **env_kwargs)
