@@ -21,7 +21,9 @@ continues from its last checkpoint) and then writes, from the trial files:
   training (mean over seeds, smoothed), one line per arm and algorithm.
 
 ``--report`` writes them from the trials on disk without training. A partial run says so in
-the table's header (which trials are missing).
+the table's header (which trials are missing). ``--readme README.md`` also rewrites the
+README's ablation table (the block between its markers) from ``learning_ablation.json``;
+``tests/rllib_altruism/test_readme_figures.py`` holds the two equal.
 """
 
 from __future__ import annotations
@@ -44,6 +46,11 @@ DEFAULT_FILE = HERE / "learning_ablation.yaml"
 # The end of training: the mean of the last iterations' values (one iteration's episodes are
 # few and noisy).
 FINAL_ITERATIONS = 5
+# The README's ablation table: the block between these markers is written by --readme.
+README_BEGIN = (
+    "<!-- learning ablation table: written by benchmarks/learning_ablation.py --readme -->"
+)
+README_END = "<!-- end of learning ablation table -->"
 CURVE_PANELS = (
     ("congruence", "mean congruence"),
     ("success", "success"),
@@ -57,6 +64,9 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument("--file", type=Path, default=DEFAULT_FILE, help="the ablation's file")
     parser.add_argument("--out-dir", type=Path, default=None, help="default: the file's out_dir")
     parser.add_argument("--report", action="store_true", help="only rewrite the report")
+    parser.add_argument(
+        "--readme", type=Path, default=None, help="also rewrite this README's ablation table"
+    )
     return parser
 
 
@@ -175,6 +185,40 @@ def markdown(results: dict, summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def readme_table(document: dict) -> str:
+    """The README's table, from ``learning_ablation.json`` alone."""
+    planned, missing = len(document["planned_trials"]), len(document["missing_trials"])
+    lines = [
+        f"{planned - missing} of {planned} trials finished"
+        + (" (partial: rows average over the seeds each arm has so far)" if missing else "")
+        + f"; {document['settings']['env_steps']} world steps each; best floor per pair, "
+        f"mean over the training pairs: {document['best_floor_mean']:.3f}.",
+        "",
+        "| arm | seeds | congruence det. | congruence sampled | det. − sampled | "
+        "margin det. | margin sampled |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for label, row in document["rows"].items():
+        cells = [
+            _fmt(row.get("congruence_deterministic")),
+            _fmt(row.get("congruence_sampled")),
+            _fmt(row.get("deterministic_gap"), signed=True),
+            _fmt(row.get("margin_deterministic"), signed=True),
+            _fmt(row.get("margin_sampled"), signed=True),
+        ]
+        lines.append(f"| {label} | {len(row['seeds'])} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def write_readme_table(path: Path, document: dict) -> None:
+    text = path.read_text()
+    if README_BEGIN not in text or README_END not in text:
+        raise SystemExit(f"{path}: lacks the markers {README_BEGIN!r} ... {README_END!r}")
+    before, rest = text.split(README_BEGIN, 1)
+    _, after = rest.split(README_END, 1)
+    path.write_text(f"{before}{README_BEGIN}\n{readme_table(document)}{README_END}{after}")
+
+
 def plot(results: dict, path: Path) -> None:
     import matplotlib
 
@@ -217,19 +261,17 @@ def main(argv=None) -> int:
     results = aggregate(comparison, plan.finished, floors)
     summary = summarise(results, plan.finished)
     out = plan.out_dir
-    (out / "learning_ablation.json").write_text(
-        json.dumps(
-            {
-                "command": " ".join(["python", "benchmarks/learning_ablation.py", *sys.argv[1:]]),
-                "source": results["source"],
-                "settings": results["settings"],
-                "planned_trials": results["planned_trials"],
-                "missing_trials": results["missing_trials"],
-                **summary,
-            },
-            indent=1,
-        )
-    )
+    document = {
+        "command": " ".join(["python", "benchmarks/learning_ablation.py", *sys.argv[1:]]),
+        "source": Path(results["source"]).name,
+        "settings": results["settings"],
+        "planned_trials": results["planned_trials"],
+        "missing_trials": results["missing_trials"],
+        **summary,
+    }
+    (out / "learning_ablation.json").write_text(json.dumps(document, indent=1))
+    if args.readme is not None:
+        write_readme_table(args.readme, document)
     (out / "learning_ablation.md").write_text(markdown(results, summary))
     plot(results, out / "learning_ablation.png")
     print((out / "learning_ablation.md").read_text())

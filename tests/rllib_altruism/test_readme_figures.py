@@ -32,3 +32,14 @@ def test_the_pair_ladder_is_the_committed_floors_and_planner():
         "README's pair ladder differs from benchmarks/results/floors.json and planner.json: run "
         "`python benchmarks/floors.py --readme README.md --readme-only`"
     )
+
+
+def test_the_learning_ablation_table_is_the_committed_ablation():
+    ablation = _benchmark("learning_ablation")
+    path = ROOT / "benchmarks" / "results" / "learning_ablation" / "learning_ablation.json"
+    readme = (ROOT / "README.md").read_text()
+    block = _block(readme, ablation.README_BEGIN, ablation.README_END)
+    assert block == ablation.readme_table(json.loads(path.read_text())).strip(), (
+        "README's learning ablation table differs from learning_ablation.json: run "
+        "`python benchmarks/learning_ablation.py --report --readme README.md`"
+    )
