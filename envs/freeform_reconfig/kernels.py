@@ -89,6 +89,22 @@ def _gap(ax, ay, bx, by):
 
 
 @_compile
+def _refresh_geometry(positions, offsets, distances, adjacency, b, m):
+    """Module m's rows and columns of world b's offsets, distances and bonds, after it moved."""
+    for j in range(positions.shape[1]):
+        if j == m:
+            continue
+        dx = positions[b, j, 0] - positions[b, m, 0]
+        dy = positions[b, j, 1] - positions[b, m, 1]
+        offsets[b, m, j, 0], offsets[b, m, j, 1] = dx, dy
+        offsets[b, j, m, 0] = positions[b, m, 0] - positions[b, j, 0]
+        offsets[b, j, m, 1] = positions[b, m, 1] - positions[b, j, 1]
+        distance = np.sqrt(dx * dx + dy * dy)
+        distances[b, m, j] = distances[b, j, m] = distance
+        adjacency[b, m, j] = adjacency[b, j, m] = distance <= BOND_DISTANCE
+
+
+@_compile
 def _labels(adjacency, b, skip_u, skip_v, labels, queue):
     """Connected components of world b's bond graph (without the bond skip_u - skip_v, if
     skip_u >= 0), by breadth-first search: ``labels[i]`` is the first module of i's part."""
@@ -278,17 +294,7 @@ def roll_worlds(
             m = movers[first_mover + k]
             if not moving[b, m]:
                 continue  # unchanged: its rows hold its geometry already
-            for j in range(n):
-                if j == m:
-                    continue
-                dx = positions[b, j, 0] - positions[b, m, 0]
-                dy = positions[b, j, 1] - positions[b, m, 1]
-                offsets[b, m, j, 0], offsets[b, m, j, 1] = dx, dy
-                offsets[b, j, m, 0] = positions[b, m, 0] - positions[b, j, 0]
-                offsets[b, j, m, 1] = positions[b, m, 1] - positions[b, j, 1]
-                distance = np.sqrt(dx * dx + dy * dy)
-                distances[b, m, j] = distances[b, j, m] = distance
-                adjacency[b, m, j] = adjacency[b, j, m] = distance <= BOND_DISTANCE
+            _refresh_geometry(positions, offsets, distances, adjacency, b, m)
         # --- breaks: a mover that lost a bond whose ends now lie in different parts
         lost_any = False
         for i in range(n):
@@ -532,17 +538,7 @@ def settle_worlds(positions, offsets, distances, adjacency, arrivals, slots, set
         for m in range(n):
             if not settled[b, m]:
                 continue
-            for j in range(n):
-                if j == m:
-                    continue
-                dx = positions[b, j, 0] - positions[b, m, 0]
-                dy = positions[b, j, 1] - positions[b, m, 1]
-                offsets[b, m, j, 0], offsets[b, m, j, 1] = dx, dy
-                offsets[b, j, m, 0] = positions[b, m, 0] - positions[b, j, 0]
-                offsets[b, j, m, 1] = positions[b, m, 1] - positions[b, j, 1]
-                distance = np.sqrt(dx * dx + dy * dy)
-                distances[b, m, j] = distances[b, j, m] = distance
-                adjacency[b, m, j] = adjacency[b, j, m] = distance <= BOND_DISTANCE
+            _refresh_geometry(positions, offsets, distances, adjacency, b, m)
 
 
 @_compile
