@@ -246,13 +246,17 @@ def planner_results() -> dict | None:
 
 def write_readme_table(path: Path, result: dict) -> None:
     """Replace the block between README_BEGIN and README_END of ``path`` by the ladder."""
+    rewrite_marked_block(path, README_BEGIN, README_END, ladder_table(result, planner_results()))
+
+
+def rewrite_marked_block(path: Path, begin: str, end: str, body: str) -> None:
+    """Replace what lies between the markers ``begin`` and ``end`` of ``path`` by ``body``."""
     text = path.read_text()
-    if README_BEGIN not in text or README_END not in text:
-        raise SystemExit(f"{path}: no floors table markers ({README_BEGIN!r} ... {README_END!r})")
-    head, rest = text.split(README_BEGIN, 1)
-    _, tail = rest.split(README_END, 1)
-    table = ladder_table(result, planner_results())
-    path.write_text(f"{head}{README_BEGIN}\n{table}\n{README_END}{tail}")
+    if begin not in text or end not in text:
+        raise SystemExit(f"{path}: lacks the markers {begin!r} ... {end!r}")
+    head, rest = text.split(begin, 1)
+    _, tail = rest.split(end, 1)
+    path.write_text(f"{head}{begin}\n{body.strip()}\n{end}{tail}")
 
 
 if __name__ == "__main__":

@@ -34,6 +34,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+from floors import rewrite_marked_block  # benchmarks/floors.py, beside this script
 
 from rllib_altruism.callbacks import CONGRUENCE, SUCCESS
 from rllib_altruism.studies.comparison import runner
@@ -211,12 +212,7 @@ def readme_table(document: dict) -> str:
 
 
 def write_readme_table(path: Path, document: dict) -> None:
-    text = path.read_text()
-    if README_BEGIN not in text or README_END not in text:
-        raise SystemExit(f"{path}: lacks the markers {README_BEGIN!r} ... {README_END!r}")
-    before, rest = text.split(README_BEGIN, 1)
-    _, after = rest.split(README_END, 1)
-    path.write_text(f"{before}{README_BEGIN}\n{readme_table(document)}{README_END}{after}")
+    rewrite_marked_block(path, README_BEGIN, README_END, readme_table(document))
 
 
 def plot(results: dict, path: Path) -> None:

@@ -4,12 +4,16 @@ fails here)."""
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 ROOT = Path(__file__).parents[2]
 
 
 def _benchmark(name: str):
+    # as when run as a script: its folder first on the path (the scripts import each other)
+    if str(ROOT / "benchmarks") not in sys.path:
+        sys.path.insert(0, str(ROOT / "benchmarks"))
     spec = importlib.util.spec_from_file_location(
         f"benchmarks_{name}", ROOT / "benchmarks" / f"{name}.py"
     )
