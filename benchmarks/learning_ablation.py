@@ -29,6 +29,8 @@ README's ablation table (the block between its markers) from ``learning_ablation
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import fnmatch
 import json
 import sys
 from pathlib import Path
@@ -68,7 +70,32 @@ def _parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--readme", type=Path, default=None, help="also rewrite this README's ablation table"
     )
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        metavar="PATTERN",
+        default=None,
+        help="run only the unfinished trials whose names match one of these shell patterns "
+        "(e.g. 'AltruismPPO.gaussian_seed*'), to finish the most telling ones first; the "
+        "report still covers every finished trial",
+    )
     return parser
+
+
+def only_matching(plan: runner.Plan, patterns: list[str] | None) -> runner.Plan:
+    """The plan with only the trials to run whose names match a pattern (all with None).
+
+    Raises:
+        SystemExit: If a pattern matches no trial of the file (a typo would run nothing).
+    """
+    if patterns is None:
+        return plan
+    names = [trial.name for trial in plan.comparison.trials]
+    for pattern in patterns:
+        if not fnmatch.filter(names, pattern):
+            raise SystemExit(f"--only {pattern!r} matches no trial of {plan.comparison.source}")
+    to_run = [t for t in plan.to_run if any(fnmatch.fnmatchcase(t.name, p) for p in patterns)]
+    return dataclasses.replace(plan, to_run=to_run)
 
 
 def best_floor_per_pair(per_pair: dict) -> dict[str, float]:
@@ -248,8 +275,11 @@ def main(argv=None) -> int:
     exit_code = 0
     if not args.report:
         has_trials = (Path(out_dir) / "trials").is_dir() or (Path(out_dir) / "tune").is_dir()
-        plan = runner.plan(comparison, out_dir=str(out_dir), resume=has_trials)
+        plan = only_matching(
+            runner.plan(comparison, out_dir=str(out_dir), resume=has_trials), args.only
+        )
         print(plan.describe())
+        print("running now:", ", ".join(t.name for t in plan.to_run) or "nothing")
         exit_code = runner.run(plan)
     plan = runner.plan(comparison, out_dir=str(out_dir), resume=True)
     sets = comparison.evaluation_sets()
