@@ -38,6 +38,7 @@ from pathlib import Path
 import numpy as np
 from floors import rewrite_marked_block  # benchmarks/floors.py, beside this script
 
+from freeform_reconfig.infos import GO_REQUEST_RATE
 from rllib_altruism.callbacks import CONGRUENCE, SUCCESS
 from rllib_altruism.studies.comparison import runner
 from rllib_altruism.studies.comparison.report import aggregate, mean_curve
@@ -59,6 +60,7 @@ CURVE_PANELS = (
     ("success", "success"),
     ("entropy", "policy entropy (nats)"),
     ("conflicts_per_attempt", "conflicts per attempted move"),
+    ("go_request_rate", "go requests per step not done"),
 )
 
 
@@ -128,8 +130,9 @@ def summarise(results: dict, records: dict[str, dict]) -> dict:
             cells = algorithm["modes"].get(mode, {}).get(TRAINING_SET)
             if cells is None:
                 continue
-            for metric in (CONGRUENCE, SUCCESS):
-                row[f"{metric}_{mode}"] = cells[metric]
+            for metric in (CONGRUENCE, SUCCESS, GO_REQUEST_RATE):
+                if metric in cells:  # the go rate: only in trials evaluated since it exists
+                    row[f"{metric}_{mode}"] = cells[metric]
             margins = [c - best_floor_mean for c in cells[CONGRUENCE]["per_seed"]]
             row[f"margin_{mode}"] = _cell(margins)
         sampled = row.get(f"{CONGRUENCE}_sampled", {}).get("per_seed")
@@ -138,7 +141,7 @@ def summarise(results: dict, records: dict[str, dict]) -> dict:
             row["deterministic_gap"] = _cell(
                 [d - s for d, s in zip(deterministic, sampled, strict=True)]
             )
-        for key in ("entropy", "conflicts_per_attempt", "congruence"):
+        for key in ("entropy", "conflicts_per_attempt", "go_request_rate", "congruence"):
             row[f"final_{key}"] = _cell([final_level(t["curve"], key) for t in trials])
         rows[label] = row
     return {
@@ -191,9 +194,9 @@ def markdown(results: dict, summary: dict) -> str:
     lines += [
         "",
         "| arm | seeds | congruence det. | congruence sampled | det. − sampled | "
-        "success det. | success sampled | margin det. | margin sampled | entropy end | "
-        "conflicts/attempt end |",
-        "|---" * 11 + "|",
+        "success det. | success sampled | margin det. | margin sampled | go rate det. | "
+        "go rate sampled | entropy end | conflicts/attempt end |",
+        "|---" * 13 + "|",
     ]
     for label, row in summary["rows"].items():
         cells = [
@@ -204,6 +207,8 @@ def markdown(results: dict, summary: dict) -> str:
             _fmt(row.get("success_sampled")),
             _fmt(row.get("margin_deterministic"), signed=True),
             _fmt(row.get("margin_sampled"), signed=True),
+            _fmt(row.get(f"{GO_REQUEST_RATE}_deterministic")),
+            _fmt(row.get(f"{GO_REQUEST_RATE}_sampled")),
             _fmt(row.get("final_entropy")),
             _fmt(row.get("final_conflicts_per_attempt")),
         ]
@@ -223,8 +228,8 @@ def readme_table(document: dict) -> str:
         f"mean over the training pairs: {document['best_floor_mean']:.3f}.",
         "",
         "| arm | seeds | congruence det. | congruence sampled | det. − sampled | "
-        "margin det. | margin sampled |",
-        "|---|---|---|---|---|---|---|",
+        "margin det. | margin sampled | go rate det. | go rate sampled |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for label, row in document["rows"].items():
         cells = [
@@ -233,6 +238,8 @@ def readme_table(document: dict) -> str:
             _fmt(row.get("deterministic_gap"), signed=True),
             _fmt(row.get("margin_deterministic"), signed=True),
             _fmt(row.get("margin_sampled"), signed=True),
+            _fmt(row.get(f"{GO_REQUEST_RATE}_deterministic")),
+            _fmt(row.get(f"{GO_REQUEST_RATE}_sampled")),
         ]
         lines.append(f"| {label} | {len(row['seeds'])} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -248,8 +255,10 @@ def plot(results: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figure, axes = plt.subplots(2, 2, figsize=(12, 8), sharex=True)
-    for axis, (key, title) in zip(axes.flat, CURVE_PANELS, strict=True):
+    figure, axes = plt.subplots(2, 3, figsize=(16, 8), sharex=True)
+    for axis in axes.flat[len(CURVE_PANELS) :]:
+        axis.set_visible(False)
+    for axis, (key, title) in zip(axes.flat, CURVE_PANELS, strict=False):  # 5 of 6 axes
         for label, algorithm in results["algorithms"].items():
             steps, mean, _ = mean_curve(algorithm["curves"], metric=key)
             if steps is None:
@@ -282,6 +291,12 @@ def main(argv=None) -> int:
         print("running now:", ", ".join(t.name for t in plan.to_run) or "nothing")
         exit_code = runner.run(plan)
     plan = runner.plan(comparison, out_dir=str(out_dir), resume=True)
+    if not plan.finished:
+        raise SystemExit(
+            f"{plan.out_dir}: no trial finished and evaluated as {comparison.source} asks now "
+            "(a trial evaluated before a metric was added is evaluated again by a run without "
+            "--report)"
+        )
     sets = comparison.evaluation_sets()
     floors = runner.floor_results(comparison, sets, plan.out_dir)
     results = aggregate(comparison, plan.finished, floors)

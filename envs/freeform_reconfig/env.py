@@ -73,7 +73,9 @@ Rewards
       conflicts over attempted moves, a step in which a module that is not done asks to go;
       ``conflicts_per_diameter``: conflicts over the diameters the modules travelled;
       ``moved_conflict_rate``: the conflict rate among the modules that moved at all; each also
-      per kind, ``collision_per_attempt``, ``moved_break_rate``, ...), ``attempts`` and
+      per kind, ``collision_per_attempt``, ``moved_break_rate``, ...), ``go_request_rate``
+      (attempts over the module-steps begun not done: how seldom modules hold to serve as
+      pivots; 1 if none ever does), ``attempts`` and
       ``diameters_travelled`` (totals over the modules), ``reconfiguration_time``, ``success``,
       and ``congruence_exact`` (0 when the search budget ``EPISODE_CONGRUENCE_REFINEMENTS``
       made ``congruence`` a lower bound: only at large N with few modules in place).
@@ -377,6 +379,7 @@ class FreeformReconfigEnv(ParallelEnv):
         self._conflict_counts = np.zeros((self.num_modules, len(CONFLICT_KINDS)), dtype=np.int64)
         self._step_conflicts = np.zeros_like(self._conflict_counts)
         self._attempts = np.zeros(self.num_modules, dtype=np.int64)
+        self._open_steps = np.zeros(self.num_modules, dtype=np.int64)
         self._travelled = np.zeros(self.num_modules)
         self._succeeded = False
         self._shape_checked_at = np.full_like(self.world.positions, np.nan)  # never checked
@@ -397,7 +400,8 @@ class FreeformReconfigEnv(ParallelEnv):
         commands = self._validated_actions(actions)
         if self.observation_frame == "slot":  # the velocity was given in the slot frame
             commands[:, :2] = out_of_frames(commands[:, :2], *slot_frames(self._slot_offsets))
-        wants_to_move = (commands[:, 2] > 0) & ~self._done
+        done_at_start = self._done.copy()
+        wants_to_move = (commands[:, 2] > 0) & ~done_at_start
 
         before_distance, before_share = self._slot_distance, self._bond_share
         positions_before, bonded_before = self.world.positions.copy(), self.world.adjacency
@@ -412,6 +416,7 @@ class FreeformReconfigEnv(ParallelEnv):
         self._conflict_counts += conflicts
         self._step_conflicts = conflicts
         self._attempts += wants_to_move
+        self._open_steps += ~done_at_start
         self._travelled += np.linalg.norm(self.world.positions - positions_before, axis=1)
 
         rewards = module_rewards(
@@ -588,6 +593,7 @@ class FreeformReconfigEnv(ParallelEnv):
             self._conflict_counts,
             self.steps,
             attempts=self._attempts,
+            open_steps=self._open_steps,
             travelled=self._travelled,
             success=self._succeeded,
         )
@@ -633,6 +639,7 @@ def episode_metrics(
     steps: int,
     *,
     attempts: np.ndarray,
+    open_steps: np.ndarray,
     travelled: np.ndarray,
     success: bool,
     congruence_result=None,
@@ -641,7 +648,8 @@ def episode_metrics(
 
     From its final configuration, target (row i: module i's slot), conflicts caused per module
     and kind (N x 3, ``CONFLICT_KINDS``), its length, and per module the attempted moves (steps
-    in which it asked to go while not done) and the diameters it travelled; ``success``: it
+    in which it asked to go while not done), the steps it began not done (``open_steps``) and
+    the diameters it travelled; ``success``: it
     terminated (every module on its slot, or the congruence threshold reached).
     ``congruence_result``: ``congruence(configuration, target, max_refinements=
     EPISODE_CONGRUENCE_REFINEMENTS)`` when the caller computed it already (the vector env
@@ -653,6 +661,7 @@ def episode_metrics(
     caused = conflict_counts > 0
     moved = travelled > 0
     total_attempts, total_travelled = float(attempts.sum()), float(travelled.sum())
+    open_total = float(open_steps.sum())
     metrics = {
         keys.CONGRUENCE: result.congruence,
         keys.CONGRUENCE_EXACT: float(result.exact),
@@ -661,6 +670,7 @@ def episode_metrics(
         keys.RECONFIGURATION_TIME: float(steps),
         keys.SUCCESS: float(success),
         keys.ATTEMPTS: total_attempts,
+        keys.GO_REQUEST_RATE: total_attempts / open_total if open_total else 0.0,
         keys.DIAMETERS_TRAVELLED: total_travelled,
     }
 

@@ -28,6 +28,9 @@ CONFLICT_RATE = "conflict_rate"  # the paper's headline: share of modules that c
 RECONFIGURATION_TIME = "reconfiguration_time"
 SUCCESS = "success"
 ATTEMPTS = "attempts"
+# attempts over the module-steps spent not done: how often a module that could hold (and so be
+# a pivot for its neighbours) asks to go instead; 1 means no module ever takes a turn to hold
+GO_REQUEST_RATE = "go_request_rate"
 DIAMETERS_TRAVELLED = "diameters_travelled"
 # avoidance measures that do not saturate when every module must move, over all kinds
 CONFLICTS_PER_ATTEMPT = "conflicts_per_attempt"
@@ -66,6 +69,7 @@ LOGGED_EPISODE_METRICS = (
     CONFLICTS_PER_ATTEMPT,
     CONFLICTS_PER_DIAMETER,
     MOVED_CONFLICT_RATE,
+    GO_REQUEST_RATE,
     *(kind_per_attempt(kind) for kind in CONFLICT_KINDS),
     *(moved_kind_rate(kind) for kind in CONFLICT_KINDS),
     RECONFIGURATION_TIME,

@@ -151,6 +151,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
         )
         self._conflict_counts = np.zeros((*shape, len(CONFLICT_KINDS)), dtype=np.int64)
         self._attempts = np.zeros(shape, dtype=np.int64)
+        self._open_steps = np.zeros(shape, dtype=np.int64)
         self._shape_checked_at = np.full((*shape, 2), np.nan)
         self._travelled = np.zeros(shape)
         self._steps = np.zeros(self.num_worlds, dtype=np.int64)
@@ -202,6 +203,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
         self._done[worlds] = False
         self._conflict_counts[worlds] = 0
         self._attempts[worlds] = 0
+        self._open_steps[worlds] = 0
         self._shape_checked_at[worlds] = np.nan  # never checked
         self._travelled[worlds] = 0.0
         self._ended[worlds] = False
@@ -221,7 +223,8 @@ class FreeformReconfigVectorEnv(VectorEnv):
             commands[..., :2] = out_of_frames(commands[..., :2], *slot_frames(self._slot_offsets))
         resetting = self._ended.copy()  # next-step autoreset: these worlds start anew now
         active = ~resetting
-        wants_to_move = (commands[..., 2] > 0) & ~self._done & active[:, None]
+        open_at_start = ~self._done & active[:, None]
+        wants_to_move = (commands[..., 2] > 0) & open_at_start
 
         before_distance, before_share = self._slot_distance, self._bond_share
         # copies: the batched world updates its arrays in place
@@ -237,6 +240,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
         conflicts = np.stack([outcome.collisions, outcome.loops, outcome.breaks], axis=-1)
         self._conflict_counts += conflicts
         self._attempts += wants_to_move
+        self._open_steps += open_at_start
         travel = self.world.positions - positions_before  # np.linalg.norm's sum and root:
         self._travelled += np.sqrt(
             travel[..., 0] * travel[..., 0] + travel[..., 1] * travel[..., 1]
@@ -445,6 +449,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
                 self._conflict_counts[b],
                 int(self._steps[b]),
                 attempts=self._attempts[b],
+                open_steps=self._open_steps[b],
                 travelled=self._travelled[b],
                 success=bool(succeeded[b]),
                 congruence_result=result,

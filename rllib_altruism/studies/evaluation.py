@@ -69,6 +69,8 @@ EPISODE_METRICS = (
     infos.CONFLICTS_PER_ATTEMPT,
     infos.CONFLICTS_PER_DIAMETER,
     infos.MOVED_CONFLICT_RATE,
+    # how often a module that could hold (and be a pivot) asks to go instead
+    infos.GO_REQUEST_RATE,
     *(infos.kind_per_attempt(kind) for kind in CONFLICT_KINDS),
     *(infos.kind_per_diameter(kind) for kind in CONFLICT_KINDS),
     *(infos.moved_kind_rate(kind) for kind in CONFLICT_KINDS),
@@ -82,6 +84,7 @@ TABLE_METRICS = (
     infos.CONFLICT_RATE,
     infos.CONFLICTS_PER_ATTEMPT,
     infos.MOVED_CONFLICT_RATE,
+    infos.GO_REQUEST_RATE,
     *(infos.kind_count(kind) for kind in CONFLICT_KINDS),
     infos.RECONFIGURATION_TIME,
 )
@@ -659,6 +662,7 @@ _SHORT_NAMES = {
     "break_count": "breaks",
     "conflicts_per_attempt": "conflicts/attempt",
     "moved_conflict_rate": "movers' conflict rate",
+    "go_request_rate": "go rate",
 }
 
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 import os
 
-from freeform_reconfig.infos import CONFLICTS_PER_ATTEMPT
+from freeform_reconfig.infos import CONFLICTS_PER_ATTEMPT, GO_REQUEST_RATE
 from rllib_altruism.callbacks import (
     ALPHA_MEAN,
     ALPHA_METRICS_KEY,
@@ -46,6 +46,7 @@ def progress_columns(run: str) -> dict[str, str]:
         f"{ENV_RUNNERS}/{CONGRUENCE}": "congruence",
         f"{ENV_RUNNERS}/{CONFLICT_RATE}": "conflict rate",
         f"{ENV_RUNNERS}/{CONFLICTS_PER_ATTEMPT}": "conflicts/attempt",
+        f"{ENV_RUNNERS}/{GO_REQUEST_RATE}": "go rate",
         f"{ENV_RUNNERS}/{SUCCESS}": "success",
     }
     if run in _ALGORITHMS_WITH_ALPHA:

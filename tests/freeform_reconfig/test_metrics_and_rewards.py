@@ -9,7 +9,12 @@ import pytest
 
 import freeform_reconfig
 from freeform_reconfig.env import CONFLICT_KINDS
-from freeform_reconfig.policies import RandomPolicy, hold_still_policy, scripted_policy
+from freeform_reconfig.policies import (
+    RandomPolicy,
+    greedy_policy,
+    hold_still_policy,
+    scripted_policy,
+)
 from freeform_reconfig.rewards import (
     RewardCoefficients,
     mean_field_rewards,
@@ -235,7 +240,7 @@ def test_avoidance_metrics_match_hand_counts():
     env.reset(seed=2)
     policy = RandomPolicy(4)
     observations, _ = env.reset(seed=2)
-    attempts, travelled = np.zeros(12), np.zeros(12)
+    attempts, travelled, open_steps = np.zeros(12), np.zeros(12), np.zeros(12)
     counts = np.zeros((12, 3))
     while env.agents:
         actions = policy(observations)
@@ -243,11 +248,14 @@ def test_avoidance_metrics_match_hand_counts():
         observations, _, _, _, infos = env.step(actions)
         asked = np.array([actions[a][2] > 0 for a in env.possible_agents])
         attempts += asked & ~done_before
+        open_steps += ~done_before
         travelled += np.linalg.norm(env.world.positions - before, axis=1)
         counts += [[infos[a]["conflicts"][k] for k in CONFLICT_KINDS] for a in env.possible_agents]
     metrics = infos["module_0"]["episode_metrics"]
     moved = travelled > 0
     assert metrics["attempts"] == attempts.sum()
+    assert metrics["go_request_rate"] == pytest.approx(attempts.sum() / open_steps.sum())
+    assert 0 < metrics["go_request_rate"] < 1  # random play both asks and holds
     assert metrics["diameters_travelled"] == pytest.approx(travelled.sum())
     assert metrics["conflicts_per_attempt"] == pytest.approx(counts.sum() / attempts.sum())
     assert metrics["conflicts_per_diameter"] == pytest.approx(counts.sum() / travelled.sum())
@@ -296,3 +304,12 @@ def test_a_shape_short_of_its_bonds_goes_on():
     hold = {agent: np.array([0.0, 0.0, -1.0]) for agent in env.possible_agents}
     _, _, terminations, _, _ = env.step(hold)
     assert not terminations["module_0"]
+
+
+@pytest.mark.parametrize(("policy", "rate"), [(greedy_policy, 1.0), (hold_still_policy, 0.0)])
+def test_the_go_request_rate_is_one_for_always_going_and_zero_for_holding(policy, rate):
+    env = freeform_reconfig.parallel_env(pair="line_to_U", max_steps=30)
+    observations, _ = env.reset(seed=0)
+    while env.agents:
+        observations, _, _, _, infos = env.step(policy(observations))
+    assert infos["module_0"]["episode_metrics"]["go_request_rate"] == rate

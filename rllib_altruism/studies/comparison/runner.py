@@ -19,7 +19,7 @@ from pathlib import Path
 from ray.rllib.core import DEFAULT_MODULE_ID
 
 from freeform_reconfig import RANDOM_PAIR
-from freeform_reconfig.infos import CONFLICTS_PER_ATTEMPT
+from freeform_reconfig.infos import CONFLICTS_PER_ATTEMPT, GO_REQUEST_RATE
 from freeform_reconfig.policies import DETERMINISTIC_FLOORS
 from rllib_altruism.callbacks import (
     CONFLICT_RATE,
@@ -58,6 +58,7 @@ _CURVE_COLUMNS = {
     "conflict_rate": f"env_runners/{CONFLICT_RATE}",
     "success": f"env_runners/{SUCCESS}",
     "conflicts_per_attempt": f"env_runners/{CONFLICTS_PER_ATTEMPT}",
+    "go_request_rate": f"env_runners/{GO_REQUEST_RATE}",
 }
 # The policy's entropy, under the shared RLModule's id of either sampling path.
 _ENTROPY_COLUMNS = tuple(
@@ -317,7 +318,8 @@ def _evaluate_checkpoint(
 
 def learning_curve(frame) -> list[dict[str, float]]:
     """The trial's env steps, congruence, conflict rate, success, conflicts per attempted
-    move and the policy's entropy, per iteration (None where a column is missing)."""
+    move, go request rate and the policy's entropy, per iteration (None where a column is
+    missing)."""
     if frame is None or _CURVE_COLUMNS["env_steps"] not in frame:
         return []
     rows = []

@@ -21,7 +21,7 @@ from pydantic import ConfigDict, Field, field_validator
 import freeform_reconfig
 from freeform_reconfig.policies import FLOOR_POLICIES
 from rllib_altruism.callbacks import NUM_WORLD_STEPS_SAMPLED_LIFETIME
-from rllib_altruism.studies.evaluation import Task, evaluation_tasks
+from rllib_altruism.studies.evaluation import EPISODE_METRICS, Task, evaluation_tasks
 from rllib_altruism.studies.experiment import (
     Checker,
     ExperimentFileError,
@@ -354,6 +354,9 @@ def _trial(checker, spec: ComparisonFile, label, entry, seed, env_config, lines)
             "stochastic",
         }  # fmt: skip
     )
+    # what an evaluation records: a trial evaluated before a metric was added is evaluated
+    # again from its Tune folder (its training fingerprint is unchanged), not trained again
+    evaluation["metrics"] = list(EPISODE_METRICS)
     trial_fingerprint = fingerprint({"format": TRIAL_FORMAT, "train": raw, "evaluate": evaluation})
     training = fingerprint({"format": TRIAL_FORMAT, "train": raw})
     # the seed is set by the caller
