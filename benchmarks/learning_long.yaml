@@ -3,7 +3,7 @@
 # still falls at 200k), and does the level rise? Same settings, pairs and evaluation as
 # learning_ablation.yaml.
 #
-#   python benchmarks/learning_ablation.py --file benchmarks/learning_long.yaml
+#   python benchmarks/learning_ablation.py --file benchmarks/learning_long.yaml --only "*_seed0"
 name: learning_long
 out_dir: results/learning_long
 algorithms:
@@ -15,7 +15,7 @@ algorithms:
     run: IPPO
     config: {model_config: {action_distribution: gated, initial_log_std: -1.0}}
     env_config: {turn_taking_observations: true}
-seeds: [0]
+seeds: [0, 1, 2]                  # a comparison has at least 3; seed 0 runs first (--only)
 env_steps: 600000
 training_pairs: [line_to_U, zigzag_to_line, square_to_blob, stairs_to_line, line_to_ring,
                  blob_to_line, line_to_L]
