@@ -167,7 +167,9 @@ def test_a_trial_the_cluster_cannot_hold_is_refused_instead_of_pending(
 
 def test_an_unreachable_address_fails_fast_in_one_line(tmp_path):
     """`--address` where nothing listens: one line naming the address, exit 1, in seconds
-    (Ray's own attempt takes about two minutes). A fresh interpreter, so no Ray runs in it."""
+    (Ray's own attempt takes about two minutes). A fresh interpreter, so no Ray runs in it.
+    The bound leaves room for a loaded machine (about 10 s idle, over 20 s with the tests on
+    two workers beside a training run) and still tells the check from Ray's own attempt."""
     path = write(tmp_path, TINY_CARTPOLE)
     env = {key: value for key, value in os.environ.items() if key != "RAY_ADDRESS"}
     started = time.monotonic()
@@ -176,12 +178,12 @@ def test_an_unreachable_address_fails_fast_in_one_line(tmp_path):
         + ["--address", "127.0.0.1:1", "--storage-path", str(tmp_path / "results")],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=110,
         env=env,
     )
     elapsed = time.monotonic() - started
     assert done.returncode == EXIT_RUN_FAILED, done.stderr
-    assert elapsed < 20.0, f"took {elapsed:.1f} s"
+    assert elapsed < 60.0, f"took {elapsed:.1f} s"
     assert done.stderr.count("\n") == 1, done.stderr
     assert "could not reach Ray at '127.0.0.1:1'" in done.stderr
     assert not (tmp_path / "results").exists()
