@@ -30,17 +30,19 @@ import time
 from pathlib import Path
 
 import freeform_reconfig
-from freeform_reconfig.policies import COIN_FLIP_P, DETERMINISTIC_FLOORS, floor_policy
+from freeform_reconfig.policies import (
+    COIN_FLIP_GRID,
+    COIN_FLIP_P,
+    DETERMINISTIC_FLOORS,
+    best_coin_flip_p,
+    floor_policy,
+)
 from rllib_altruism.studies.evaluation import (  # the project's one 95% CI and episode loop
     mean_and_ci,
     run_episode,
 )
 
 POLICIES = ("hold_still", "random", "scripted", "greedy", "coin_flip", "coin_flip_best")
-# The grid the coin flip's best p per pair is taken from: the highest mean congruence, then
-# success, then the smaller p. Chosen on the episodes it is reported on, so it flatters that
-# floor a little: a floor errs on the strong side.
-COIN_FLIP_GRID = (0.1, 0.2, 0.3, 0.5, 0.7)
 METRICS = (
     "congruence",
     "topological_congruence",
@@ -114,18 +116,15 @@ def floor_levels(pair: str, max_steps: int, seed: int, episodes: int = 20) -> di
         for p in sorted({*COIN_FLIP_GRID, COIN_FLIP_P})
     }
     levels["coin_flip"] = {"p": COIN_FLIP_P, **coin_flips[COIN_FLIP_P]}
-    best = max(COIN_FLIP_GRID, key=lambda p: (*_strength(coin_flips[p]), -p))
+    best = best_coin_flip_p(
+        {p: (coin_flips[p]["congruence"], coin_flips[p]["success"]) for p in COIN_FLIP_GRID}
+    )
     levels["coin_flip_best"] = {
         "p": best,
         **coin_flips[best],
         "congruence_by_p": {str(p): coin_flips[p]["congruence"] for p in COIN_FLIP_GRID},
     }
     return levels
-
-
-def _strength(level: dict) -> tuple[float, float]:
-    # rounded: equal means summed in another order must tie (then the smaller p wins)
-    return round(level["congruence"], 9), round(level["success"], 9)
 
 
 def _plus_minus(level: dict, key: str) -> str:

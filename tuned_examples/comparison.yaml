@@ -37,7 +37,7 @@ evaluation_seed: 1000000
 # The tables lead with sampled actions, as PPO trains them; every trial is also evaluated with
 # the mode of its actions (deterministic), reported beside them.
 stochastic: true
-floors: [hold_still, random, scripted, greedy, coin_flip]
+floors: [hold_still, random, scripted, greedy, coin_flip, coin_flip_best]
 env_config:
   max_steps: 200                  # the floors' default episode length for these pairs
 config:                           # the tuned examples' PPO settings, for all four

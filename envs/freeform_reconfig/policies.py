@@ -103,6 +103,22 @@ FLOOR_POLICIES = ("hold_still", "random", "scripted", "greedy", "coin_flip")
 # a deterministic world) every seed plays the same episode.
 DETERMINISTIC_FLOORS = ("hold_still", "scripted", "greedy")
 COIN_FLIP_P = 0.5  # the coin flip's go probability unless a caller names another
+# A floor tuned per pair: the coin flip with the best p of COIN_FLIP_GRID on that pair's
+# episodes (highest mean congruence, then success, then the smaller p; `best_coin_flip_p`).
+# Chosen on the episodes it is reported on, so it flatters itself a little: a floor errs on
+# the strong side. It needs its pair's episodes to be chosen, so `floor_policy` cannot build it.
+TUNED_FLOORS = ("coin_flip_best",)
+COIN_FLIP_GRID = (0.1, 0.2, 0.3, 0.5, 0.7)
+
+
+def best_coin_flip_p(strength_by_p: dict[float, tuple[float, float]]) -> float:
+    """The best coin flip's p from each p's (mean congruence, success) on the same episodes:
+    the highest congruence, then success, then the smaller p. Rounded to 1e-9, so that equal
+    means summed in another order tie."""
+    return max(
+        strength_by_p,
+        key=lambda p: (round(strength_by_p[p][0], 9), round(strength_by_p[p][1], 9), -p),
+    )
 
 
 def floor_policy(name: str, seed: int | None = None, *, p: float = COIN_FLIP_P):

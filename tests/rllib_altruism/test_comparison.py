@@ -9,9 +9,10 @@ import textwrap
 import numpy as np
 import pytest
 
+from freeform_reconfig.policies import COIN_FLIP_GRID, best_coin_flip_p, floor_policy
 from rllib_altruism.studies.cli import main
 from rllib_altruism.studies.comparison import report, runner, spec
-from rllib_altruism.studies.evaluation import EvaluationError, mean_and_ci
+from rllib_altruism.studies.evaluation import EvaluationError, evaluate, mean_and_ci
 from rllib_altruism.studies.faults import EXIT_INTERRUPTED, EXIT_OK, EXIT_USAGE
 
 HELD_OUT = """\
@@ -514,3 +515,35 @@ def test_a_deterministic_floor_plays_each_named_pair_once(tmp_path):
     assert floors["hold_still"]["held_out"]["L_to_line@12"]["episodes"] == 1
     assert floors["hold_still"]["random N=16"]["random@16"]["episodes"] == 3  # new pairs each
     assert floors["random"]["training"]["line_to_L@12"]["episodes"] == 3  # it draws actions
+
+
+def test_the_best_coin_flip_floor_takes_each_pairs_best_p_of_the_grid(tmp_path):
+    text = (
+        TINY.replace("floors: [hold_still]", "floors: [coin_flip_best]")
+        .replace("evaluation_episodes: 1", "evaluation_episodes: 3")
+        .replace("max_steps: 10", "max_steps: 30")
+        .replace("module_counts: [12, 16]", "module_counts: [12]")
+    )
+    comparison = spec.load_comparison_file(write(tmp_path, text))
+    sets = comparison.evaluation_sets()
+    best = runner.floor_results(comparison, sets, tmp_path)["coin_flip_best"]
+    for set_name, tasks in sets.items():
+        for task in tasks:
+            by_p = {
+                p: evaluate(
+                    floor_policy("coin_flip", 1000000, p=p), [task], episodes=3, seed=1000000
+                )  # fmt: skip
+                for p in COIN_FLIP_GRID
+            }
+            first = by_p[COIN_FLIP_GRID[0]][0]
+            cell = best[set_name][f"{first.pair}@{first.num_modules}"]
+            means = {p: np.mean([e.metrics["congruence"] for e in eps]) for p, eps in by_p.items()}
+            assert cell["p"] in COIN_FLIP_GRID and cell["episodes"] == 3
+            assert cell["congruence"]["mean"] == pytest.approx(max(means.values()))
+            assert cell["congruence"]["mean"] == pytest.approx(means[cell["p"]])
+
+
+def test_best_coin_flip_p_breaks_ties_by_success_then_the_smaller_p():
+    assert best_coin_flip_p({0.1: (0.5, 0.0), 0.5: (0.7, 0.0), 0.7: (0.6, 1.0)}) == 0.5
+    assert best_coin_flip_p({0.3: (0.7, 0.2), 0.5: (0.7, 0.4)}) == 0.5
+    assert best_coin_flip_p({0.3: (0.7, 0.4), 0.5: (0.7 + 1e-12, 0.4)}) == 0.3

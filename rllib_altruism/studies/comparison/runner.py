@@ -16,11 +16,17 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from ray.rllib.core import DEFAULT_MODULE_ID
 
 from freeform_reconfig import RANDOM_PAIR
 from freeform_reconfig.infos import CONFLICTS_PER_ATTEMPT, GO_REQUEST_RATE
-from freeform_reconfig.policies import DETERMINISTIC_FLOORS
+from freeform_reconfig.policies import (
+    COIN_FLIP_GRID,
+    DETERMINISTIC_FLOORS,
+    TUNED_FLOORS,
+    best_coin_flip_p,
+)
 from rllib_altruism.callbacks import (
     CONFLICT_RATE,
     CONGRUENCE,
@@ -377,8 +383,14 @@ def floor_results(comparison: Comparison, sets: dict[str, list[Task]], out_dir: 
     for name in spec.floors:
         floors[name] = {}
         for set_name, tasks in sets.items():
-            episodes = []
+            episodes, chosen_p = [], []
             for task in tasks:
+                if name in TUNED_FLOORS:
+                    task_episodes, p = best_coin_flip_episodes(task, spec)
+                    episodes += task_episodes
+                    first = task_episodes[0]
+                    chosen_p.append((f"{first.pair}@{first.num_modules}", p))
+                    continue
                 repeats_itself = name in DETERMINISTIC_FLOORS and task.pair != RANDOM_PAIR
                 episodes += evaluate(
                     floor_policy(name, spec.evaluation_seed),
@@ -387,5 +399,27 @@ def floor_results(comparison: Comparison, sets: dict[str, list[Task]], out_dir: 
                     seed=spec.evaluation_seed,
                 )
             floors[name][set_name] = summarise(episodes)
+            for pair_key, p in chosen_p:  # which p each pair's best coin flip took
+                floors[name][set_name][pair_key]["p"] = p
     cache.write_text(json.dumps({"fingerprint": key, "floors": floors}, indent=1))
     return floors
+
+
+def best_coin_flip_episodes(task: Task, spec) -> tuple[list, float]:
+    """The episodes of the coin flip with the best p of `COIN_FLIP_GRID` on this task's
+    episodes (`best_coin_flip_p`), and that p."""
+    by_p = {
+        p: evaluate(
+            floor_policy("coin_flip", spec.evaluation_seed, p=p),
+            [task],
+            episodes=spec.evaluation_episodes,
+            seed=spec.evaluation_seed,
+        )
+        for p in COIN_FLIP_GRID
+    }
+    strength = {
+        p: tuple(float(np.mean([e.metrics[k] for e in eps])) for k in (CONGRUENCE, SUCCESS))
+        for p, eps in by_p.items()
+    }
+    best = best_coin_flip_p(strength)
+    return by_p[best], best

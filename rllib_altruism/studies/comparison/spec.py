@@ -19,7 +19,7 @@ from typing import Any, Literal
 from pydantic import ConfigDict, Field, field_validator
 
 import freeform_reconfig
-from freeform_reconfig.policies import FLOOR_POLICIES
+from freeform_reconfig.policies import FLOOR_POLICIES, TUNED_FLOORS
 from rllib_altruism.callbacks import NUM_WORLD_STEPS_SAMPLED_LIFETIME
 from rllib_altruism.studies.evaluation import EPISODE_METRICS, Task, evaluation_tasks
 from rllib_altruism.studies.experiment import (
@@ -35,7 +35,10 @@ from rllib_altruism.studies.experiment import (
 from rllib_altruism.studies.faults import first_line
 
 DEFAULT_RESULTS_DIR = Path("benchmarks") / "results" / "comparison"
-DEFAULT_FLOORS = FLOOR_POLICIES  # a policy is judged against the best of them
+# A policy is judged against the best of them per pair; coin_flip_best is the coin flip with
+# the best p of freeform_reconfig.policies.COIN_FLIP_GRID on each pair's episodes.
+COMPARISON_FLOORS = (*FLOOR_POLICIES, *TUNED_FLOORS)
+DEFAULT_FLOORS = COMPARISON_FLOORS
 TRAINING_SET, HELD_OUT_SET = "training", "held_out"
 # Keys of env_config that the comparison sets itself.
 _ENV_KEYS_SET_HERE = ("pair", "pairs_file", "num_modules")
@@ -76,7 +79,7 @@ A comparison file (YAML; unknown keys are errors):
   stochastic: false              # which evaluation the tables lead with: false, the policy's
                                  # mode (deterministic; the default); true, sampled actions.
                                  # Every trial is evaluated both ways, both reported.
-  floors: [hold_still, random, scripted, greedy, coin_flip]   # the default: all of them
+  floors: [hold_still, random, scripted, greedy, coin_flip, coin_flip_best]  # default: all
   env_config: {max_steps: 200}   # FreeformReconfig-v1 settings (not pair/num_modules)
   config:                        # shared algorithm settings, as in a train file's config
     train_batch_size_per_learner: 4000
@@ -119,7 +122,7 @@ class ComparisonFile(FileModel):
     evaluation_episodes: int = Field(10, ge=1)
     evaluation_seed: int = 1_000_000
     stochastic: bool = False
-    floors: list[Literal[FLOOR_POLICIES]] = list(DEFAULT_FLOORS)
+    floors: list[Literal[COMPARISON_FLOORS]] = list(DEFAULT_FLOORS)
     env_config: dict[str, Any] = {}
     config: dict[str, Any] = {}
 
