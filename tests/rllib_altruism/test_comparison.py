@@ -5,6 +5,7 @@ comparison file is one line naming file, line and key, exit code 2."""
 import dataclasses
 import json
 import textwrap
+import types
 
 import numpy as np
 import pytest
@@ -547,3 +548,22 @@ def test_best_coin_flip_p_breaks_ties_by_success_then_the_smaller_p():
     assert best_coin_flip_p({0.1: (0.5, 0.0), 0.5: (0.7, 0.0), 0.7: (0.6, 1.0)}) == 0.5
     assert best_coin_flip_p({0.3: (0.7, 0.2), 0.5: (0.7, 0.4)}) == 0.5
     assert best_coin_flip_p({0.3: (0.7, 0.4), 0.5: (0.7 + 1e-12, 0.4)}) == 0.3
+
+
+def test_an_interruption_before_the_first_checkpoint_ends_the_run_not_the_trial(
+    tmp_path, monkeypatch
+):
+    """Ctrl-C early in a trial, before Tune wrote a checkpoint: Tune returns no error and no
+    checkpoint. That is an interruption (the run stops, --resume continues), not a failed
+    trial after which the run would go on to the next one."""
+    comparison = spec.load_comparison_file(write(tmp_path))
+    trial = comparison.trials[0]
+    interrupted = types.SimpleNamespace(
+        error=None, checkpoint=None, metrics={runner.NUM_WORLD_STEPS_SAMPLED_LIFETIME: 4.0}
+    )
+    monkeypatch.setattr(runner, "_train", lambda *args: interrupted)
+    with pytest.raises(runner.TrialInterrupted, match="interrupted at 4 of 30 env steps"):
+        runner.run_trial(trial, comparison, {}, tmp_path)
+    failed = types.SimpleNamespace(error=RuntimeError("boom"), checkpoint=None, metrics={})
+    monkeypatch.setattr(runner, "_train", lambda *args: failed)
+    assert runner.run_trial(trial, comparison, {}, tmp_path) is None  # a failure is one

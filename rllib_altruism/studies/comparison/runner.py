@@ -227,11 +227,14 @@ def run_trial(trial: TrialSpec, comparison: Comparison, sets, out_dir: Path) -> 
     train_seconds = float((result.metrics or {}).get("time_total_s", 0.0)) or (
         time.perf_counter() - started
     )
-    if result.error is not None or result.checkpoint is None:
+    trained = float((result.metrics or {}).get(NUM_WORLD_STEPS_SAMPLED_LIFETIME, 0.0))
+    budget = comparison.spec.env_steps
+    if result.error is not None or (result.checkpoint is None and trained >= budget):
         print(f"{trial.name}: FAILED: {first_line(result.error or 'no checkpoint')}")
         return None
-    trained = float((result.metrics or {}).get(NUM_WORLD_STEPS_SAMPLED_LIFETIME, 0.0))
-    if trained < comparison.spec.env_steps:  # Tune returns early when interrupted (Ctrl-C)
+    # Tune returns early, without an error, when interrupted (Ctrl-C), also before the first
+    # checkpoint: the run ends there, it does not go on to the next trial
+    if trained < budget:
         raise TrialInterrupted(
             f"{trial.name}: interrupted at {trained:.0f} of {comparison.spec.env_steps} env "
             "steps, not evaluated; rerun with --resume to continue it from its last checkpoint"
