@@ -6,6 +6,11 @@ NeighbourPPO (`rllib_altruism.neighbour_ppo`) with the altruism advantage of eq.
 from the env's infos) with its own value head, and ``alpha_i`` in (-1, 1) the robot's
 personalised altruism factor. A third value head learns the global reward (eq. (4)); its
 advantage drives the optional first-order meta step on alpha after each PPO update.
+
+``alpha_sharing`` says what the meta step personalises: ``"personal"`` (the paper's
+AltruismPPO, the default) steps each robot's alpha_i along its own meta-gradient;
+``"shared"`` steps every alpha along the mean of the robots' meta-gradients, so all robots
+keep one common alpha (an ablation: the meta-learned altruism without personalisation).
 """
 
 from __future__ import annotations
@@ -26,6 +31,11 @@ from rllib_altruism.rl_module import MODEL_INITIAL_ALPHA
 DEFAULT_INITIAL_ALPHA = 0.5
 # Strictly inside (-1, 1) with a margin, so a meta step can never reach pure (anti-)altruism.
 DEFAULT_ALPHA_BOUNDS = (-0.95, 0.95)
+# `alpha_sharing`: one alpha per robot, each meta-learned on its own (the paper's), or one
+# alpha common to all robots, meta-learned on the robots' mean meta-gradient (an ablation).
+ALPHA_PERSONAL = "personal"
+ALPHA_SHARED = "shared"
+ALPHA_SHARINGS = (ALPHA_PERSONAL, ALPHA_SHARED)
 
 
 class AltruismPPOConfig(NeighbourPPOConfig):
@@ -54,6 +64,7 @@ class AltruismPPOConfig(NeighbourPPOConfig):
         self.initial_alpha = DEFAULT_INITIAL_ALPHA
         self.alpha_bounds = DEFAULT_ALPHA_BOUNDS
         self.alpha_in_observation = False
+        self.alpha_sharing = ALPHA_PERSONAL
 
     @override(NeighbourPPOConfig)
     def training(
@@ -62,6 +73,7 @@ class AltruismPPOConfig(NeighbourPPOConfig):
         initial_alpha: float | Mapping[int | str, float] | None = NotProvided,
         alpha_bounds: tuple[float, float] | None = NotProvided,
         alpha_in_observation: bool | None = NotProvided,
+        alpha_sharing: str | None = NotProvided,
         **kwargs,
     ) -> AltruismPPOConfig:
         """Sets the training settings; NeighbourPPO's and PPO's arguments pass through.
@@ -76,6 +88,15 @@ class AltruismPPOConfig(NeighbourPPOConfig):
                 (`rllib_altruism.connectors.alpha_observation`, an env-to-module piece; the
                 env's spaces stay as they are), so the shared policy can act on it. Off by
                 default.
+            alpha_sharing: ``"personal"`` (default, the paper's): the meta step moves each
+                robot's alpha_i along its own meta-gradient, so robots in different roles
+                can learn different altruism. ``"shared"``: every alpha moves along the mean
+                of the robots' meta-gradients (the meta objective's derivative in one alpha
+                common to all robots, over N), so all alphas stay equal; `initial_alpha`
+                must then be one value for all robots. It separates personalisation from
+                meta-learned altruism as such (`benchmarks/meta_alpha.py`,
+                ``gradient_shared``). Tune's population loop perturbs each robot's alpha
+                on its own and refuses it.
 
         Returns:
             This config.
@@ -85,6 +106,7 @@ class AltruismPPOConfig(NeighbourPPOConfig):
             initial_alpha=initial_alpha,
             alpha_bounds=alpha_bounds,
             alpha_in_observation=alpha_in_observation,
+            alpha_sharing=alpha_sharing,
         )
         return self
 
@@ -112,7 +134,17 @@ class AltruismPPOConfig(NeighbourPPOConfig):
             raise ValueError(
                 f"alpha_in_observation must be True or False, got {self.alpha_in_observation!r}"
             )
-        for index, alpha in enumerate(self.initial_alpha_vector()):
+        if self.alpha_sharing not in ALPHA_SHARINGS:
+            raise ValueError(
+                f"alpha_sharing must be one of {ALPHA_SHARINGS}, got {self.alpha_sharing!r}"
+            )
+        initial = self.initial_alpha_vector()
+        if self.alpha_sharing == ALPHA_SHARED and len(set(initial)) > 1:
+            raise ValueError(
+                f"alpha_sharing='shared' keeps one alpha for all robots, but initial_alpha "
+                f"{self.initial_alpha!r} gives them different ones"
+            )
+        for index, alpha in enumerate(initial):
             if not -1.0 < alpha < 1.0:
                 raise ValueError(f"initial_alpha {alpha!r} of robot {index} is outside (-1, 1)")
             if not low <= alpha <= high:
@@ -181,7 +213,8 @@ class AltruismPPO(NeighbourPPO):
 
         Args:
             alpha: One number for all robots, a dict from robot id to alpha (the others
-                keep theirs), or a sequence of N values. Each must lie in `alpha_bounds`.
+                keep theirs), or a sequence of N values. Each must lie in `alpha_bounds`;
+                with ``alpha_sharing="shared"`` all must be equal.
         """
         current = self.get_alpha()
         if isinstance(alpha, Mapping):
@@ -196,6 +229,11 @@ class AltruismPPO(NeighbourPPO):
         low, high = self.config.alpha_bounds
         if np.any(vector < low) or np.any(vector > high):
             raise ValueError(f"alpha {vector.tolist()!r} is outside alpha_bounds {(low, high)!r}")
+        if self.config.alpha_sharing == ALPHA_SHARED and np.ptp(vector) > 0:
+            raise ValueError(
+                f"alpha {np.asarray(vector).tolist()!r} differs between robots, but "
+                "alpha_sharing='shared' keeps one alpha for all"
+            )
         self._set_alpha_everywhere(np.array(vector, dtype=np.float32))
 
     def _set_alpha_everywhere(self, vector: np.ndarray) -> None:

@@ -69,6 +69,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from ray.rllib.utils.annotations import override
 
 from rllib_altruism.altruism_ppo import (
+    ALPHA_PERSONAL,
     DEFAULT_ALPHA_BOUNDS,
     AltruismPPO,
     AltruismPPOConfig,
@@ -284,6 +285,12 @@ def population_param_space(config: Mapping[str, Any], settings: MetaSettings) ->
     seed per member (a grid), each member's initial alphas, and the meta block's meta step."""
     from ray import tune
 
+    if config.get("alpha_sharing", ALPHA_PERSONAL) != ALPHA_PERSONAL:
+        # PBT explores robot by robot (`AlphaPerturbation`), which would split a shared alpha.
+        raise ValueError(
+            f"alpha_sharing {config['alpha_sharing']!r}: the population loop perturbs each "
+            "robot's alpha on its own and runs with alpha_sharing='personal' only"
+        )
     space = copy.deepcopy(dict(config))
     space["meta_step"] = settings.meta_step
     space[ALPHA_PERTURBATION_KEY] = None

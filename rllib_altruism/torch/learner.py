@@ -21,7 +21,11 @@ dummy per-row weight), so the cost does not grow with the number of robots. Then
 objective ``M(w) = mean_acted(s * standardise(A(w)))`` (over the rows that acted, as the update)
 is differentiated with respect to ``w`` by autograd through `mixing.mix_advantages` and the
 standardisation (the update used the standardised mix, and its mean and std depend on ``w``),
-and Adam takes one ascent step; alpha is clamped into ``alpha_bounds``. The scalar ``eta`` is
+and Adam takes one ascent step; alpha is clamped into ``alpha_bounds``. With AltruismPPO's
+``alpha_sharing="shared"`` the gradient is first replaced, robot by robot, by its mean over
+the N robots: the derivative of ``M`` in one alpha tied across all robots, divided by N (Adam
+is indifferent to that scale), so every alpha takes the same step and equal alphas stay equal
+(their Adam moments are equal too). The scalar ``eta`` is
 a positive constant that Adam's normalisation absorbs. Adam's moments are part of the
 learner's state (`META_OPTIMIZER_STATE`, beside RLlib's optimiser state), so a restored run
 continues exactly; alpha itself is in the RLModule state.
@@ -58,6 +62,7 @@ from ray.rllib.utils.framework import try_import_torch
 from ray.rllib.utils.numpy import convert_to_numpy
 from ray.rllib.utils.torch_utils import explained_variance
 
+from rllib_altruism.altruism_ppo import ALPHA_SHARED
 from rllib_altruism.connectors.columns import (
     ACTED,
     GLOBAL_ADVANTAGES,
@@ -251,6 +256,9 @@ class NeighbourPPOTorchLearner(NeighbourPPOLearner, PPOTorchLearner):
         mixed = _standardised(self._mixed_advantage(mix, parameter, batch), valid)
         objective = (sensitivity * mixed[valid]).mean()
         objective.backward()
+        if mix == MIX_ALTRUISM and config.alpha_sharing == ALPHA_SHARED:
+            # One alpha for all robots: each takes the robots' mean meta-gradient.
+            parameter.grad.copy_(parameter.grad.mean().expand_as(parameter.grad))
         gradient_norm = parameter.grad.norm()
         optimiser.step()
         with torch.no_grad():
