@@ -446,6 +446,12 @@ def roles_label(fixed_roles: bool) -> str:
 
 
 def run_path(runs_dir: Path, task: str, fixed_roles: bool, regime: str, seed: int) -> Path:
+    """Where the run's file is: this version's name, or, for a single pair with re-shared
+    roles, the name of the version before tasks and roles if such a file is there (so the
+    committed ``results/meta_alpha/`` runs are found by a rerun of their command)."""
+    legacy = runs_dir / f"{task}__{regime}__seed{seed}.json"
+    if not fixed_roles and legacy.exists():
+        return legacy
     return runs_dir / f"{task}__{roles_label(fixed_roles)}__{regime}__seed{seed}.json"
 
 
@@ -950,7 +956,10 @@ def main(argv=None) -> dict:
         for task in args.pairs
         for regime in regimes
     ]
-    to_run = [step for step in plan if not finished_run(step[3], args.env_steps)]
+    try:
+        to_run = [step for step in plan if not finished_run(step[3], args.env_steps)]
+    except ValueError as error:  # a run file of another budget: one line, before Ray starts
+        sys.exit(f"meta_alpha.py: error: {error}")
     print(f"{len(plan)} runs, {len(plan) - len(to_run)} finished in an earlier run (skipped)")
     if to_run:
         start_local_ray(num_cpus=2)

@@ -319,6 +319,16 @@ def test_a_finished_run_is_skipped_and_one_of_another_budget_refused(meta_alpha,
         meta_alpha.finished_run(path, 1000)
 
 
+def test_a_run_of_the_version_before_roles_is_found_by_its_old_name(meta_alpha, tmp_path):
+    old = tmp_path / "line_to_U__gradient__seed1.json"
+    old.write_text(json.dumps({"env_steps": 100_000}))
+    assert meta_alpha.run_path(tmp_path, "line_to_U", False, "gradient", 1) == old
+    assert meta_alpha.finished_run(old, 100_000)
+    # fixed roles never ran in that version: its file is not theirs
+    fixed = meta_alpha.run_path(tmp_path, "line_to_U", True, "gradient", 1)
+    assert fixed.name == "line_to_U__fixed_roles__gradient__seed1.json"
+
+
 def test_the_summary_files_come_from_the_run_files_old_and_new(meta_alpha, tmp_path):
     runs_dir = tmp_path / "runs"
     runs_dir.mkdir()
