@@ -1054,12 +1054,13 @@ def markdown(runs: list[dict], result: dict) -> str:
         "| p | p (Holm) |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    metric_names = dict(CONTRAST_METRICS)
     for row in result["level_contrasts"]:
         low, high = row["bootstrap_ci"]
         boot = "" if low != low else f" [{low:.3f}, {high:.3f}]"
         lines.append(
             f"| {row['task']} | {row['roles']} | {row['first']} - {row['second']} | "
-            f"{row['metric']} | {len(row['seeds'])} | {row['first_mean']:.3f} | "
+            f"{metric_names[row['metric']]} | {len(row['seeds'])} | {row['first_mean']:.3f} | "
             f"{row['second_mean']:.3f} | {row['difference']:+.3f} ± "
             f"{_half_width(row['ci_half_width'])}{boot} | "
             f"{'n/a' if row['d_z'] != row['d_z'] else format(row['d_z'], '.2f')} | "
