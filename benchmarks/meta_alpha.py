@@ -102,7 +102,6 @@ from scipy import stats
 import freeform_reconfig
 import rllib_altruism
 from rllib_altruism import AltruismPPOConfig
-from rllib_altruism.altruism_ppo import ALPHA_PERSONAL, ALPHA_SHARED
 from rllib_altruism.callbacks import (
     ALPHA_METRICS_KEY,
     ALPHA_PER_ROBOT_PREFIX,
@@ -116,6 +115,7 @@ from rllib_altruism.callbacks import (
     RECONFIGURATION_TIME,
     SUCCESS,
 )
+from rllib_altruism.mixing import ALPHA_PERSONAL, ALPHA_SHARED
 from rllib_altruism.studies.evaluation import load_policy, mean_and_ci, run_episode
 from rllib_altruism.studies.launch import start_local_ray
 from rllib_altruism.studies.meta import GLOBAL_RETURN_METRIC, MetaSettings, run_population

@@ -23,7 +23,7 @@ from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.utils.annotations import override
 
 from rllib_altruism.connectors.neighbour_signals import robot_index
-from rllib_altruism.mixing import MIX_ALTRUISM
+from rllib_altruism.mixing import ALPHA_PERSONAL, ALPHA_SHARED, ALPHA_SHARINGS, MIX_ALTRUISM
 from rllib_altruism.neighbour_ppo import NeighbourPPO, NeighbourPPOConfig, shared_module
 from rllib_altruism.rl_module import MODEL_INITIAL_ALPHA
 
@@ -31,11 +31,6 @@ from rllib_altruism.rl_module import MODEL_INITIAL_ALPHA
 DEFAULT_INITIAL_ALPHA = 0.5
 # Strictly inside (-1, 1) with a margin, so a meta step can never reach pure (anti-)altruism.
 DEFAULT_ALPHA_BOUNDS = (-0.95, 0.95)
-# `alpha_sharing`: one alpha per robot, each meta-learned on its own (the paper's), or one
-# alpha common to all robots, meta-learned on the robots' mean meta-gradient (an ablation).
-ALPHA_PERSONAL = "personal"
-ALPHA_SHARED = "shared"
-ALPHA_SHARINGS = (ALPHA_PERSONAL, ALPHA_SHARED)
 
 
 class AltruismPPOConfig(NeighbourPPOConfig):

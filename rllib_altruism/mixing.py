@@ -30,6 +30,12 @@ MIX_OWN = "own"
 MIX_ALTRUISM = "altruism"
 MIX_COORDINATED = "coordinated"
 MIXES = (MIX_OWN, MIX_ALTRUISM, MIX_COORDINATED)
+# AltruismPPO's `alpha_sharing` (the learner's meta step reads it): one alpha per robot, each
+# meta-learned on its own (the paper's), or one alpha common to all robots, meta-learned on the
+# robots' mean meta-gradient (an ablation).
+ALPHA_PERSONAL = "personal"
+ALPHA_SHARED = "shared"
+ALPHA_SHARINGS = (ALPHA_PERSONAL, ALPHA_SHARED)
 
 # PPO's own floor on the advantage spread (ray/rllib/connectors/learner/
 # general_advantage_estimation.py): a batch of identical advantages is centred, not blown up.

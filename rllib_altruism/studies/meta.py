@@ -69,12 +69,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from ray.rllib.utils.annotations import override
 
 from rllib_altruism.altruism_ppo import (
-    ALPHA_PERSONAL,
     DEFAULT_ALPHA_BOUNDS,
     AltruismPPO,
     AltruismPPOConfig,
 )
 from rllib_altruism.callbacks import ALPHA_METRICS_KEY, ALPHA_STD, GLOBAL_RETURN
+from rllib_altruism.mixing import ALPHA_PERSONAL
 from rllib_altruism.rl_module import DEFAULT_NUM_ROBOTS
 from rllib_altruism.studies.launch import fit, restored_tuner, run_config
 from rllib_altruism.studies.progress import progress_reporter

@@ -62,7 +62,6 @@ from ray.rllib.utils.framework import try_import_torch
 from ray.rllib.utils.numpy import convert_to_numpy
 from ray.rllib.utils.torch_utils import explained_variance
 
-from rllib_altruism.altruism_ppo import ALPHA_SHARED
 from rllib_altruism.connectors.columns import (
     ACTED,
     GLOBAL_ADVANTAGES,
@@ -81,6 +80,7 @@ from rllib_altruism.learner import (
     NeighbourPPOLearner,
 )
 from rllib_altruism.mixing import (
+    ALPHA_SHARED,
     MIN_ADVANTAGE_STD,
     MIX_ALTRUISM,
     MIX_COORDINATED,

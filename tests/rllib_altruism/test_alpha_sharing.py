@@ -16,7 +16,6 @@ from ray.rllib.core.columns import Columns
 
 import rllib_altruism
 from rllib_altruism import AltruismPPOConfig
-from rllib_altruism.altruism_ppo import ALPHA_PERSONAL, ALPHA_SHARED
 from rllib_altruism.connectors.columns import (
     ACTED,
     GLOBAL_ADVANTAGES,
@@ -24,6 +23,7 @@ from rllib_altruism.connectors.columns import (
     OWN_ADVANTAGES,
     ROBOT_INDEX,
 )
+from rllib_altruism.mixing import ALPHA_PERSONAL, ALPHA_SHARED
 from rllib_altruism.studies.meta import MetaSettings, population_param_space
 
 OBS = gym.spaces.Box(-1, 1, (43,), np.float32)

@@ -13,8 +13,8 @@ from scipy import stats
 from test_readme_figures import _benchmark
 
 import freeform_reconfig
-from rllib_altruism.altruism_ppo import ALPHA_PERSONAL, ALPHA_SHARED
 from rllib_altruism.callbacks import CONGRUENCE, GLOBAL_RETURN
+from rllib_altruism.mixing import ALPHA_PERSONAL, ALPHA_SHARED
 
 NUM_MODULES = 12
 # line_to_U under fixed roles: robots 3-8 start on their slots, the arms' robots move
