@@ -240,6 +240,15 @@ class TrainedPolicy:
         """The policy reads ``[obs_i, phi]`` (CoPO)."""
         return any(isinstance(p, AppendLCFToObservation) for p in self.observation_pieces)
 
+    def reseed(self, seed: int) -> None:
+        """Seeds the sampling of actions (`evaluate` does before each episode, so that a
+        sampled episode is the same whenever its seed is). torch's global generator: the
+        distributions of RLlib sample from it."""
+        if self.stochastic:
+            import torch
+
+            torch.manual_seed(seed)
+
     def __call__(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         import torch
 
@@ -594,6 +603,9 @@ def evaluate(
             if check is not None:
                 check(env, f"pair {task.pair!r} with {env.num_modules} modules")
             for k in range(episodes):
+                reseed = getattr(policy, "reseed", None)  # a trained policy's sampling
+                if reseed is not None:
+                    reseed(seed + k)
                 metrics = run_episode(env, policy, seed + k)
                 records.append(
                     EpisodeRecord(

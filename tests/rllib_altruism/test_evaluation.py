@@ -24,6 +24,8 @@ from rllib_altruism.callbacks import NUM_WORLD_STEPS_SAMPLED_LIFETIME
 from rllib_altruism.studies.cli import main
 from rllib_altruism.studies.evaluation import (
     EvaluationError,
+    evaluate,
+    evaluation_tasks,
     load_policy,
     locate_checkpoint,
     mean_and_ci,
@@ -450,3 +452,17 @@ def test_a_relative_checkpoint_path_loads(tiny_trial, tmp_path, monkeypatch):
     monkeypatch.chdir(checkpoint.parent)
     policy = load_policy(checkpoint.name)
     assert policy.algorithm == "IPPO"
+
+
+def test_a_sampled_evaluation_is_the_same_whenever_it_runs(tiny_trial):
+    """Sampled actions are seeded per episode: a rerun of an evaluation (a comparison's trial
+    evaluated again) gives the same episodes, whatever ran in between."""
+    trial, _ = tiny_trial
+    sampled = load_policy(trial, stochastic=True)
+    tasks = evaluation_tasks(sampled.env_config, pairs=["line_to_U"], max_steps=15)
+    first = evaluate(sampled, tasks, episodes=2, seed=7, progress=False)
+    sampled(freeform_reconfig.parallel_env(pair="line_to_U").reset(seed=0)[0])  # draws between
+    again = evaluate(sampled, tasks, episodes=2, seed=7, progress=False)
+    assert [r.final_configuration for r in first] == [r.final_configuration for r in again]
+    other = evaluate(sampled, tasks, episodes=1, seed=8, progress=False)
+    assert other[0].final_configuration != first[0].final_configuration
