@@ -1233,14 +1233,20 @@ class PlannerPolicy:
         env = self.env
         if self._sim is None:
             self._sim = World(env.world.positions, env.world.target_adjacency)
+            self._sim_rolled = np.zeros(env.num_modules, dtype=bool)
             return self._sim
         sim = self._sim
+        # only the bodies that moved (in the env's step or in our copy's last one) are put
+        # back: the others stand where they were posed (a body moves only by its velocity)
+        stale = self._sim_rolled | np.any(sim.positions != env.world.positions, axis=1)
         sim.positions[:] = env.world.positions
         sim.target_adjacency = env.world.target_adjacency
         # our copy's own geometry and bodies (World has no public re-pose)
         sim._update_geometry()
-        for body, (x, y) in zip(sim.bodies, sim.positions, strict=True):
-            body.position = (float(x), float(y))
+        for module in np.flatnonzero(stale):
+            x, y = sim.positions[module]
+            sim.bodies[module].position = (float(x), float(y))
+        self._sim_rolled[:] = False
         return sim
 
     def _shield(self, commands: np.ndarray, planned: dict) -> None:
@@ -1257,6 +1263,7 @@ class PlannerPolicy:
         for _ in range(SHIELD_ROUNDS):
             world = self._copy_of_world()
             wants = (commands[:, 2] > 0) & ~env.done_mask
+            self._sim_rolled |= wants
             outcome = world.step(_env_velocities(commands), wants)
             culprits = np.flatnonzero((outcome.collisions > 0) | (outcome.breaks > 0))
             culprits = [m for m in culprits if m in planned]

@@ -188,6 +188,17 @@ def shortest_crawls(
     goals = np.asarray(goals, dtype=float).reshape(-1, 2)
     if len(pivots) == 0 or len(goals) == 0:
         return {}
+    # most searches that fail place no goal on any free arc at all (the goals lie in pockets
+    # or behind other modules): the circles near the goals alone tell, at a fraction of the
+    # cost of the whole graph
+    goal_offsets = goals[None] - pivots[:, None]
+    to_goals = np.hypot(goal_offsets[..., 0], goal_offsets[..., 1])
+    near_goals = ((to_goals <= goal_reach) & (to_goals > 0.5)).any(axis=1)
+    if not near_goals.any():
+        return {}
+    part = _CrawlGraph(start, pivots, extra, extra_clearances, start_pivots, cache, near_goals)
+    if not part.add_goals(goals, goal_reach):
+        return {}
     graph = _CrawlGraph(start, pivots, extra, extra_clearances, start_pivots, cache)
     graph.join_start()
     graph.add_hops()
@@ -212,7 +223,9 @@ class _CrawlGraph:
 
     SOURCE = 0  # node 0: the start, joined to every start circle
 
-    def __init__(self, start, pivots, extra, extra_clearances, start_pivots, cache):
+    def __init__(self, start, pivots, extra, extra_clearances, start_pivots, cache, only=None):
+        """``only``: optional (K,) bool, the pivots whose circles are built (default all;
+        a part of the graph, the same circles as in the whole)."""
         self.start, k, e = start, len(pivots), len(extra)
         self.num_pivots = k
         blockers = np.vstack([pivots, extra])
@@ -224,9 +237,11 @@ class _CrawlGraph:
         self.regular: dict[int, int] = {}  # pivot -> its hop-distance circle
         # only circles near the structure's surface matter: a pivot circle fully covered by
         # its neighbours' disks is dropped by free_intervals
-        pair_offsets = pivots[:, None, :] - blockers[None, :, :]
-        pair_d = np.hypot(pair_offsets[..., 0], pair_offsets[..., 1])
-        for j in range(k):
+        built = np.ones(k, dtype=bool) if only is None else np.asarray(only, dtype=bool)
+        pair_offsets = pivots[built][:, None, :] - blockers[None, :, :]
+        pair_d = np.full((k, k + e), np.inf)
+        pair_d[built] = np.hypot(pair_offsets[..., 0], pair_offsets[..., 1])
+        for j in np.flatnonzero(built):
             radius = clearances[j]
             near = pair_d[j] < radius + clearances + 1e-12
             near[j] = False
@@ -237,7 +252,7 @@ class _CrawlGraph:
                 self.regular[j] = len(self.circles)
                 self.circles.append(_Circle(j, pivots[j], radius, intervals))
         self.start_circles = []
-        first = self.to_start[:k] <= BOND_DISTANCE
+        first = (self.to_start[:k] <= BOND_DISTANCE) & built
         if start_pivots is not None:
             first &= start_pivots
         for j in np.flatnonzero(first):
