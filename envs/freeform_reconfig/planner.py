@@ -780,12 +780,13 @@ class PlannerPolicy:
         env = self.env
         slot = free_positions[g]
         with_g = np.vstack([occupied, slot[None]])
-        others = [free_positions[h] for h in np.flatnonzero(unclaimed) if h != g]
+        others_slots = np.flatnonzero(unclaimed)
+        others_slots = others_slots[others_slots != g]
         waiting = ~env.done_mask & ~self.active
-        others += list(env.world.positions[waiting])
-        for point in others:
-            if np.linalg.norm(point - slot) > OPEN_RADIUS:
-                continue
+        others = np.vstack([free_positions[others_slots], env.world.positions[waiting]])
+        # only points within OPEN_RADIUS of the slot can lose their opening to it
+        near = np.linalg.norm(others - slot, axis=1) <= OPEN_RADIUS
+        for point in others[near]:
             if is_open(point, occupied) and not is_open(point, with_g):
                 return True
         return False

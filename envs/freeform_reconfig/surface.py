@@ -202,7 +202,7 @@ def shortest_crawls(
     graph = _CrawlGraph(start, pivots, extra, extra_clearances, start_pivots, cache)
     graph.join_start()
     graph.add_hops()
-    goal_nodes = graph.add_goals(goals, goal_reach)
+    goal_nodes = graph.add_goals(goals, goal_reach, near_goals)
     graph.add_arcs(graph.forbidden_nodes(forbidden, pivot_ids))
     distances, predecessors = graph.search()
     best: dict[int, tuple[float, int]] = {}
@@ -295,10 +295,14 @@ class _CrawlGraph:
                     if where is not None:
                         self.edges.append((node, self.add_node(self.regular[blocker], *where), 0.0))
 
-    def add_goals(self, goals, goal_reach) -> dict[int, int]:
-        """A node where each circle comes nearest a goal within reach: node -> goal index."""
+    def add_goals(self, goals, goal_reach, near_goals=None) -> dict[int, int]:
+        """A node where each circle comes nearest a goal within reach: node -> goal index.
+        ``near_goals``: optional (K,) bool, the pivots with a goal in reach (the others'
+        circles are skipped)."""
         goal_nodes: dict[int, int] = {}
         for c, circle in enumerate(self.circles):
+            if near_goals is not None and not near_goals[circle.pivot]:
+                continue
             offsets = goals - circle.centre
             distances = np.hypot(offsets[:, 0], offsets[:, 1])
             for g in np.flatnonzero((distances <= goal_reach) & (distances > 0.5)):
