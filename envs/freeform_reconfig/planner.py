@@ -517,7 +517,6 @@ class PlannerPolicy:
             if not self._encloses(g, free_positions, unclaimed, occupied)
         ]
         candidates = self._candidates()
-        plans = []
         reusable = {m.module: m for m in self._cache} if self._only_starts else {}
         self._only_starts = True
         # goals that enclose no other free slot first; if none is reached, any clear slot
@@ -536,21 +535,77 @@ class PlannerPolicy:
         grown = [g for g in safe if anchored[g]]
         if grown and len(grown) < len(safe):
             tiers = [grown] + tiers
+        # the target grows from the done modules only, while any is done: a slot placed
+        # apart from them starts a second done piece, and the modules still to move between
+        # two pieces end as the only chain joining them, every one a joint that can never
+        # leave (most deadlocks of random pairs). Only when nothing else can start (no goal
+        # beside the done part is reached, no joint beside it may move, nothing to park)
+        # does a module go to a slot apart.
+        rounds = [(tiers, self._own_slots)]
+        if env.done_mask.any():
+            beside = {m: [g for g in own if anchored[g]] for m, own in self._own_slots.items()}
+            beside = {m: own for m, own in beside.items() if own}
+            rounds.insert(0, ([grown] if grown else [], beside))
+        plans = []
+        for k, (round_tiers, own_slots) in enumerate(rounds):
+            if k > 0:
+                if plans or self.movers:
+                    break
+                plans = self._parking_plans(candidates, free, free_positions, unclaimed)
+                if plans:
+                    break
+            # (a goal that shuts something in is for the last round only)
+            plans = self._goal_plans(
+                round_tiers,
+                own_slots,
+                candidates,
+                free,
+                free_positions,
+                unclaimed,
+                reusable,
+                may_shut=k == len(rounds) - 1,
+            )
+            if not plans and not self.movers:
+                plans = self._pinned_plans(
+                    round_tiers, own_slots, candidates, free, free_positions, unclaimed
+                )
+        if not plans and not self.movers and len(rounds) == 1:
+            plans = self._parking_plans(candidates, free, free_positions, unclaimed)
+        self._cache = list(plans)
+        if not plans and not self.movers:
+            self.stall_reason = self._why_stalled(
+                candidates, safe or list(np.flatnonzero(clear)), clear, free
+            )
+            return
+        self._begin(plans)
+        if not self.movers:
+            self.stall_reason = STALL_CONFLICT
+
+    def _goal_plans(
+        self, tiers, own_slots, candidates, free, free_positions, unclaimed, reusable, may_shut
+    ) -> list[_Move]:
+        """Crawls of the candidates to the goals of the first tier that any reaches (and to
+        the slots each covers alone, ``own_slots``), the goals that shut nothing in first;
+        with ``may_shut``, failing those, one that does when nothing else is in flight."""
+        positions = self.env.world.positions
+        plans = []
+        # a crawl found before the last starts is reused only to a goal of these tiers
+        goal_set = sorted({g for tier in tiers for g in tier})
         # a goal that shuts a module still to move, or a free slot, into a pocket comes only
         # when nothing else is in flight (line_to_ring: the ring's slots beside the middle of
         # the line wedge it in); tested only on the goals that planned crawls end at
         shut: set[int] = set()
         for strict in (True, False):
-            if not strict and (plans or self.movers or not shut):
+            if not strict and (plans or self.movers or not shut or not may_shut):
                 break
             # (last: only the slots each candidate covers alone)
             for goals in tiers + [[]]:
                 goals = [g for g in goals if not strict or g not in shut]
-                movers = candidates if goals else [m for m in candidates if m in self._own_slots]
+                movers = candidates if goals else [m for m in candidates if m in own_slots]
                 if not movers:
                     continue
                 own = {
-                    m: [g for g in self._own_slots.get(m, []) if not strict or g not in shut]
+                    m: [g for g in own_slots.get(m, []) if not strict or g not in shut]
                     for m in movers
                 }
                 movers = [m for m in movers if goals or own[m]]
@@ -565,6 +620,9 @@ class PlannerPolicy:
                 )
                 for k in np.argsort(nearest)[:MAX_CANDIDATES]:
                     plan = self._reuse(movers[k], reusable)
+                    allowed = {int(free[g]) for g in goal_set + own_slots.get(movers[k], [])}
+                    if plan is not None and plan.goal_slot not in allowed:
+                        plan = None  # found for goals of another round
                     if plan is None:
                         plan = self._plan(
                             movers[k], goals + own[movers[k]], free, free_positions, unclaimed
@@ -580,19 +638,7 @@ class PlannerPolicy:
                     plans = [p for p in plans if index[p.goal_slot] in unshut]
                 if plans:
                     break
-        if not plans and not self.movers:
-            plans = self._pinned_plans(tiers, candidates, free, free_positions, unclaimed)
-        if not plans and not self.movers:
-            plans = self._parking_plans(candidates, free, free_positions, unclaimed)
-        self._cache = list(plans)
-        if not plans and not self.movers:
-            self.stall_reason = self._why_stalled(
-                candidates, safe or list(np.flatnonzero(clear)), clear, free
-            )
-            return
-        self._begin(plans)
-        if not self.movers:
-            self.stall_reason = STALL_CONFLICT
+        return plans
 
     def _begin(self, plans) -> None:
         plans.sort(key=lambda move: len(move.steps))
@@ -891,7 +937,9 @@ class PlannerPolicy:
                 return None
         return None
 
-    def _pinned_plans(self, tiers, candidates, free, free_positions, unclaimed) -> list[_Move]:
+    def _pinned_plans(
+        self, tiers, own_slots, candidates, free, free_positions, unclaimed
+    ) -> list[_Move]:
         """When no module that the structure does not hang on can reach a goal: one module
         it does hang on (an articulation point of the still modules) whose crawl to a goal
         keeps it bonded, at every point of the path and on its slot, to every part it holds
@@ -908,7 +956,7 @@ class PlannerPolicy:
         # one search each, to every clear slot and the slots it covers alone (the widest
         # goals: a joint's moves are rare, and each costs a full search)
         goals = list(tiers[-1]) if tiers else []
-        reach = {m: goals + self._own_slots.get(m, []) for m in pinned}
+        reach = {m: goals + own_slots.get(m, []) for m in pinned}
         pinned = [m for m in pinned if reach[m]]
         if not pinned:
             return []
