@@ -1,0 +1,128 @@
+"""The planner's fill order and its fast paths.
+
+* Fill order: while any module is done, a module goes to a slot apart from the done part (not
+  beside a done module, nor beside a slot a mover is bound for) only when nothing else can
+  start, so nothing is in flight then; every episode still keeps the world's rules.
+* The crawl search's shortcut (a search whose goals lie on no free arc is answered from the
+  circles near the goals alone) gives the answers of the whole graph.
+* The shield's copy of the world, re-posed body by body, stands where the env's world does.
+"""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import freeform_reconfig
+from freeform_reconfig.configuration import BOND_DISTANCE
+from freeform_reconfig.planner import GOAL_REACH, PlannerPolicy
+from freeform_reconfig.surface import _CrawlGraph, shortest_crawls
+
+
+def _load(name: str, path: Path):
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+run_checked = _load("planner_rule_checks", Path(__file__).with_name("test_planner.py")).run_checked
+
+
+def _record_starts(policy):
+    """Wrap the policy's mover starts: a list of (movers in flight before the call, the
+    moves it started, the slots beside the done part or a mover's slot at the call)."""
+    starts = []
+    start_movers = policy._start_movers
+
+    def recording(replan=True):
+        env = policy.env
+        before = dict(policy.movers)
+        anchors = [env.world.positions[env.done_mask]]
+        anchors += [m.slot_position[None] for m in before.values() if m.goal_slot >= 0]
+        anchors = np.vstack(anchors)
+        any_done = bool(env.done_mask.any())
+        start_movers(replan)
+        new = [m for k, m in policy.movers.items() if k not in before and m.goal_slot >= 0]
+        for move in new:
+            slot = env._target_slots[move.goal_slot]
+            beside = len(anchors) and np.linalg.norm(anchors - slot, axis=1).min() <= BOND_DISTANCE
+            # a settler within settling distance of its slot is rolled there first, whatever
+            # the order (the env would settle it there anyway)
+            settler = move.module in policy._pending
+            starts.append((len(before), bool(beside) or not any_done or settler))
+
+    policy._start_movers = recording
+    return starts
+
+
+def test_a_slot_apart_from_the_done_part_is_taken_only_when_nothing_else_is_in_flight():
+    apart = 0
+    # seed 0 was a deadlock before the done part grew as one piece; seed 12 needs one slot
+    # apart from it
+    for seed in (0, 12):
+        env = freeform_reconfig.parallel_env(num_modules=12, pair="random", max_steps=600)
+        policy = PlannerPolicy(env)
+        starts = _record_starts(policy)
+        metrics = run_checked(env, policy, seed=seed)
+        assert metrics["collision_count"] == 0 and metrics["break_count"] == 0
+        assert metrics["success"] == 1.0
+        for in_flight, beside in starts:
+            assert beside or in_flight == 0, f"seed {seed}: a slot apart taken while in flight"
+            apart += not beside
+    assert apart > 0  # the rule was exercised, not only the growth beside the done part
+
+
+def _whole_graph_crawls(start, pivots, extra, clearances, goals):
+    """The search without its shortcut: the whole graph, every time."""
+    graph = _CrawlGraph(start, pivots, extra, clearances, None, None)
+    graph.join_start()
+    graph.add_hops()
+    goal_nodes = graph.add_goals(goals, GOAL_REACH)
+    graph.add_arcs(set())
+    distances, _ = graph.search()
+    best = {}
+    for node, g in goal_nodes.items():
+        if np.isfinite(distances[node]):
+            best[g] = min(best.get(g, np.inf), float(distances[node]))
+    return best
+
+
+def test_the_search_shortcut_answers_as_the_whole_graph():
+    rng = np.random.default_rng(3)
+    found = unreachable = 0
+    for seed in range(6):
+        env = freeform_reconfig.parallel_env(num_modules=12, pair="random")
+        env.reset(seed=seed)
+        positions = env.world.positions
+        for mover in range(0, 12, 3):
+            pivots = np.delete(positions, mover, axis=0)
+            ids = np.delete(np.arange(12), mover)
+            # goals: the slots, and points scattered over and around the structure (many in
+            # pockets or under modules, which no free arc reaches)
+            scattered = positions[rng.integers(12, size=6)] + rng.normal(0, 0.8, (6, 2))
+            for goals in (env._target_slots, scattered):
+                extra = np.zeros((0, 2))
+                fast = shortest_crawls(
+                    positions[mover], pivots, ids, extra, np.zeros(0), goals, GOAL_REACH
+                )
+                whole = _whole_graph_crawls(positions[mover], pivots, extra, np.zeros(0), goals)
+                assert set(fast) == set(whole)
+                for g, crawl in fast.items():
+                    assert crawl.length == pytest.approx(whole[g])
+                found += bool(fast)
+                unreachable += not fast
+    assert found and unreachable  # both kinds of answer were compared
+
+
+def test_the_shields_copy_stands_where_the_world_does():
+    env = freeform_reconfig.parallel_env(pair="blob_to_line", max_steps=200)
+    policy = PlannerPolicy(env)
+    observations, _ = env.reset(seed=0)
+    for _ in range(30):
+        observations, *_ = env.step(policy(observations))
+        sim = policy._copy_of_world()
+        bodies = np.array([tuple(body.position) for body in sim.bodies])
+        np.testing.assert_allclose(bodies, env.world.positions, atol=1e-12)
+        np.testing.assert_array_equal(sim.adjacency, env.world.adjacency)
