@@ -1042,9 +1042,12 @@ class PlannerPolicy:
         ring = HOP_DISTANCE * np.stack([np.cos(angles), np.sin(angles)], axis=1)
         zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
         for joint in covering:
-            for module in candidates:
-                if self._parked[module] >= MAX_PARKING_PER_MODULE:
-                    continue
+            # the nearest free modules to the joint first, as many as a goal search plans
+            near = sorted(
+                (m for m in candidates if self._parked[m] < MAX_PARKING_PER_MODULE),
+                key=lambda m: np.linalg.norm(positions[m] - positions[joint]),
+            )
+            for module in near[:MAX_CANDIDATES]:
                 # the parts once both the joint and the mover are gone: a leaf that hangs on
                 # the joint only needs to hang on anything else
                 rest = still[(still != joint) & (still != module)]
@@ -1094,9 +1097,15 @@ class PlannerPolicy:
         if scaffold and not lonely.any():
             return []
         plans = []
-        for module in candidates:
-            if self._parked[module] >= MAX_PARKING_PER_MODULE:
-                continue
+        movable = [m for m in candidates if self._parked[m] < MAX_PARKING_PER_MODULE]
+        if scaffold:
+            # a scaffold may be any module: the nearest to a lonely slot first, as many as a
+            # goal search plans (each is a search of the whole surface)
+            to_lonely = [
+                np.linalg.norm(free_positions[lonely] - positions[m], axis=1).min() for m in movable
+            ]
+            movable = [movable[k] for k in np.argsort(to_lonely, kind="stable")[:MAX_CANDIDATES]]
+        for module in movable:
             covers = np.linalg.norm(free_positions - positions[module], axis=1) < SLOT_CLEARANCE
             if not scaffold and not covers.any():
                 continue
