@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.sparse.csgraph import connected_components
 
 import freeform_reconfig
 from freeform_reconfig.bounds import time_lower_bound
@@ -93,7 +94,20 @@ def run_episode(env, seed: int) -> dict:
         "failure": failure,
         # share of the modules on their slots when it stopped (how far a failure got)
         "done_share": float(np.mean(env.done_mask)),
+        # pieces the done modules form by their own bonds when it stopped: done modules never
+        # move again, so pieces can only be joined by filling the slots between them, and a
+        # deadlock with several pieces is the modules still to move left as their only link
+        "done_pieces": done_pieces(env),
     }
+
+
+def done_pieces(env) -> int:
+    """Connected pieces of the done modules' own bond graph (0 when none is done)."""
+    done = np.flatnonzero(env.done_mask)
+    if not len(done):
+        return 0
+    count, _ = connected_components(env.world.adjacency[np.ix_(done, done)], directed=False)
+    return int(count)
 
 
 def summarise(runs: list[dict]) -> dict:
@@ -117,6 +131,10 @@ def summarise(runs: list[dict]) -> dict:
         "mean_time": float(np.mean([r["time"] for r in successes])) if successes else None,
         "max_time": int(max(r["time"] for r in successes)) if successes else None,
         "mean_done_share": float(np.mean([r["done_share"] for r in runs])),
+        # failures whose done modules stood in more than one piece
+        "failures_in_pieces": int(
+            sum(1 for r in runs if not r["success"] and r["done_pieces"] > 1)
+        ),
         "mean_bound": float(np.mean([r["bound"] for r in runs])),
         "mean_ratio": float(np.mean(ratios)) if ratios else None,
         "max_ratio": float(np.max(ratios)) if ratios else None,
@@ -230,8 +248,9 @@ def report(result: dict) -> str:
             "",
             "| random pairs | episodes | success | congruence | collisions | loops | breaks "
             "| held by the shield | on slots at the end | time (mean / max) | mean time / bound "
-            "| planning s (mean / max) | failures by class (episodes) |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| planning s (mean / max) | failures by class (episodes) "
+            "| failures with the done part in pieces |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for size, entry in result["random"].items():
             m = entry["summary"]
@@ -242,7 +261,8 @@ def report(result: dict) -> str:
                 f"| {size} modules | {m['episodes']} | {m['success']:.2f} | {m['congruence']:.3f} "
                 f"| {m['collisions']} | {m['loops']} | {m['breaks']} | {m['shielded']} "
                 f"| {m['mean_done_share']:.2f} | {times} | {ratio} | "
-                f"{m['mean_planning_seconds']:.2f} / {m['max_planning_seconds']:.2f} | {failures} |"
+                f"{m['mean_planning_seconds']:.2f} / {m['max_planning_seconds']:.2f} | {failures} "
+                f"| {m.get('failures_in_pieces', '-')} |"
             )
         lines += ["", "Why the planner stalled (episodes), per size:", ""]
         for size, entry in result["random"].items():
