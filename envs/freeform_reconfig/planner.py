@@ -52,13 +52,23 @@ the modules already in place, in an order that encloses no free slot):
   module or a slot in). A free slot is a goal if it is clear, and first if filling it closes
   the last opening of no other free slot or module still to move (``is_open``, local). Among
   those, slots that will bond to a done module (or to a mover's slot) come first, so the done
-  part grows as one piece and no done module comes to hang on a module still to move. A goal
-  whose filling would shut a module still to move or another free slot in a pocket of the
-  standing modules (``enclosed``, a raster test that sees a ring closing round the middle
-  of a line, and a module wedged between done ones) is taken only when nothing else is in
-  flight. A module lying a little off a free slot that only it keeps from being clear may
-  take that slot (the deepest in the target if it covers several). Among the goals the
-  mover with the shortest crawl goes first, then the next, in parallel where allowed.
+  part grows as one piece and no done module comes to hang on a module still to move.
+  While any module is done, that is a rule, not a preference: goals (and the joints' moves)
+  come from beside the done part in a first round, then parking, and a slot apart from the
+  done part only in a last round, when nothing else can start (so nothing is in flight
+  then). Why: done modules never move again, so if the done modules stand in two pieces,
+  the only way to join them is to fill the slots between; left for last, the modules still
+  to move end as the only chain between the pieces, each of them a joint, and none can
+  leave (the commonest deadlock of random pairs, whose placement leaves done modules here
+  and there at reset; with the done part whole, some module still to move is always no
+  joint: a leaf of a spanning tree of the rest with the done part contracted to one node).
+  A goal whose filling would shut a module still to move or another free slot in a pocket
+  of the standing modules (``enclosed``, a raster test that sees a ring closing round the
+  middle of a line, and a module wedged between done ones) is taken only in the last
+  round, when nothing else is in flight. A module lying a little off a free slot that only
+  it keeps from being clear may take that slot (the deepest in the target if it covers
+  several). Among the goals the mover with the shortest crawl goes first, then the next, in
+  parallel where allowed.
 * **Joints** (modules the still structure hangs on, the articulation points) do not move
   with the others. When nothing else can start, one may move alone if every point of its
   path, and its slot, keeps it bonded to every part it holds together (``_keeps_connected``).
@@ -66,7 +76,9 @@ the modules already in place, in an order that encloses no free slot):
   that a joint covering a free slot holds together (the exact meeting points of two
   modules' circles), closing a cycle round the joint, which may then leave. Then, as before,
   a module covering a free slot is parked on the surface next to it, or one is parked
-  beside a clear slot no module is beside yet, as a scaffold (``_parking_plans``).
+  beside a clear slot no module is beside yet, as a scaffold (``_parking_plans``). Bridges
+  and scaffolds try the ``MAX_CANDIDATES`` free modules nearest the joint or the lonely slot,
+  as goal searches do (each try is a search of the whole surface).
 
 A pair the planner cannot finish leaves ``stall_reason`` set (for the benchmark's table,
 which classes it by ``STALL_CLASSES``: enclosed slot, unreachable part, deadlock, conflict);

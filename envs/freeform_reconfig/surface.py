@@ -6,7 +6,10 @@ contact distance, where it touches that module and can take it as its next pivot
 The centre's reachable set is therefore a graph: its nodes are the points where two such
 circles meet (and the start and goal points), its edges the free arcs between them, weighted
 by arc length. This module builds that graph for one mover over a set of still modules and
-finds its shortest crawl to a set of goal points (Dijkstra, scipy).
+finds its shortest crawl to a set of goal points (Dijkstra, scipy). A goal is reached on the
+circle of a pivot near it or not at all, so a search first builds only those circles: when no
+goal lies on a free arc of any (a goal in a pocket, or under other modules: most searches that
+fail), it answers at once, without the whole graph.
 
 Each obstacle o keeps a clearance ``D_o = min(HOP_DISTANCE, |x_start - o|)`` (less a hair):
 the mover never comes closer to o than it is now or than the contact distance, so a module
