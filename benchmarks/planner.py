@@ -33,10 +33,10 @@ from freeform_reconfig.planner import CONFLICT, STALL_CLASSES, PlannerPolicy
 
 STEP_LIMIT = "step limit"
 
-# Far above the planner's successful times (library pairs under 150 steps, random pairs of 12
-# and 24 modules under 310): an episode that fails has stalled (nothing moves and nothing can
-# start) long before; the table says when the limit did stop one (a 48-module episode still
-# starting moves, 59 of them with 17 parkings, when it came, 81% in place).
+# Above the planner's successful times (library pairs under 170 steps, random pairs of 12
+# modules under 370, of 24 and 48 up to 1575: growing only from the done part waits more):
+# most episodes that fail have stalled (nothing moves and nothing can start) long before; the
+# table says when the limit did stop one (2 of the 20 at 48 modules in the committed run).
 MAX_STEPS = 2000
 SIZES = (12, 24, 48)
 SEEDS = 20
