@@ -39,6 +39,8 @@ CLEARANCE_SLACK = 1e-6
 # Angles that differ by less than this are the same point of a circle.
 ANGLE_SLACK = 1e-7
 TWO_PI = 2.0 * np.pi
+# The turns a point's angle is tried at to find it on an arc (arcs are unwrapped up to 4 pi).
+_TURNS = np.array([-TWO_PI, 0.0, TWO_PI, 2 * TWO_PI])
 # Circles kept in a search cache before it is emptied (a few MB).
 CACHE_LIMIT = 100_000
 
@@ -268,6 +270,7 @@ class _CrawlGraph:
             if intervals:
                 self.start_circles.append(len(self.circles))
                 self.circles.append(_Circle(int(j), pivots[j], radius, intervals))
+        self._table = None  # the circles' arcs as arrays, made when first needed
         self.nodes: list[tuple[int, float]] = [(-1, 0.0)]  # (circle, unwrapped angle)
         self.edges: list[tuple[int, int, float]] = []
 
@@ -284,34 +287,102 @@ class _CrawlGraph:
             if where is not None:
                 self.edges.append((self.SOURCE, self.add_node(c, where[0], where[1]), 0.0))
 
+    def _interval_table(self):
+        """Every circle's free arcs as padded arrays (circle, arc): starts, ends (NaN pad)."""
+        if self._table is None:
+            width = max((len(c.intervals) for c in self.circles), default=0)
+            starts = np.full((len(self.circles), max(width, 1)), np.nan)
+            ends = np.full_like(starts, np.nan)
+            for c, circle in enumerate(self.circles):
+                for k, (a, b, _, _) in enumerate(circle.intervals):
+                    starts[c, k], ends[c, k] = a, b
+            self._table = (starts, ends)
+        return self._table
+
+    def locate_many(self, circle_indices, angles):
+        """:meth:`_Circle.locate` for many (circle, angle) queries at once: per query, found,
+        the arc index and the unwrapped angle (the first arc, then the first turn, that
+        holds it, as the one-by-one search takes them)."""
+        starts, ends = self._interval_table()
+        a, b = starts[circle_indices], ends[circle_indices]  # (Q, M)
+        thetas = np.asarray(angles)[:, None] + _TURNS[None]  # (Q, 4)
+        holds = (a[:, :, None] - ANGLE_SLACK <= thetas[:, None, :]) & (
+            thetas[:, None, :] <= b[:, :, None] + ANGLE_SLACK
+        )  # (Q, M, 4): arc-major, as the loop
+        flat = holds.reshape(len(thetas), -1)
+        found = flat.any(axis=1)
+        first = np.argmax(flat, axis=1)
+        arc, turn = np.divmod(first, len(_TURNS))
+        rows = np.arange(len(thetas))
+        theta = thetas[rows, turn]
+        clamped = np.minimum(np.maximum(theta, a[rows, arc]), b[rows, arc])
+        return found, arc, clamped
+
     def add_hops(self) -> None:
-        """An arc's end where it touches a pivot joins that pivot's circle at that point."""
-        for c, circle in enumerate(self.circles):
-            for interval, (a, b, id_a, id_b) in enumerate(circle.intervals):
-                for angle, blocker in ((a, id_a), (b, id_b)):
-                    node = self.add_node(c, interval, angle)
-                    if blocker < 0 or blocker >= self.num_pivots or blocker not in self.regular:
-                        continue
-                    point = circle.centre + circle.radius * np.array([np.cos(angle), np.sin(angle)])
-                    other = self.circles[self.regular[blocker]]
-                    where = other.locate(np.arctan2(*(point - other.centre)[::-1]))
-                    if where is not None:
-                        self.edges.append((node, self.add_node(self.regular[blocker], *where), 0.0))
+        """An arc's end where it touches a pivot joins that pivot's circle at that point.
+
+        The points and their places on the other circles are computed for all arc ends at
+        once; the nodes are then numbered in the order of a loop over circles, arcs and ends
+        (each end's node, then its hop's), so that the search breaks ties as it always has.
+        """
+        ends = [
+            (c, interval, angle, blocker)
+            for c, circle in enumerate(self.circles)
+            for interval, (a, b, id_a, id_b) in enumerate(circle.intervals)
+            for angle, blocker in ((a, id_a), (b, id_b))
+        ]
+        if not ends:
+            return
+        circle_of = np.array([e[0] for e in ends])
+        angle = np.array([e[2] for e in ends])
+        blocker = np.array([e[3] for e in ends])
+        regular = np.full(self.num_pivots + 1, -1)
+        for pivot, index in self.regular.items():
+            regular[pivot] = index
+        is_pivot = (blocker >= 0) & (blocker < self.num_pivots)
+        other = np.where(is_pivot, regular[np.where(is_pivot, blocker, self.num_pivots)], -1)
+        hop = np.flatnonzero(other >= 0)
+        found = np.zeros(len(ends), dtype=bool)
+        where_arc = np.zeros(len(ends), dtype=int)
+        where_angle = np.zeros(len(ends))
+        if len(hop):
+            centres = np.array([c.centre for c in self.circles])
+            radii = np.array([c.radius for c in self.circles])
+            c = circle_of[hop]
+            points = centres[c] + radii[c][:, None] * np.stack(
+                [np.cos(angle[hop]), np.sin(angle[hop])], axis=1
+            )
+            offsets = points - centres[other[hop]]
+            located, arc, theta = self.locate_many(
+                other[hop], np.arctan2(offsets[:, 1], offsets[:, 0])
+            )
+            found[hop], where_arc[hop], where_angle[hop] = located, arc, theta
+        for k, (c, interval, end_angle, _) in enumerate(ends):
+            node = self.add_node(c, interval, end_angle)
+            if found[k]:
+                target = self.add_node(int(other[k]), int(where_arc[k]), where_angle[k])
+                self.edges.append((node, target, 0.0))
 
     def add_goals(self, goals, goal_reach, near_goals=None) -> dict[int, int]:
         """A node where each circle comes nearest a goal within reach: node -> goal index.
         ``near_goals``: optional (K,) bool, the pivots with a goal in reach (the others'
         circles are skipped)."""
         goal_nodes: dict[int, int] = {}
-        for c, circle in enumerate(self.circles):
-            if near_goals is not None and not near_goals[circle.pivot]:
-                continue
-            offsets = goals - circle.centre
-            distances = np.hypot(offsets[:, 0], offsets[:, 1])
-            for g in np.flatnonzero((distances <= goal_reach) & (distances > 0.5)):
-                where = circle.locate(np.arctan2(offsets[g, 1], offsets[g, 0]))
-                if where is not None:
-                    goal_nodes[self.add_node(c, *where)] = int(g)
+        if not self.circles:
+            return goal_nodes
+        centres = np.array([c.centre for c in self.circles])
+        offsets = goals[None] - centres[:, None]  # (C, G, 2)
+        distances = np.hypot(offsets[..., 0], offsets[..., 1])
+        reached = (distances <= goal_reach) & (distances > 0.5)
+        if near_goals is not None:
+            reached &= np.asarray(near_goals)[[c.pivot for c in self.circles]][:, None]
+        circle_of, goal_of = np.nonzero(reached)  # circle-major, as the loop
+        if not len(circle_of):
+            return goal_nodes
+        picked = offsets[circle_of, goal_of]
+        found, arc, theta = self.locate_many(circle_of, np.arctan2(picked[:, 1], picked[:, 0]))
+        for k in np.flatnonzero(found):
+            goal_nodes[self.add_node(int(circle_of[k]), int(arc[k]), theta[k])] = int(goal_of[k])
         return goal_nodes
 
     def forbidden_nodes(self, forbidden, pivot_ids) -> set[int]:
