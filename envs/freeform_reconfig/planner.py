@@ -98,7 +98,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .configuration import BOND_DISTANCE, MIN_CENTRE_DISTANCE
 from .surface import HOP_DISTANCE, shortest_crawls
-from .world import MAX_STEP_DISTANCE, MIN_ROLLING_SPEED, SUBSTEPS, World
+from .world import MAX_STEP_DISTANCE, MIN_ROLLING_SPEED, PENETRATION_DISTANCE, SUBSTEPS, World
 
 GO, HOLD = 1.0, -1.0
 # Two movers are kept this far apart along their schedules: above the bond distance (1.05),
@@ -164,6 +164,11 @@ PATH_BOND_MARGIN = 0.01
 # Times a step is played in a copy of the world, holding back the movers that would cause a
 # conflict, before the rest go (each round holds at least one back).
 SHIELD_ROUNDS = 4
+# The shield plays a step in its copy of the world unless the rolls, worked out as the world
+# rolls them, keep every mover this much beyond the distance at which the world sees a contact
+# at every substep, and lose no bond: then the copy could only say "no conflict". A margin for
+# the physics engine's own rounding of body positions (far below it: about 1e-15).
+CLEAR_STEP_MARGIN = 0.01
 # Steps between two looks for movers to start when nothing has changed (a blocked move
 # may become possible as the movers go on).
 RECHECK_STEPS = 2
@@ -1330,6 +1335,8 @@ class PlannerPolicy:
         causes a conflict, so the step that is played has none.
         """
         env = self.env
+        if self._step_is_clear(commands):
+            return
         for _ in range(SHIELD_ROUNDS):
             world = self._copy_of_world()
             wants = (commands[:, 2] > 0) & ~env.done_mask
@@ -1349,6 +1356,45 @@ class PlannerPolicy:
                     self._only_starts = False
             if not planned:
                 return
+
+    def _step_is_clear(self, commands: np.ndarray) -> bool:
+        """This step's rolls, worked out as the world rolls them (its pivots and speeds, the
+        same arcs at the same substeps), bring no mover near a contact and lose no bond: so
+        it can have no collision and no break, and the copy of the world need not play it
+        (most steps; when in doubt the copy plays it)."""
+        world = self.env.world
+        wants = (commands[:, 2] > 0) & ~self.env.done_mask
+        pivots, speeds = world.choose_pivots(_env_velocities(commands), wants)
+        movers = np.flatnonzero(pivots >= 0)
+        if not len(movers):
+            return True
+        centres = world.positions[pivots[movers]]
+        arms = world.positions[movers] - centres
+        radii = np.hypot(arms[:, 0], arms[:, 1])
+        angles = np.arctan2(arms[:, 1], arms[:, 0])
+        turns = speeds[movers] * MAX_STEP_DISTANCE / radii / SUBSTEPS
+        thetas = angles + turns * np.arange(0, SUBSTEPS + 1)[:, None]  # the start too
+        path = centres + radii[:, None] * np.stack([np.cos(thetas), np.sin(thetas)], axis=-1)
+        positions = np.broadcast_to(world.positions, (SUBSTEPS + 1, *world.positions.shape))
+        positions = positions.copy()
+        positions[:, movers] = path
+        gaps = np.linalg.norm(path[:, :, None] - positions[:, None, :], axis=-1)
+        gaps[:, np.arange(len(movers)), movers] = np.inf
+        if gaps.min() < PENETRATION_DISTANCE + CLEAR_STEP_MARGIN:
+            return False
+        # every bond lost joins modules that stay in one part (the world's test of a break),
+        # and no distance within rounding of the bond distance decides it
+        final = positions[-1]
+        distances = np.linalg.norm(final[:, None] - final[None], axis=-1)
+        np.fill_diagonal(distances, np.inf)
+        if (np.abs(distances - BOND_DISTANCE) < 1e-9).any():
+            return False
+        bonded = distances <= BOND_DISTANCE
+        lost = world.adjacency & ~bonded
+        if not lost.any():
+            return True
+        _, part = connected_components(coo_matrix(bonded), directed=False)
+        return not (lost & (part[:, None] != part[None, :])).any()
 
     def _actions(self, observations: dict) -> dict:
         env = self.env

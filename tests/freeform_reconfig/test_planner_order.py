@@ -16,7 +16,7 @@ import pytest
 
 import freeform_reconfig
 from freeform_reconfig.configuration import BOND_DISTANCE
-from freeform_reconfig.planner import GOAL_REACH, PlannerPolicy
+from freeform_reconfig.planner import GOAL_REACH, PlannerPolicy, _env_velocities
 from freeform_reconfig.surface import _CrawlGraph, shortest_crawls
 
 
@@ -126,3 +126,27 @@ def test_the_shields_copy_stands_where_the_world_does():
         bodies = np.array([tuple(body.position) for body in sim.bodies])
         np.testing.assert_allclose(bodies, env.world.positions, atol=1e-12)
         np.testing.assert_array_equal(sim.adjacency, env.world.adjacency)
+
+
+def test_a_step_called_clear_has_no_collision_and_no_break_in_the_world():
+    # random rolls collide and split often: both answers are exercised
+    env = freeform_reconfig.parallel_env(num_modules=12, pair="random", max_steps=200)
+    policy = PlannerPolicy(env)
+    env.reset(seed=5)
+    policy._new_episode()
+    rng = np.random.default_rng(0)
+    answers = {True: 0, False: 0}
+    for _ in range(150):
+        commands = rng.uniform(-1, 1, (12, 3)).astype(np.float32)
+        clear = policy._step_is_clear(commands)
+        answers[clear] += 1
+        world = policy._copy_of_world()
+        wants = (commands[:, 2] > 0) & ~env.done_mask
+        outcome = world.step(_env_velocities(commands), wants)
+        if clear:
+            assert outcome.collisions.sum() == 0 and outcome.breaks.sum() == 0
+        policy._sim_rolled |= wants
+        env.step({agent: commands[k] for k, agent in enumerate(env.possible_agents)})
+        if not env.agents:
+            env.reset(seed=5)
+    assert answers[True] > 10 and answers[False] > 10
