@@ -42,7 +42,9 @@ the modules already in place, in an order that encloses no free slot):
   they would land on are obstacles; and every step is first played in a copy of the world
   (``_shield``): a mover that would collide or split the structure holds still instead and
   gives up its path (it is still bonded to its pivot). Holding still causes no conflict, so
-  no step played has a collision or a break.
+  no step played has a collision or a break. (A step whose rolls, worked out as the world
+  rolls them, keep every mover ``CLEAR_STEP_MARGIN`` beyond contact at every substep and
+  split nothing is not played in the copy: it could only come out clean.)
 * **Loops** cannot always be avoided: changing pivot means touching the next module while
   still touching the last, which closes a cycle through the structure; unless that bond is
   in the target, the world counts a loop. The planner makes no other new bond (movers stay
