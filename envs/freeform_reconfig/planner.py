@@ -38,8 +38,9 @@ the modules already in place, in an order that encloses no free slot):
   target's placement leaves modules near slots they cannot take yet), so such a module can
   jump 0.25 after any step; and a mover that gives up its path (it was not settled, or the
   world took another pivot) stops where the others' schedules did not expect it. Those
-  "pending settlers" are rolled onto their slots first when they may move, and the slots
-  they would land on are obstacles; and every step is first played in a copy of the world
+  "pending settlers" are rolled onto their slots first when they may move (unless the slot
+  lies apart from the done part, see the fill order), and the slots they would land on are
+  obstacles; and every step is first played in a copy of the world
   (``_shield``): a mover that would collide or split the structure holds still instead and
   gives up its path (it is still bonded to its pivot). Holding still causes no conflict, so
   no step played has a collision or a break. (A step whose rolls, worked out as the world
@@ -764,11 +765,17 @@ class PlannerPolicy:
         move makes the env share the slots again, and the nearest module takes its slot)."""
         started = False
         candidates = set(self._candidates())
+        done = self.env.done_mask
+        done_positions = self.env.world.positions[done]
         for module, slot in self._pending.items():
             if module not in candidates or module in self._blocked:
                 continue
             k = int(np.argmin(np.linalg.norm(free_positions - slot, axis=1)))
             if not unclaimed[k]:
+                continue
+            # not onto a slot apart from the done part (it would start a second done piece,
+            # see the fill order): the env may still settle it there, but not at our asking
+            if done.any() and np.linalg.norm(done_positions - slot, axis=1).min() > BOND_DISTANCE:
                 continue
             zones = [j for j in self._open_slots(free_positions) if j != k and unclaimed[j]]
             move = self._search(module, free_positions[[k]], [k], free, free_positions, zones)
