@@ -36,7 +36,7 @@ STEP_LIMIT = "step limit"
 # Above the planner's successful times (library pairs under 170 steps, random pairs of 12
 # modules under 370, of 24 and 48 up to 1575: growing only from the done part waits more):
 # most episodes that fail have stalled (nothing moves and nothing can start) long before; the
-# table says when the limit did stop one (2 of the 20 at 48 modules in the committed run).
+# table says when the limit did stop one (1 of the 20 at 48 modules in the committed run).
 MAX_STEPS = 2000
 SIZES = (12, 24, 48)
 SEEDS = 20
