@@ -38,11 +38,14 @@ the modules already in place, in an order that encloses no free slot):
   target's placement leaves modules near slots they cannot take yet), so such a module can
   jump 0.25 after any step; and a mover that gives up its path (it was not settled, or the
   world took another pivot) stops where the others' schedules did not expect it. Those
-  "pending settlers" are rolled onto their slots first when they may move, and the slots
-  they would land on are obstacles; and every step is first played in a copy of the world
+  "pending settlers" are rolled onto their slots first when they may move (unless the slot
+  lies apart from the done part, see the fill order), and the slots they would land on are
+  obstacles; and every step is first played in a copy of the world
   (``_shield``): a mover that would collide or split the structure holds still instead and
   gives up its path (it is still bonded to its pivot). Holding still causes no conflict, so
-  no step played has a collision or a break.
+  no step played has a collision or a break. (A step whose rolls, worked out as the world
+  rolls them, keep every mover ``CLEAR_STEP_MARGIN`` beyond contact at every substep and
+  split nothing is not played in the copy: it could only come out clean.)
 * **Loops** cannot always be avoided: changing pivot means touching the next module while
   still touching the last, which closes a cycle through the structure; unless that bond is
   in the target, the world counts a loop. The planner makes no other new bond (movers stay
@@ -52,13 +55,23 @@ the modules already in place, in an order that encloses no free slot):
   module or a slot in). A free slot is a goal if it is clear, and first if filling it closes
   the last opening of no other free slot or module still to move (``is_open``, local). Among
   those, slots that will bond to a done module (or to a mover's slot) come first, so the done
-  part grows as one piece and no done module comes to hang on a module still to move. A goal
-  whose filling would shut a module still to move or another free slot in a pocket of the
-  standing modules (``enclosed``, a raster test that sees a ring closing round the middle
-  of a line, and a module wedged between done ones) is taken only when nothing else is in
-  flight. A module lying a little off a free slot that only it keeps from being clear may
-  take that slot (the deepest in the target if it covers several). Among the goals the
-  mover with the shortest crawl goes first, then the next, in parallel where allowed.
+  part grows as one piece and no done module comes to hang on a module still to move.
+  While any module is done, that is a rule, not a preference: goals (and the joints' moves)
+  come from beside the done part in a first round, then parking, and a slot apart from the
+  done part only in a last round, when nothing else can start (so nothing is in flight
+  then). Why: done modules never move again, so if the done modules stand in two pieces,
+  the only way to join them is to fill the slots between; left for last, the modules still
+  to move end as the only chain between the pieces, each of them a joint, and none can
+  leave (the commonest deadlock of random pairs, whose placement leaves done modules here
+  and there at reset; with the done part whole, some module still to move is always no
+  joint: a leaf of a spanning tree of the rest with the done part contracted to one node).
+  A goal whose filling would shut a module still to move or another free slot in a pocket
+  of the standing modules (``enclosed``, a raster test that sees a ring closing round the
+  middle of a line, and a module wedged between done ones) is taken only in the last
+  round, when nothing else is in flight. A module lying a little off a free slot that only
+  it keeps from being clear may take that slot (the deepest in the target if it covers
+  several). Among the goals the mover with the shortest crawl goes first, then the next, in
+  parallel where allowed.
 * **Joints** (modules the still structure hangs on, the articulation points) do not move
   with the others. When nothing else can start, one may move alone if every point of its
   path, and its slot, keeps it bonded to every part it holds together (``_keeps_connected``).
@@ -66,7 +79,9 @@ the modules already in place, in an order that encloses no free slot):
   that a joint covering a free slot holds together (the exact meeting points of two
   modules' circles), closing a cycle round the joint, which may then leave. Then, as before,
   a module covering a free slot is parked on the surface next to it, or one is parked
-  beside a clear slot no module is beside yet, as a scaffold (``_parking_plans``).
+  beside a clear slot no module is beside yet, as a scaffold (``_parking_plans``). Bridges
+  and scaffolds try the ``MAX_CANDIDATES`` free modules nearest the joint or the lonely slot,
+  as goal searches do (each try is a search of the whole surface).
 
 A pair the planner cannot finish leaves ``stall_reason`` set (for the benchmark's table,
 which classes it by ``STALL_CLASSES``: enclosed slot, unreachable part, deadlock, conflict);
@@ -86,7 +101,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .configuration import BOND_DISTANCE, MIN_CENTRE_DISTANCE
 from .surface import HOP_DISTANCE, shortest_crawls
-from .world import MAX_STEP_DISTANCE, MIN_ROLLING_SPEED, SUBSTEPS, World
+from .world import MAX_STEP_DISTANCE, MIN_ROLLING_SPEED, PENETRATION_DISTANCE, SUBSTEPS, World
 
 GO, HOLD = 1.0, -1.0
 # Two movers are kept this far apart along their schedules: above the bond distance (1.05),
@@ -152,6 +167,11 @@ PATH_BOND_MARGIN = 0.01
 # Times a step is played in a copy of the world, holding back the movers that would cause a
 # conflict, before the rest go (each round holds at least one back).
 SHIELD_ROUNDS = 4
+# The shield plays a step in its copy of the world unless the rolls, worked out as the world
+# rolls them, keep every mover this much beyond the distance at which the world sees a contact
+# at every substep, and lose no bond: then the copy could only say "no conflict". A margin for
+# the physics engine's own rounding of body positions (far below it: about 1e-15).
+CLEAR_STEP_MARGIN = 0.01
 # Steps between two looks for movers to start when nothing has changed (a blocked move
 # may become possible as the movers go on).
 RECHECK_STEPS = 2
@@ -517,7 +537,6 @@ class PlannerPolicy:
             if not self._encloses(g, free_positions, unclaimed, occupied)
         ]
         candidates = self._candidates()
-        plans = []
         reusable = {m.module: m for m in self._cache} if self._only_starts else {}
         self._only_starts = True
         # goals that enclose no other free slot first; if none is reached, any clear slot
@@ -536,21 +555,77 @@ class PlannerPolicy:
         grown = [g for g in safe if anchored[g]]
         if grown and len(grown) < len(safe):
             tiers = [grown] + tiers
+        # the target grows from the done modules only, while any is done: a slot placed
+        # apart from them starts a second done piece, and the modules still to move between
+        # two pieces end as the only chain joining them, every one a joint that can never
+        # leave (most deadlocks of random pairs). Only when nothing else can start (no goal
+        # beside the done part is reached, no joint beside it may move, nothing to park)
+        # does a module go to a slot apart.
+        rounds = [(tiers, self._own_slots)]
+        if env.done_mask.any():
+            beside = {m: [g for g in own if anchored[g]] for m, own in self._own_slots.items()}
+            beside = {m: own for m, own in beside.items() if own}
+            rounds.insert(0, ([grown] if grown else [], beside))
+        plans = []
+        for k, (round_tiers, own_slots) in enumerate(rounds):
+            if k > 0:
+                if plans or self.movers:
+                    break
+                plans = self._parking_plans(candidates, free, free_positions, unclaimed)
+                if plans:
+                    break
+            # (a goal that shuts something in is for the last round only)
+            plans = self._goal_plans(
+                round_tiers,
+                own_slots,
+                candidates,
+                free,
+                free_positions,
+                unclaimed,
+                reusable,
+                may_shut=k == len(rounds) - 1,
+            )
+            if not plans and not self.movers:
+                plans = self._pinned_plans(
+                    round_tiers, own_slots, candidates, free, free_positions, unclaimed
+                )
+        if not plans and not self.movers and len(rounds) == 1:
+            plans = self._parking_plans(candidates, free, free_positions, unclaimed)
+        self._cache = list(plans)
+        if not plans and not self.movers:
+            self.stall_reason = self._why_stalled(
+                candidates, safe or list(np.flatnonzero(clear)), clear, free
+            )
+            return
+        self._begin(plans)
+        if not self.movers:
+            self.stall_reason = STALL_CONFLICT
+
+    def _goal_plans(
+        self, tiers, own_slots, candidates, free, free_positions, unclaimed, reusable, may_shut
+    ) -> list[_Move]:
+        """Crawls of the candidates to the goals of the first tier that any reaches (and to
+        the slots each covers alone, ``own_slots``), the goals that shut nothing in first;
+        with ``may_shut``, failing those, one that does when nothing else is in flight."""
+        positions = self.env.world.positions
+        plans = []
+        # a crawl found before the last starts is reused only to a goal of these tiers
+        goal_set = sorted({g for tier in tiers for g in tier})
         # a goal that shuts a module still to move, or a free slot, into a pocket comes only
         # when nothing else is in flight (line_to_ring: the ring's slots beside the middle of
         # the line wedge it in); tested only on the goals that planned crawls end at
         shut: set[int] = set()
         for strict in (True, False):
-            if not strict and (plans or self.movers or not shut):
+            if not strict and (plans or self.movers or not shut or not may_shut):
                 break
             # (last: only the slots each candidate covers alone)
             for goals in tiers + [[]]:
                 goals = [g for g in goals if not strict or g not in shut]
-                movers = candidates if goals else [m for m in candidates if m in self._own_slots]
+                movers = candidates if goals else [m for m in candidates if m in own_slots]
                 if not movers:
                     continue
                 own = {
-                    m: [g for g in self._own_slots.get(m, []) if not strict or g not in shut]
+                    m: [g for g in own_slots.get(m, []) if not strict or g not in shut]
                     for m in movers
                 }
                 movers = [m for m in movers if goals or own[m]]
@@ -565,6 +640,9 @@ class PlannerPolicy:
                 )
                 for k in np.argsort(nearest)[:MAX_CANDIDATES]:
                     plan = self._reuse(movers[k], reusable)
+                    allowed = {int(free[g]) for g in goal_set + own_slots.get(movers[k], [])}
+                    if plan is not None and plan.goal_slot not in allowed:
+                        plan = None  # found for goals of another round
                     if plan is None:
                         plan = self._plan(
                             movers[k], goals + own[movers[k]], free, free_positions, unclaimed
@@ -580,19 +658,7 @@ class PlannerPolicy:
                     plans = [p for p in plans if index[p.goal_slot] in unshut]
                 if plans:
                     break
-        if not plans and not self.movers:
-            plans = self._pinned_plans(tiers, candidates, free, free_positions, unclaimed)
-        if not plans and not self.movers:
-            plans = self._parking_plans(candidates, free, free_positions, unclaimed)
-        self._cache = list(plans)
-        if not plans and not self.movers:
-            self.stall_reason = self._why_stalled(
-                candidates, safe or list(np.flatnonzero(clear)), clear, free
-            )
-            return
-        self._begin(plans)
-        if not self.movers:
-            self.stall_reason = STALL_CONFLICT
+        return plans
 
     def _begin(self, plans) -> None:
         plans.sort(key=lambda move: len(move.steps))
@@ -699,11 +765,17 @@ class PlannerPolicy:
         move makes the env share the slots again, and the nearest module takes its slot)."""
         started = False
         candidates = set(self._candidates())
+        done = self.env.done_mask
+        done_positions = self.env.world.positions[done]
         for module, slot in self._pending.items():
             if module not in candidates or module in self._blocked:
                 continue
             k = int(np.argmin(np.linalg.norm(free_positions - slot, axis=1)))
             if not unclaimed[k]:
+                continue
+            # not onto a slot apart from the done part (it would start a second done piece,
+            # see the fill order): the env may still settle it there, but not at our asking
+            if done.any() and np.linalg.norm(done_positions - slot, axis=1).min() > BOND_DISTANCE:
                 continue
             zones = [j for j in self._open_slots(free_positions) if j != k and unclaimed[j]]
             move = self._search(module, free_positions[[k]], [k], free, free_positions, zones)
@@ -780,12 +852,13 @@ class PlannerPolicy:
         env = self.env
         slot = free_positions[g]
         with_g = np.vstack([occupied, slot[None]])
-        others = [free_positions[h] for h in np.flatnonzero(unclaimed) if h != g]
+        others_slots = np.flatnonzero(unclaimed)
+        others_slots = others_slots[others_slots != g]
         waiting = ~env.done_mask & ~self.active
-        others += list(env.world.positions[waiting])
-        for point in others:
-            if np.linalg.norm(point - slot) > OPEN_RADIUS:
-                continue
+        others = np.vstack([free_positions[others_slots], env.world.positions[waiting]])
+        # only points within OPEN_RADIUS of the slot can lose their opening to it
+        near = np.linalg.norm(others - slot, axis=1) <= OPEN_RADIUS
+        for point in others[near]:
             if is_open(point, occupied) and not is_open(point, with_g):
                 return True
         return False
@@ -890,7 +963,9 @@ class PlannerPolicy:
                 return None
         return None
 
-    def _pinned_plans(self, tiers, candidates, free, free_positions, unclaimed) -> list[_Move]:
+    def _pinned_plans(
+        self, tiers, own_slots, candidates, free, free_positions, unclaimed
+    ) -> list[_Move]:
         """When no module that the structure does not hang on can reach a goal: one module
         it does hang on (an articulation point of the still modules) whose crawl to a goal
         keeps it bonded, at every point of the path and on its slot, to every part it holds
@@ -907,7 +982,7 @@ class PlannerPolicy:
         # one search each, to every clear slot and the slots it covers alone (the widest
         # goals: a joint's moves are rare, and each costs a full search)
         goals = list(tiers[-1]) if tiers else []
-        reach = {m: goals + self._own_slots.get(m, []) for m in pinned}
+        reach = {m: goals + own_slots.get(m, []) for m in pinned}
         pinned = [m for m in pinned if reach[m]]
         if not pinned:
             return []
@@ -993,9 +1068,12 @@ class PlannerPolicy:
         ring = HOP_DISTANCE * np.stack([np.cos(angles), np.sin(angles)], axis=1)
         zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
         for joint in covering:
-            for module in candidates:
-                if self._parked[module] >= MAX_PARKING_PER_MODULE:
-                    continue
+            # the nearest free modules to the joint first, as many as a goal search plans
+            near = sorted(
+                (m for m in candidates if self._parked[m] < MAX_PARKING_PER_MODULE),
+                key=lambda m: np.linalg.norm(positions[m] - positions[joint]),
+            )
+            for module in near[:MAX_CANDIDATES]:
                 # the parts once both the joint and the mover are gone: a leaf that hangs on
                 # the joint only needs to hang on anything else
                 rest = still[(still != joint) & (still != module)]
@@ -1045,9 +1123,15 @@ class PlannerPolicy:
         if scaffold and not lonely.any():
             return []
         plans = []
-        for module in candidates:
-            if self._parked[module] >= MAX_PARKING_PER_MODULE:
-                continue
+        movable = [m for m in candidates if self._parked[m] < MAX_PARKING_PER_MODULE]
+        if scaffold:
+            # a scaffold may be any module: the nearest to a lonely slot first, as many as a
+            # goal search plans (each is a search of the whole surface)
+            to_lonely = [
+                np.linalg.norm(free_positions[lonely] - positions[m], axis=1).min() for m in movable
+            ]
+            movable = [movable[k] for k in np.argsort(to_lonely, kind="stable")[:MAX_CANDIDATES]]
+        for module in movable:
             covers = np.linalg.norm(free_positions - positions[module], axis=1) < SLOT_CLEARANCE
             if not scaffold and not covers.any():
                 continue
@@ -1233,14 +1317,20 @@ class PlannerPolicy:
         env = self.env
         if self._sim is None:
             self._sim = World(env.world.positions, env.world.target_adjacency)
+            self._sim_rolled = np.zeros(env.num_modules, dtype=bool)
             return self._sim
         sim = self._sim
+        # only the bodies that moved (in the env's step or in our copy's last one) are put
+        # back: the others stand where they were posed (a body moves only by its velocity)
+        stale = self._sim_rolled | np.any(sim.positions != env.world.positions, axis=1)
         sim.positions[:] = env.world.positions
         sim.target_adjacency = env.world.target_adjacency
         # our copy's own geometry and bodies (World has no public re-pose)
         sim._update_geometry()
-        for body, (x, y) in zip(sim.bodies, sim.positions, strict=True):
-            body.position = (float(x), float(y))
+        for module in np.flatnonzero(stale):
+            x, y = sim.positions[module]
+            sim.bodies[module].position = (float(x), float(y))
+        self._sim_rolled[:] = False
         return sim
 
     def _shield(self, commands: np.ndarray, planned: dict) -> None:
@@ -1254,9 +1344,12 @@ class PlannerPolicy:
         causes a conflict, so the step that is played has none.
         """
         env = self.env
+        if self._step_is_clear(commands):
+            return
         for _ in range(SHIELD_ROUNDS):
             world = self._copy_of_world()
             wants = (commands[:, 2] > 0) & ~env.done_mask
+            self._sim_rolled |= wants
             outcome = world.step(_env_velocities(commands), wants)
             culprits = np.flatnonzero((outcome.collisions > 0) | (outcome.breaks > 0))
             culprits = [m for m in culprits if m in planned]
@@ -1272,6 +1365,45 @@ class PlannerPolicy:
                     self._only_starts = False
             if not planned:
                 return
+
+    def _step_is_clear(self, commands: np.ndarray) -> bool:
+        """This step's rolls, worked out as the world rolls them (its pivots and speeds, the
+        same arcs at the same substeps), bring no mover near a contact and lose no bond: so
+        it can have no collision and no break, and the copy of the world need not play it
+        (most steps; when in doubt the copy plays it)."""
+        world = self.env.world
+        wants = (commands[:, 2] > 0) & ~self.env.done_mask
+        pivots, speeds = world.choose_pivots(_env_velocities(commands), wants)
+        movers = np.flatnonzero(pivots >= 0)
+        if not len(movers):
+            return True
+        centres = world.positions[pivots[movers]]
+        arms = world.positions[movers] - centres
+        radii = np.hypot(arms[:, 0], arms[:, 1])
+        angles = np.arctan2(arms[:, 1], arms[:, 0])
+        turns = speeds[movers] * MAX_STEP_DISTANCE / radii / SUBSTEPS
+        thetas = angles + turns * np.arange(0, SUBSTEPS + 1)[:, None]  # the start too
+        path = centres + radii[:, None] * np.stack([np.cos(thetas), np.sin(thetas)], axis=-1)
+        positions = np.broadcast_to(world.positions, (SUBSTEPS + 1, *world.positions.shape))
+        positions = positions.copy()
+        positions[:, movers] = path
+        gaps = np.linalg.norm(path[:, :, None] - positions[:, None, :], axis=-1)
+        gaps[:, np.arange(len(movers)), movers] = np.inf
+        if gaps.min() < PENETRATION_DISTANCE + CLEAR_STEP_MARGIN:
+            return False
+        # every bond lost joins modules that stay in one part (the world's test of a break),
+        # and no distance within rounding of the bond distance decides it
+        final = positions[-1]
+        distances = np.linalg.norm(final[:, None] - final[None], axis=-1)
+        np.fill_diagonal(distances, np.inf)
+        if (np.abs(distances - BOND_DISTANCE) < 1e-9).any():
+            return False
+        bonded = distances <= BOND_DISTANCE
+        lost = world.adjacency & ~bonded
+        if not lost.any():
+            return True
+        _, part = connected_components(coo_matrix(bonded), directed=False)
+        return not (lost & (part[:, None] != part[None, :])).any()
 
     def _actions(self, observations: dict) -> dict:
         env = self.env
