@@ -166,6 +166,14 @@ def _fmt(cell: dict | None, signed: bool = False) -> str:
     return mean if half is None or half != half else f"{mean} ± {half:.3f}"
 
 
+def ablation_command(source: str) -> str:
+    """The command that runs (and resumes) the ablation of file ``source``."""
+    command = "python benchmarks/learning_ablation.py"
+    if Path(source).resolve() != DEFAULT_FILE.resolve():
+        command += f" --file benchmarks/{Path(source).name}"
+    return command
+
+
 def markdown(results: dict, summary: dict) -> str:
     settings = results["settings"]
     lines = [
@@ -180,7 +188,7 @@ def markdown(results: dict, summary: dict) -> str:
         f"episodes): mean {summary['best_floor_mean']:.3f} over the pairs; margin = the "
         "policy's congruence minus that.",
         "",
-        "Command: `python benchmarks/learning_ablation.py` (resumes; `--report` rewrites "
+        f"Command: `{ablation_command(results['source'])}` (resumes; `--report` rewrites "
         "this from the trials).",
     ]
     missing = results.get("missing_trials") or []
