@@ -36,6 +36,7 @@ import numba
 import numpy as np
 
 from .configuration import BOND_DISTANCE
+from .observations import MAX_BONDS, NEIGHBOUR_FEATURES, OWN_FEATURES
 from .world import MIN_ROLLING_SPEED, PENETRATION_DISTANCE, ROUNDING_SLACK
 
 _compile = numba.njit(cache=True, nogil=True)
@@ -650,3 +651,145 @@ def neighbour_ids(adjacency, distances, radius, ids):
                 ids[row, j] = -1
             widest = max(widest, count)
     return widest
+
+
+@_compile
+def observe_worlds(
+    offsets,
+    distances,
+    adjacency,
+    slot_offsets,
+    squashed_slot_distance,
+    done,
+    moved,
+    target_bond_share,
+    nearest,
+    sensing_radius,
+    max_neighbours,
+    slot_frame,
+    turn_taking,
+    requested,
+    squashed_wait,
+    priority,
+    observations,
+):
+    """The observations of (W, N) modules into ``observations`` (W, N, size), zeroed, as
+    :func:`freeform_reconfig.observations.observe` computes them (its docstring has the
+    layout). What rounds differently in numba or needs numpy's own order is handed in:
+    ``squashed_slot_distance`` and ``squashed_wait`` (numpy's ``tanh``) and ``nearest``
+    (numpy's ``argsort`` of each row of ``distances``, cut to the neighbours observed: its
+    order among equal distances is that of numpy's sort). Each value is computed in float64
+    by the operations ``observe`` does, then stored as float32; vectors in the slot frame are
+    rotated from their float32 values, as ``into_frames`` rotates the stored ones.
+    ``max_neighbours``: the observation's neighbour slots (``nearest`` may fill fewer)."""
+    num_worlds, n = done.shape
+    k = nearest.shape[2]
+    own, per_neighbour = OWN_FEATURES, NEIGHBOUR_FEATURES
+    turn_block = own + per_neighbour * max_neighbours
+    bonded = np.zeros(k, dtype=np.bool_)
+    seen = np.zeros(k, dtype=np.bool_)
+    reached = np.zeros(k, dtype=np.bool_)
+    queue = np.empty(k, dtype=np.int64)
+    for w in range(num_worlds):
+        for i in range(n):
+            row = observations[w, i]
+            ox, oy = slot_offsets[w, i, 0], slot_offsets[w, i, 1]
+            distance = np.sqrt(ox * ox + oy * oy)
+            safe = distance if distance > 0 else 1.0
+            row[0], row[1] = ox / safe, oy / safe
+            cos, sin = (ox / safe if distance > 0 else 1.0), oy / safe
+            if slot_frame:
+                x, y = np.float64(row[0]), np.float64(row[1])
+                row[0], row[1] = cos * x + sin * y, -sin * x + cos * y
+            row[2] = squashed_slot_distance[w, i]
+            bonds = 0
+            for j in range(n):
+                if adjacency[w, i, j]:
+                    bonds += 1
+            row[3] = bonds / MAX_BONDS
+            row[4], row[5], row[6] = done[w, i], target_bond_share[w, i], moved[w, i]
+            if turn_taking:
+                row[turn_block] = requested[w, i]
+                row[turn_block + 1] = squashed_wait[w, i]
+                row[turn_block + 2] = priority[w, i]
+            for r in range(k):
+                j = nearest[w, i, r]
+                seen[r] = distances[w, i, j] <= sensing_radius
+                bonded[r] = seen[r] and adjacency[w, i, j]
+                if not seen[r]:
+                    continue  # a padded slot: all zeros, as observe leaves it
+                at = own + per_neighbour * r
+                row[at] = offsets[w, i, j, 0] / sensing_radius
+                row[at + 1] = offsets[w, i, j, 1] / sensing_radius
+                if slot_frame:
+                    x, y = np.float64(row[at]), np.float64(row[at + 1])
+                    row[at], row[at + 1] = cos * x + sin * y, -sin * x + cos * y
+                row[at + 2] = adjacency[w, i, j]
+                row[at + 3], row[at + 4], row[at + 5] = moved[w, j], done[w, j], 1.0
+                if turn_taking:
+                    at = turn_block + 4 + 2 * r
+                    row[at], row[at + 1] = requested[w, j], priority[w, j]
+            if not turn_taking:
+                continue
+            # cut vertex (observations.local_cut_vertex): the bonded, sensed neighbours are
+            # not all joined by bonds among the sensed ones; a search from the first of them
+            first = -1
+            for r in range(k):
+                reached[r] = False
+                if bonded[r] and first < 0:
+                    first = r
+            cut = False
+            if first >= 0:
+                reached[first] = True
+                queue[0], head, tail = first, 0, 1
+                while head < tail:
+                    a = queue[head]
+                    head += 1
+                    for c in range(k):
+                        joined = adjacency[w, nearest[w, i, a], nearest[w, i, c]]
+                        if joined and seen[c] and not reached[c]:
+                            reached[c] = True
+                            queue[tail] = c
+                            tail += 1
+                for r in range(k):
+                    if bonded[r] and not reached[r]:
+                        cut = True
+            row[turn_block + 3] = cut
+
+
+@_compile
+def nearest_modules(distances, sensing_radius, nearest):
+    """Each row's ``k = nearest.shape[2]`` nearest modules, nearest first, into ``nearest``
+    (W, N, k), by a stable insertion: ``np.argsort(distances, axis=-1)[..., :k]`` wherever
+    the order of equal distances does not show in an observation. numpy's sort is not stable
+    (its order among equal distances is its own), so the rows where it may show are
+    returned, (W, N) bool, for numpy to sort: two equal distances within ``sensing_radius``
+    among the k nearest, or one at the k-th place shared with the next module (which of the
+    two is observed). Equal distances beyond the radius do not show: those neighbours are
+    all zeros whatever their order."""
+    num_worlds, n = distances.shape[0], distances.shape[1]
+    k = nearest.shape[2]
+    kept = min(k + 1, n)  # the k nearest and the next, to see a tie at the k-th place
+    order = np.empty(kept, dtype=np.int64)
+    ambiguous = np.zeros((num_worlds, n), dtype=np.bool_)
+    for w in range(num_worlds):
+        for i in range(n):
+            size = 0
+            for j in range(n):
+                d = distances[w, i, j]
+                if size == kept and d >= distances[w, i, order[size - 1]]:
+                    continue  # not among the kept (ties keep the earlier module, stably)
+                place = size if size < kept else kept - 1
+                while place > 0 and distances[w, i, order[place - 1]] > d:
+                    order[place] = order[place - 1]
+                    place -= 1
+                if size < kept:
+                    size += 1
+                order[place] = j
+            for r in range(k):
+                nearest[w, i, r] = order[r]
+            for r in range(min(k, size - 1)):
+                d = distances[w, i, order[r]]
+                if d <= sensing_radius and d == distances[w, i, order[r + 1]]:
+                    ambiguous[w, i] = True
+    return ambiguous

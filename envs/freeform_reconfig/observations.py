@@ -141,13 +141,16 @@ def observe(
     max_neighbours: int,
     turn_taking: TurnTaking | None = None,
     frame: str = "world",
+    compiled: bool = False,
 ) -> np.ndarray:
     """All modules' observations as one (..., N, observation_size) float32 array.
 
     ``offsets[..., i, j]`` is the position of j minus that of i; ``distances`` its norm with
     an infinite diagonal. Leading axes (worlds of a batch) are carried through. With
     ``turn_taking`` the turn-taking block follows; with ``frame="slot"`` the vectors are in
-    each module's slot frame (module docstring).
+    each module's slot frame (module docstring). ``compiled``: by the kernel
+    :func:`freeform_reconfig.kernels.observe_worlds` (the same array, bit for bit; the tests
+    hold the two to each other), else by the numpy code below, its reference.
     """
     n = distances.shape[-1]
     lead = distances.shape[:-2]
@@ -157,6 +160,22 @@ def observe(
     slot_distance = np.sqrt(
         slot_offsets[..., 0] * slot_offsets[..., 0] + slot_offsets[..., 1] * slot_offsets[..., 1]
     )
+    if compiled:
+        return _observe_compiled(
+            obs,
+            offsets,
+            distances,
+            adjacency,
+            slot_offsets,
+            slot_distance,
+            done,
+            moved,
+            target_bond_share,
+            sensing_radius,
+            max_neighbours,
+            turn_taking,
+            frame,
+        )
     safe = np.where(slot_distance > 0, slot_distance, 1.0)
     obs[..., SLOT_DIRECTION] = slot_offsets / safe[..., None]
     if frame == "slot":
@@ -204,6 +223,68 @@ def observe(
     turns[~seen] = 0.0
     start = turn_block + TURN_OWN_FEATURES
     obs[..., start : start + TURN_NEIGHBOUR_FEATURES * k] = turns.reshape(*lead, n, -1)
+    return obs
+
+
+def _observe_compiled(
+    obs,
+    offsets,
+    distances,
+    adjacency,
+    slot_offsets,
+    slot_distance,
+    done,
+    moved,
+    target_bond_share,
+    sensing_radius,
+    max_neighbours,
+    turn_taking,
+    frame,
+):
+    """`observe` by the kernels, into ``obs`` (zeroed): numpy computes what the kernels must
+    not (``tanh``, whose last bit may differ in numba, and the order of the neighbours whose
+    equal distances numpy's sort orders its own way) and the kernels the rest, world by
+    world."""
+    # imported here: the kernels read this module's layout constants at their import
+    from . import kernels
+
+    n = distances.shape[-1]
+    worlds = int(np.prod(distances.shape[:-2], dtype=np.int64))
+    k = max(0, min(max_neighbours, n - 1))
+    distances = np.ascontiguousarray(distances, dtype=np.float64).reshape(worlds, n, n)
+    nearest = np.empty((worlds, n, k), dtype=np.int64)
+    if k > 0:
+        ambiguous = kernels.nearest_modules(distances, float(sensing_radius), nearest)
+        if ambiguous.any():  # as the numpy path sorts them (numpy sorts each row alone)
+            rows = np.nonzero(ambiguous)
+            nearest[rows] = np.argsort(distances[rows], axis=-1)[:, :k]
+    if turn_taking is None:  # nothing to read: the kernel skips the block
+        requested = np.zeros((worlds, n), dtype=bool)
+        squashed_wait, priority = np.zeros((worlds, n)), np.zeros((worlds, n), dtype=np.float32)
+    else:
+        requested = np.ascontiguousarray(turn_taking.requested, dtype=bool).reshape(worlds, n)
+        squashed_wait = np.tanh(turn_taking.waited / WAIT_SCALE).reshape(worlds, n)
+        priority = np.ascontiguousarray(turn_taking.priority, dtype=np.float32)
+        priority = priority.reshape(worlds, n)
+    kernels.observe_worlds(
+        np.ascontiguousarray(offsets, dtype=np.float64).reshape(worlds, n, n, 2),
+        distances,
+        np.ascontiguousarray(adjacency, dtype=bool).reshape(worlds, n, n),
+        np.ascontiguousarray(slot_offsets, dtype=np.float64).reshape(worlds, n, 2),
+        np.tanh(slot_distance / SLOT_DISTANCE_SCALE).reshape(worlds, n),
+        np.ascontiguousarray(done, dtype=bool).reshape(worlds, n),
+        np.ascontiguousarray(moved, dtype=bool).reshape(worlds, n),
+        np.ascontiguousarray(target_bond_share, dtype=np.float64).reshape(worlds, n),
+        nearest,
+        float(sensing_radius),
+        int(max_neighbours),
+        frame == "slot",
+        turn_taking is not None,
+        requested,
+        squashed_wait,
+        priority,
+        obs.reshape(worlds, n, -1),
+    )
     return obs
 
 

@@ -468,6 +468,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
             max_neighbours=reference.max_neighbours,
             turn_taking=self._turns if reference.turn_taking_observations else None,
             frame=reference.observation_frame,
+            compiled=self.compiled,
         )
         return observations.reshape(self.num_envs, -1)
 

@@ -194,3 +194,75 @@ def test_random_configurations_are_the_shapes_they_always_were():
             assert shape == library.Configuration.from_positions(shape.positions)  # valid
             assert shape.bonds == library.Configuration.from_positions(shape.positions).bonds
     assert digest.hexdigest() == RANDOM_SHAPES_DIGEST
+
+
+def _observation_scenes(rng):
+    """Batches of worlds to observe: random shapes after a few random steps (no ties between
+    distances), and library shapes on their lattices (ties everywhere: the neighbours whose
+    order numpy's sort decides), with random slots, flags and turn-taking state."""
+    from freeform_reconfig.observations import TurnTaking
+
+    for num_modules, lattice in ((12, False), (3, False), (12, True)):
+        world = BatchedWorld(4, num_modules)
+        names = sorted(library.SHAPES)
+        for b in range(4):
+            if lattice:
+                positions = library.shape(names[b % len(names)], num_modules).positions
+            else:
+                positions = random_configuration(num_modules, rng).positions
+            world.set_world(b, positions, np.zeros((num_modules, num_modules), dtype=bool))
+        if not lattice:
+            for _ in range(3):
+                shape = (4, num_modules)
+                world.step(rng.uniform(-1, 1, (*shape, 2)), rng.random(shape) < 0.6)
+        shape = (4, num_modules)
+        slot_offsets = rng.normal(size=(*shape, 2))
+        slot_offsets[0, 0] = 0.0  # on its slot: no slot frame
+        slot_offsets[1, 0] = -0.0
+        turns = TurnTaking(
+            requested=rng.random(shape) < 0.5,
+            waited=rng.integers(0, 30, shape),
+            priority=rng.uniform(-1, 1, shape).astype(np.float32),
+        )
+        yield world, {
+            "offsets": world.offsets,
+            "distances": world.distances,
+            "adjacency": world.adjacency,
+            "slot_offsets": slot_offsets,
+            "done": rng.random(shape) < 0.3,
+            "moved": rng.random(shape) < 0.5,
+            "target_bond_share": rng.random(shape),
+        }, turns
+
+
+@pytest.mark.parametrize("frame", ["world", "slot"])
+@pytest.mark.parametrize("turn_taking", [False, True])
+def test_compiled_observations_are_the_numpy_observations_bit_for_bit(frame, turn_taking):
+    """Every entry, to the bit (the sign of zeros included), for sensing radii that see
+    nothing, some and everything, and for neighbour counts below, at and above N - 1; the
+    same for one world without a leading axis (the parallel env's call)."""
+    from freeform_reconfig.observations import TurnTaking, observe
+
+    rng = np.random.default_rng(7)
+    tied = 0
+    for world, state, turns in _observation_scenes(rng):
+        for radius, neighbours in ((0.5, 6), (2.5, 2), (2.5, 6), (50.0, 20)):
+            arguments = {
+                **state,
+                "sensing_radius": radius,
+                "max_neighbours": neighbours,
+                "turn_taking": turns if turn_taking else None,
+                "frame": frame,
+            }
+            plain = observe(**arguments)
+            assert observe(**arguments, compiled=True).tobytes() == plain.tobytes()
+            single = {**arguments, **{key: value[0] for key, value in state.items()}}
+            if turn_taking:
+                single["turn_taking"] = TurnTaking(
+                    turns.requested[0], turns.waited[0], turns.priority[0]
+                )
+            assert observe(**single, compiled=True).tobytes() == observe(**single).tobytes()
+            k = min(neighbours, world.num_modules - 1)
+            nearest = np.empty((*world.distances.shape[:2], k), dtype=np.int64)
+            tied += int(kernels.nearest_modules(world.distances, radius, nearest).sum())
+    assert tied > 0, "some rows must have tied distances for numpy to order"
