@@ -224,15 +224,19 @@ def _observation_scenes(rng):
             waited=rng.integers(0, 30, shape),
             priority=rng.uniform(-1, 1, shape).astype(np.float32),
         )
-        yield world, {
-            "offsets": world.offsets,
-            "distances": world.distances,
-            "adjacency": world.adjacency,
-            "slot_offsets": slot_offsets,
-            "done": rng.random(shape) < 0.3,
-            "moved": rng.random(shape) < 0.5,
-            "target_bond_share": rng.random(shape),
-        }, turns
+        yield (
+            world,
+            {
+                "offsets": world.offsets,
+                "distances": world.distances,
+                "adjacency": world.adjacency,
+                "slot_offsets": slot_offsets,
+                "done": rng.random(shape) < 0.3,
+                "moved": rng.random(shape) < 0.5,
+                "target_bond_share": rng.random(shape),
+            },
+            turns,
+        )
 
 
 @pytest.mark.parametrize("frame", ["world", "slot"])
