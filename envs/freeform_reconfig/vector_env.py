@@ -324,11 +324,16 @@ class FreeformReconfigVectorEnv(VectorEnv):
         """(B, N, 2): each module's slot; kept by ``_reassigned`` as the assignment changes."""
         return self._module_slots
 
-    def _reassigned(self) -> None:
-        """Recompute the modules' slots after a change of ``_target_slots`` or ``_assignment``."""
-        self._module_slots = np.take_along_axis(
-            self._target_slots, self._assignment[..., None], axis=1
-        )
+    def _reassigned(self, worlds: np.ndarray | None = None) -> None:
+        """Recompute the modules' slots after a change of ``_target_slots`` or ``_assignment``
+        (in the worlds of the mask ``worlds``; all by default)."""
+        if worlds is None:
+            self._module_slots = np.take_along_axis(
+                self._target_slots, self._assignment[..., None], axis=1
+            )
+            return
+        (index,) = np.nonzero(worlds)
+        self._module_slots[index] = self._target_slots[index[:, None], self._assignment[index]]
 
     def _refresh_geometry(self) -> None:
         if self.compiled:
@@ -370,7 +375,6 @@ class FreeformReconfigVectorEnv(VectorEnv):
         """As ``FreeformReconfigEnv._update_assignment``, in the worlds of the mask."""
         if not self.reference.reassign_slots:
             return
-        changed = np.zeros(self.num_worlds, dtype=bool)
         free = ~self._done
         held = self._slots_of_modules()
         # as reassign_free_slots: the solver runs only where the certificate fails, and the
@@ -392,21 +396,25 @@ class FreeformReconfigVectorEnv(VectorEnv):
             distances = np.sqrt(np.einsum("bijk,bijk->bij", gaps, gaps))
             unsettled = worlds & free.any(axis=-1)
             unsettled &= ~sharing_is_optimal(distances, free & unsettled[:, None])
-        everyone = free.all(axis=-1)
-        for b in np.flatnonzero(unsettled):
-            free_modules = np.flatnonzero(free[b])
-            # with every module free the costs are the whole matrix (no copy by np.ix_)
+        solve = np.flatnonzero(unsettled)
+        if not len(solve):
+            return
+        changed = np.zeros(self.num_worlds, dtype=bool)
+        modules = np.arange(self.num_modules)
+        for b in solve:
+            free_modules = modules[free[b]]
+            # with every module free the costs are the whole matrix (no copy)
             costs = distances[b]
-            if not everyone[b]:
-                costs = costs[np.ix_(free_modules, free_modules)]
+            if len(free_modules) < self.num_modules:
+                costs = costs[free_modules[:, None], free_modules]
             _, columns = linear_sum_assignment(costs)
-            if np.any(columns != np.arange(len(free_modules))):
+            if np.any(columns != modules[: len(columns)]):
                 held_slots = self._assignment[b, free_modules]
                 self._assignment[b, free_modules] = held_slots[columns]
                 changed[b] = True
         if changed.any():
             self.world.target_adjacency[changed] = self._module_target_adjacency(changed)
-            self._reassigned()
+            self._reassigned(changed)
             self._refresh_geometry()
 
     def _shapes_formed_off_slots(self, worlds: np.ndarray) -> np.ndarray:
