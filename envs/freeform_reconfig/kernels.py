@@ -793,3 +793,89 @@ def nearest_modules(distances, sensing_radius, nearest):
                 if d <= sensing_radius and d == distances[w, i, order[r + 1]]:
                     ambiguous[w, i] = True
     return ambiguous
+
+
+@_compile
+def hypothesis_bounds(
+    rotations,
+    translations,
+    points,
+    module_mid,
+    gap,
+    lens,
+    first,
+    second,
+    tolerance,
+    epsilon,
+    origin,
+    shape,
+    cell_size,
+    cell_lower,
+    margin,
+    counts,
+):
+    """The congruence search's third bound of each pair hypothesis h (``metrics._Search.
+    _hypotheses``): ``counts[h]``, the lens modules (mask ``lens[h]``) whose raster lower
+    bound on their distance to a slot under the motion (R_h, t_h) is within their
+    ``metrics._pair_radius``, the pair (``first[h]``, ``second[h]``) counted anyway. Each
+    radius and lower bound by numpy's operations in numpy's order, so each comparison, and
+    the count, is numpy's; the raster: ``origin``, ``shape`` (cells), ``cell_size``,
+    ``cell_lower`` (row-major) and ``margin`` (the bound outside)."""
+    num_rows, n = lens.shape
+    two_tolerances = 2 * tolerance
+    for h in range(num_rows):
+        g = gap[h]
+        wide = max(g, epsilon)
+        largest = min(1.0, two_tolerances / wide)
+        kappa = np.sqrt(2 - 2 * np.sqrt(1 - largest * largest)) / largest
+        r00, r01 = rotations[h, 0, 0], rotations[h, 0, 1]
+        r10, r11 = rotations[h, 1, 0], rotations[h, 1, 1]
+        tx, ty = translations[h, 0], translations[h, 1]
+        count = 0
+        for i in range(n):
+            if i == first[h] or i == second[h]:
+                count += 1
+                continue
+            if not lens[h, i]:
+                continue
+            dx, dy = points[i, 0] - module_mid[h, 0], points[i, 1] - module_mid[h, 1]
+            reach = np.sqrt(dx * dx + dy * dy) + two_tolerances
+            if g > two_tolerances:
+                stretch = 2 * kappa * reach / wide
+                spread = tolerance * np.sqrt(1 + stretch * stretch)
+            else:
+                spread = tolerance + 2 * reach
+            radius = tolerance + spread + epsilon
+            x, y = points[i, 0] - tx, points[i, 1] - ty
+            cell_x = np.floor((r00 * x + r10 * y - origin[0]) / cell_size)
+            cell_y = np.floor((r01 * x + r11 * y - origin[1]) / cell_size)
+            lower = margin
+            if 0 <= cell_x < shape[0] and 0 <= cell_y < shape[1]:
+                lower = cell_lower[int(cell_x) * shape[1] + int(cell_y)]
+            if lower <= radius:
+                count += 1
+        counts[h] = count
+
+
+@_compile
+def minimax_reweight(rotations, translations, points, point_row, source, weights, epsilon):
+    """One reweighting of the congruence refinement's minimax passes (``metrics._refine``),
+    in place: each weight times its module's residual under row h's motion, |R_h^T (p -
+    t_h) - s| (``_inverse_apply`` less ``source``, as numpy computes it), then each row
+    divided by its sum (numpy's, :func:`_pairwise_sum`) or ``epsilon`` if larger.
+    ``points[point_row[h]]``: row h's modules (N at most ``PAIRWISE_BLOCK``)."""
+    num_rows, n = weights.shape
+    for h in range(num_rows):
+        p = point_row[h]
+        r00, r01 = rotations[h, 0, 0], rotations[h, 0, 1]
+        r10, r11 = rotations[h, 1, 0], rotations[h, 1, 1]
+        tx, ty = translations[h, 0], translations[h, 1]
+        row = weights[h]
+        for i in range(n):
+            x, y = points[p, i, 0] - tx, points[p, i, 1] - ty
+            gx = r00 * x + r10 * y - source[h, i, 0]
+            gy = r01 * x + r11 * y - source[h, i, 1]
+            row[i] = row[i] * np.sqrt(gx * gx + gy * gy)
+        total = max(_pairwise_sum(row, n), epsilon)
+        for i in range(n):
+            row[i] = row[i] / total

@@ -406,6 +406,8 @@ class _Search:
     ):
         self.points, self.slots, self.tolerance = points, slots, tolerance
         self.n = len(points)
+        # the third bound of the pair hypotheses by a kernel (the same counts as numpy's)
+        self.compiled = compiled
         self.refinements_left = np.inf if max_refinements is None else max_refinements
         self.exhausted = False  # the budget stopped the search before the bounds did
         margin = REFINE_CAPS[0] * tolerance + 1.0
@@ -545,14 +547,37 @@ class _Search:
         module_mid, slot_mid = (points[a] + points[b]) / 2, (slots[s] + slots[t]) / 2
         translations = module_mid - np.einsum("hij,hj->hi", rotations, slot_mid)
         # bound 3: lens modules within their radius of a slot under h (a and b count anyway)
-        radius = _pair_radius(
-            gap[:, None], np.linalg.norm(points[None] - module_mid[:, None], axis=2), tol
-        )
-        local = _inverse_apply(rotations, translations, points)
-        near = lens & (self.raster.lower_distance(local) <= radius)
-        rows = np.arange(len(a))
-        near[rows, a] = near[rows, b] = True
-        bounds = np.minimum(near.sum(axis=1), slot_lens[keep])
+        if self.compiled:
+            near_counts = np.empty(len(a), dtype=np.int64)
+            raster = self.raster
+            kernels.hypothesis_bounds(
+                rotations,
+                translations,
+                points,
+                module_mid,
+                gap,
+                lens,
+                a,
+                b,
+                tol,
+                EPSILON,
+                raster.origin,
+                raster.shape,
+                RASTER_CELL,
+                raster.cell_lower,
+                float(raster.margin),
+                near_counts,
+            )
+        else:
+            radius = _pair_radius(
+                gap[:, None], np.linalg.norm(points[None] - module_mid[:, None], axis=2), tol
+            )
+            local = _inverse_apply(rotations, translations, points)
+            near = lens & (self.raster.lower_distance(local) <= radius)
+            rows = np.arange(len(a))
+            near[rows, a] = near[rows, b] = True
+            near_counts = near.sum(axis=1)
+        bounds = np.minimum(near_counts, slot_lens[keep])
         candidates = np.nonzero(bounds > self.best_count)[0]
         candidates = candidates[np.argsort(-bounds[candidates], kind="stable")]
         for start in range(0, len(candidates), REFINE_BATCH):
@@ -732,13 +757,26 @@ def _refine(rows, rotations: np.ndarray, translations: np.ndarray) -> None:
     gaps, nearest = np.tile(gaps, (branches, 1)), np.tile(nearest, (branches, 1))
     weights = (gaps <= caps).astype(float)
     source = rows.source(nearest)
+    # the reweighting by a kernel (the same weights) where the fit has one too
+    reweight_compiled = rows.compiled and weights.shape[1] <= kernels.PAIRWISE_BLOCK
     for step in range(1, MINIMAX_PASSES + 1):
         rotations, translations = _fit(rows, weights, nearest, rotations, translations, source)
-        # residual of each module from its slot: |p - (R s + t)| = |R^T (p - t) - s|
-        local = _inverse_apply(rotations, translations, rows.motion_points)
-        if step % MINIMAX_COUNT_EVERY == 0:  # the count of these motions, from that too
+        if step % MINIMAX_COUNT_EVERY == 0:  # the count of these motions
             rows.offer_best(rotations, translations, rows.locate(rotations, translations, tol)[0])
-        residual = local - source
+        # residual of each module from its slot: |p - (R s + t)| = |R^T (p - t) - s|
+        if reweight_compiled:
+            points = rows.motion_points
+            kernels.minimax_reweight(
+                np.ascontiguousarray(rotations),
+                np.ascontiguousarray(translations),
+                points,
+                np.arange(len(weights)) if len(points) > 1 else np.zeros(len(weights), int),
+                source,
+                weights,
+                EPSILON,
+            )
+            continue
+        residual = _inverse_apply(rotations, translations, rows.motion_points) - source
         weights = weights * np.sqrt(
             residual[..., 0] * residual[..., 0] + residual[..., 1] * residual[..., 1]
         )
@@ -761,7 +799,7 @@ def _fit(rows, weights, nearest, rotations, translations, source=None):
     enough = _sum((weights > 0), 1) >= 2
     if source is None:
         source = rows.source(nearest)
-    if getattr(rows, "compiled", False) and weights.shape[1] <= kernels.PAIRWISE_BLOCK:
+    if rows.compiled and weights.shape[1] <= kernels.PAIRWISE_BLOCK:
         means, products = np.empty((len(weights), 4)), np.empty((len(weights), 2))
         point_row = np.arange(len(weights)) if len(points) > 1 else np.zeros(len(weights), int)
         kernels.fit_moments(

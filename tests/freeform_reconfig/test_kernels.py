@@ -270,3 +270,81 @@ def test_compiled_observations_are_the_numpy_observations_bit_for_bit(frame, tur
             nearest = np.empty((*world.distances.shape[:2], k), dtype=np.int64)
             tied += int(kernels.nearest_modules(world.distances, radius, nearest).sum())
     assert tied > 0, "some rows must have tied distances for numpy to order"
+
+
+def _random_motions(count, rng):
+    angles = rng.uniform(-np.pi, np.pi, count)
+    return metrics._rotations(angles), rng.uniform(-3, 3, (count, 2))
+
+
+def test_compiled_hypothesis_bounds_are_the_numpy_bounds():
+    """The third bound of the pair hypotheses, count by count: random motions and pairs
+    (gaps below and above two tolerances), lenses of every kind, modules inside and outside
+    the raster."""
+    rng = np.random.default_rng(11)
+    tolerance = metrics.CONGRUENCE_TOLERANCE
+    for num_modules in (3, 12, 24):
+        slots = random_configuration(num_modules, rng).positions
+        points = random_configuration(num_modules, rng).positions
+        raster = metrics._SlotRaster(slots, metrics.REFINE_CAPS[0] * tolerance + 1.0)
+        count = 500
+        rotations, translations = _random_motions(count, rng)
+        first = rng.integers(num_modules, size=count)
+        second = (first + rng.integers(1, num_modules, size=count)) % num_modules
+        module_mid = (points[first] + points[second]) / 2
+        gap = np.linalg.norm(points[second] - points[first], axis=1)
+        gap[:50] = rng.uniform(0, 2 * tolerance, 50)  # pairs too short to fix a rotation
+        lens = rng.random((count, num_modules)) < 0.7
+        radius = metrics._pair_radius(
+            gap[:, None], np.linalg.norm(points[None] - module_mid[:, None], axis=2), tolerance
+        )
+        near = lens & (
+            raster.lower_distance(metrics._inverse_apply(rotations, translations, points)) <= radius
+        )
+        near[np.arange(count), first] = near[np.arange(count), second] = True
+        counts = np.empty(count, dtype=np.int64)
+        kernels.hypothesis_bounds(
+            rotations,
+            translations,
+            points,
+            module_mid,
+            gap,
+            lens,
+            first,
+            second,
+            tolerance,
+            metrics.EPSILON,
+            raster.origin,
+            raster.shape,
+            metrics.RASTER_CELL,
+            raster.cell_lower,
+            float(raster.margin),
+            counts,
+        )
+        assert np.array_equal(counts, near.sum(axis=1))
+        assert 0 < counts.min() < counts.max(), "the scenes must bound some hypotheses apart"
+
+
+@pytest.mark.parametrize("num_modules", [3, 12, 40])
+def test_compiled_minimax_reweighting_is_the_numpy_reweighting(num_modules):
+    """The minimax passes' weights times residuals, normalised per row, bit for bit: rows of
+    one search (one set of modules) and of several, zero weights and zero rows included."""
+    rng = np.random.default_rng(12)
+    rows = 64
+    for searches in (1, 5):
+        points = rng.normal(scale=4, size=(searches, num_modules, 2))
+        point_row = rng.integers(searches, size=rows) if searches > 1 else np.zeros(rows, int)
+        rotations, translations = _random_motions(rows, rng)
+        source = rng.normal(scale=4, size=(rows, num_modules, 2))
+        weights = rng.random((rows, num_modules)) * (rng.random((rows, num_modules)) < 0.6)
+        weights[0] = 0.0
+        motion_points = points[point_row]
+        residual = metrics._inverse_apply(rotations, translations, motion_points) - source
+        expected = weights * np.sqrt(
+            residual[..., 0] * residual[..., 0] + residual[..., 1] * residual[..., 1]
+        )
+        expected /= np.maximum(np.add.reduce(expected, 1, keepdims=True), metrics.EPSILON)
+        kernels.minimax_reweight(
+            rotations, translations, points, point_row, source, weights, metrics.EPSILON
+        )
+        assert weights.tobytes() == expected.tobytes()
