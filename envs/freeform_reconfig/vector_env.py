@@ -155,6 +155,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
         self._travelled = np.zeros(shape)
         self._steps = np.zeros(self.num_worlds, dtype=np.int64)
         self._pair_names = [""] * self.num_worlds
+        self._placements: dict = {}  # per named pair: see _library_placement
         self._has_reset = False
 
     # --- reset -----------------------------------------------------------------------------
@@ -180,11 +181,12 @@ class FreeformReconfigVectorEnv(VectorEnv):
             name = reference._pair_names[rng.integers(len(reference._pair_names))]
             if name == library.RANDOM_PAIR:
                 start, target = library.random_pair(self.num_modules, rng)
+                placement = _place_target(start, target), target.adjacency()
             else:
                 start, target = reference._pairs[name]
+                placement = self._library_placement(name, start, target)
             self._pair_names[b] = name
-            self._target_slots[b], self._assignment[b] = _place_target(start, target)
-            self._slot_adjacency[b] = target.adjacency()
+            (self._target_slots[b], self._assignment[b]), self._slot_adjacency[b] = placement
             # drawn where FreeformReconfigEnv.reset draws it: after the pair
             fresh = new_turn_taking(self.num_modules, reference.turn_taking_observations, rng)
             self._turns.priority[b] = fresh.priority
@@ -210,6 +212,15 @@ class FreeformReconfigVectorEnv(VectorEnv):
         self._settle_arrivals(worlds)
         self._update_assignment(worlds)
         self._settle_arrivals(worlds)
+
+    def _library_placement(self, name: str, start: Configuration, target: Configuration):
+        """``_place_target(start, target)`` and the target's bonds for a named pair, computed at
+        its first episode and kept: a named pair always starts from the same configuration,
+        and the placement depends on nothing else (the arrays are copied out, never changed)."""
+        placement = self._placements.get(name)
+        if placement is None:
+            placement = self._placements[name] = _place_target(start, target), target.adjacency()
+        return placement
 
     # --- step: validate actions -> move -> bonds and conflicts -> rewards -> obs and infos ---
 
