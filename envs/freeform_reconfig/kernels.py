@@ -416,27 +416,51 @@ def uncertified_sharings(costs, free, worlds, margin, max_rounds, unique_up_to):
 @_compile
 def raster_nearest(slots, origin, shape, cell_size, nearest, distances):
     """Per cell of a grid (row-major, ``shape`` cells from ``origin``, ``cell_size`` wide):
-    the nearest slot to the cell's centre and its distance, by trying every slot. Returns the
-    mask of cells where two slots are equally near (the caller asks the k-d tree of the plain
-    path there, so that ties fall as they always fell)."""
-    columns = shape[1]
-    tied = np.zeros(shape[0] * columns, dtype=np.bool_)
-    for row in range(shape[0]):
+    the nearest slot to the cell's centre and its distance. Returns the mask of cells where
+    two slots are equally near (the caller asks the k-d tree of the plain path there, so that
+    ties fall as they always fell).
+
+    Each squared distance is ``dx * dx + dy * dy`` as the plain path computes it; the slots
+    are tried in the order of their ``dx * dx`` to the cell's row, up to the first whose
+    ``dx * dx`` alone exceeds the best (an addition of a square never makes a sum smaller, so
+    no slot left is as near). So the nearest slot of a cell with one is the one that trying
+    every slot finds, and a tie is a tie."""
+    rows, columns = shape[0], shape[1]
+    count = slots.shape[0]
+    tied = np.zeros(rows * columns, dtype=np.bool_)
+    y_squares = np.empty((columns, count))  # dy * dy per column and slot: the same every row
+    for column in range(columns):
+        y = origin[1] + (column + 0.5) * cell_size
+        for k in range(count):
+            dy = y - slots[k, 1]
+            y_squares[column, k] = dy * dy
+    x_squares = np.empty(count)
+    order = np.empty(count, dtype=np.int64)
+    for row in range(rows):
         x = origin[0] + (row + 0.5) * cell_size
+        for k in range(count):
+            dx = x - slots[k, 0]
+            x_squares[k] = dx * dx
+            place = k  # insertion into the order of dx * dx
+            while place > 0 and x_squares[order[place - 1]] > x_squares[k]:
+                order[place] = order[place - 1]
+                place -= 1
+            order[place] = k
         for column in range(columns):
-            y = origin[1] + (column + 0.5) * cell_size
             cell = row * columns + column
-            best, second, index = np.inf, np.inf, 0
-            for k in range(slots.shape[0]):
-                dx, dy = x - slots[k, 0], y - slots[k, 1]
-                squared = dx * dx + dy * dy
+            best, index, attained = np.inf, 0, 0
+            for r in range(count):
+                k = order[r]
+                if x_squares[k] > best:
+                    break
+                squared = x_squares[k] + y_squares[column, k]
                 if squared < best:
-                    best, second, index = squared, best, k
-                elif squared < second:
-                    second = squared
+                    best, index, attained = squared, k, 1
+                elif squared == best:
+                    attained += 1
             nearest[cell] = index
             distances[cell] = np.sqrt(best)
-            tied[cell] = second == best
+            tied[cell] = attained > 1
     return tied
 
 
