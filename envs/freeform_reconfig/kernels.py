@@ -903,3 +903,27 @@ def minimax_reweight(rotations, translations, points, point_row, source, weights
         total = max(_pairwise_sum(row, n), epsilon)
         for i in range(n):
             row[i] = row[i] / total
+
+
+@_compile
+def clip_actions(commands):
+    """The vector env's action check, in place on ``commands`` (slots, 3): returns the first
+    slot with a value that is not finite (-1 if none; then nothing is changed), else clips
+    every value to [-1, 1] and divides each velocity (the first two values) by its norm
+    where that exceeds 1, as ``np.clip`` then the division by ``np.maximum(norm, 1.0)``."""
+    slots, size = commands.shape
+    for slot in range(slots):
+        for k in range(size):
+            if not np.isfinite(commands[slot, k]):
+                return slot
+    for slot in range(slots):
+        for k in range(size):
+            value = commands[slot, k]
+            if value < -1.0:
+                commands[slot, k] = -1.0
+            elif value > 1.0:
+                commands[slot, k] = 1.0
+        x, y = commands[slot, 0], commands[slot, 1]
+        divisor = max(np.sqrt(x * x + y * y), 1.0)
+        commands[slot, 0], commands[slot, 1] = x / divisor, y / divisor
+    return -1

@@ -312,21 +312,25 @@ class FreeformReconfigVectorEnv(VectorEnv):
                 f"actions must have shape ({self.num_envs}, {ACTION_SIZE}) (slots x action), "
                 f"got {commands.shape}"
             )
-        finite = np.isfinite(commands).all(axis=1)
-        if not finite.all():
-            slot = int(np.flatnonzero(~finite)[0])
+        if self.compiled:  # the check, the clip and the cap in one pass (the same values)
+            slot = kernels.clip_actions(commands)
+        else:
+            finite = np.isfinite(commands).all(axis=1)
+            slot = -1 if finite.all() else int(np.flatnonzero(~finite)[0])
+        if slot >= 0:
             world, module = divmod(slot, self.num_modules)
             raise ValueError(
                 f"action of slot {slot} (world {world}, module_{module}) is not finite: "
                 f"{commands[slot].tolist()}"
             )
-        np.clip(commands, -1.0, 1.0, out=commands)
-        velocities = commands[:, :2]
-        # np.linalg.norm(velocities, axis=1, keepdims=True): the same sum and root, without
-        # its wrapper
-        x, y = velocities[:, 0], velocities[:, 1]
-        norms = np.sqrt(x * x + y * y)[:, None]
-        np.divide(velocities, np.maximum(norms, 1.0), out=velocities)
+        if not self.compiled:
+            np.clip(commands, -1.0, 1.0, out=commands)
+            velocities = commands[:, :2]
+            # np.linalg.norm(velocities, axis=1, keepdims=True): the same sum and root,
+            # without its wrapper
+            x, y = velocities[:, 0], velocities[:, 1]
+            norms = np.sqrt(x * x + y * y)[:, None]
+            np.divide(velocities, np.maximum(norms, 1.0), out=velocities)
         return commands.reshape(self.num_worlds, self.num_modules, ACTION_SIZE)
 
     # --- derived state (FreeformReconfigEnv's, with a world axis) ---------------------------

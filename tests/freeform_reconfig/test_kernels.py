@@ -348,3 +348,24 @@ def test_compiled_minimax_reweighting_is_the_numpy_reweighting(num_modules):
             rotations, translations, points, point_row, source, weights, metrics.EPSILON
         )
         assert weights.tobytes() == expected.tobytes()
+
+
+def test_compiled_action_check_is_the_numpy_check():
+    """Clipped and capped as np.clip then the division by max(norm, 1), to the bit (values
+    far out of range, on the bounds, signed zeros); a value that is not finite is found, first
+    slot first, and leaves the actions as they were."""
+    rng = np.random.default_rng(13)
+    actions = rng.normal(scale=2.0, size=(500, 3))
+    actions[:10] = [[1.0, 0.0, -1.0], [-0.0, -0.0, 0.0], [0.6, 0.8, 1.0]] + [[3.0, -4.0, 5.0]] * 7
+    expected = np.clip(actions, -1.0, 1.0)
+    norms = np.sqrt(expected[:, 0] * expected[:, 0] + expected[:, 1] * expected[:, 1])
+    expected[:, :2] /= np.maximum(norms, 1.0)[:, None]
+    clipped = actions.copy()
+    assert kernels.clip_actions(clipped) == -1
+    assert clipped.tobytes() == expected.tobytes()
+    for fault in (np.nan, np.inf, -np.inf):
+        faulty = actions.copy()
+        faulty[[7, 300], [2, 0]] = fault
+        before = faulty.copy()
+        assert kernels.clip_actions(faulty) == 7
+        assert faulty.tobytes() == before.tobytes()
