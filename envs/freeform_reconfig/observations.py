@@ -60,6 +60,7 @@ a break, which v1 makes costly.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 
@@ -249,7 +250,7 @@ def _observe_compiled(
     from . import kernels
 
     n = distances.shape[-1]
-    worlds = int(np.prod(distances.shape[:-2], dtype=np.int64))
+    worlds = math.prod(distances.shape[:-2])
     k = max(0, min(max_neighbours, n - 1))
     distances = np.ascontiguousarray(distances, dtype=np.float64).reshape(worlds, n, n)
     nearest = np.empty((worlds, n, k), dtype=np.int64)
