@@ -927,3 +927,31 @@ def clip_actions(commands):
         divisor = max(np.sqrt(x * x + y * y), 1.0)
         commands[slot, 0], commands[slot, 1] = x / divisor, y / divisor
     return -1
+
+
+@_compile
+def grow_shape(rng, contact_distance, closest, full_turn, positions):
+    """``library.random_configuration``'s growth, into ``positions`` (N, 2): module 0 at the
+    origin, then each new module touching a uniformly drawn placed one at a uniform angle,
+    refused if it comes closer than ``closest`` to any placed module. The same draws from
+    ``rng`` in the same order (numba's ``Generator.integers`` and ``random`` are numpy's, on
+    the same bit generator, its buffered half-words included) and the same arithmetic (the
+    C library's ``cos`` and ``sin``, which numpy's float64 loops call too), so the same
+    shape and the same generator state after it (the tests hold it to the Python loop)."""
+    n = positions.shape[0]
+    positions[0, 0], positions[0, 1] = 0.0, 0.0
+    placed = 1
+    while placed < n:
+        anchor = rng.integers(0, placed)
+        angle = full_turn * rng.random()
+        x = positions[anchor, 0] + contact_distance * np.cos(angle)
+        y = positions[anchor, 1] + contact_distance * np.sin(angle)
+        clear = True
+        for k in range(placed):
+            dx, dy = positions[k, 0] - x, positions[k, 1] - y
+            if not np.sqrt(dx * dx + dy * dy) >= closest:
+                clear = False
+                break
+        if clear:
+            positions[placed, 0], positions[placed, 1] = x, y
+            placed += 1

@@ -13,6 +13,7 @@ import math
 
 import numpy as np
 
+from . import kernels
 from .configuration import (
     CONTACT_DISTANCE,
     MAX_COORDINATE,
@@ -149,18 +150,37 @@ def pair(name: str, num_modules: int = LIBRARY_SIZE) -> tuple[Configuration, Con
     return shape(start, num_modules), shape(target, num_modules)
 
 
-def random_configuration(num_modules: int, rng: np.random.Generator) -> Configuration:
+def random_configuration(
+    num_modules: int, rng: np.random.Generator, compiled: bool = True
+) -> Configuration:
     """A random valid connected configuration grown one module at a time.
 
     Each new module is placed touching a uniformly chosen module already placed, at a uniform
-    angle (freeform: any contact point), and rejected if it overlaps another.
+    angle (freeform: any contact point), and rejected if it overlaps another. ``compiled``:
+    grown by :func:`freeform_reconfig.kernels.grow_shape` (the default), else by the Python
+    loop that the tests hold it to (the same shape and the same draws, bit for bit).
     """
     if num_modules < 1:
         raise ValueError(f"num_modules must be >= 1, got {num_modules}")
     # a margin above the overlap limit keeps grown shapes clearly valid
     closest = MIN_CENTRE_DISTANCE + 0.5 * (CONTACT_DISTANCE - MIN_CENTRE_DISTANCE)
-    # Python floats, not small arrays: some 26 draws make a shape of 12, and numpy's cost per
-    # call on arrays of a few rows was most of a reset of the vector env. The same draws
+    if compiled:
+        positions = np.empty((num_modules, 2))
+        kernels.grow_shape(rng, CONTACT_DISTANCE, closest, FULL_TURN, positions)
+    else:
+        positions = _grown_positions(num_modules, rng, closest)
+    if num_modules > MAX_COORDINATE:  # beyond this, a shape may reach past the limit
+        return Configuration.from_positions(positions, source="random configuration")
+    # valid by construction (validating was a third of the time): every module touches its
+    # anchor and keeps ``closest`` from the others, and a shape of N modules lies within N
+    # diameters of the origin
+    return Configuration(positions=positions, bonds=bonds_of(bond_matrix(positions)))
+
+
+def _grown_positions(num_modules: int, rng: np.random.Generator, closest: float) -> np.ndarray:
+    """The growth of :func:`random_configuration` in Python, the kernel's reference."""
+    # Python floats, not small arrays (numpy's cost per call on arrays of a few rows would
+    # be most of the time: some 26 draws make a shape of 12). The same draws
     # (``2 pi * random()`` is ``uniform(0, 2 pi)``'s arithmetic on the same double) and the
     # same arithmetic (numpy's cos and sin, each gap the root of x * x + y * y), so the same
     # shapes bit for bit (tests/freeform_reconfig/test_kernels.py pins them).
@@ -176,13 +196,7 @@ def random_configuration(num_modules: int, rng: np.random.Generator) -> Configur
         ):
             xs.append(x)
             ys.append(y)
-    positions = np.stack([np.array(xs), np.array(ys)], axis=-1)
-    if num_modules > MAX_COORDINATE:  # beyond this, a shape may reach past the limit
-        return Configuration.from_positions(positions, source="random configuration")
-    # valid by construction (validating was a third of the time): every module touches its
-    # anchor and keeps ``closest`` from the others, and a shape of N modules lies within N
-    # diameters of the origin
-    return Configuration(positions=positions, bonds=bonds_of(bond_matrix(positions)))
+    return np.stack([np.array(xs), np.array(ys)], axis=-1)
 
 
 def random_pair(num_modules: int, rng: np.random.Generator) -> tuple[Configuration, Configuration]:

@@ -369,3 +369,19 @@ def test_compiled_action_check_is_the_numpy_check():
         before = faulty.copy()
         assert kernels.clip_actions(faulty) == 7
         assert faulty.tobytes() == before.tobytes()
+
+
+def test_compiled_growth_is_the_python_growth():
+    """Random shapes grown by the kernel and by the Python loop from generators in the same
+    state: the same positions to the bit, and the generators left in the same state (the
+    next draw, and the next shape, are the same too), for every size up to 30."""
+    for num_modules in range(1, 31):
+        for seed in range(3):
+            fast, slow = np.random.default_rng(seed), np.random.default_rng(seed)
+            for _ in range(2):
+                grown = random_configuration(num_modules, fast)
+                plain = random_configuration(num_modules, slow, compiled=False)
+                assert grown.positions.tobytes() == plain.positions.tobytes()
+                assert grown.bonds == plain.bonds
+            assert fast.bit_generator.state == slow.bit_generator.state
+            assert fast.random() == slow.random()
