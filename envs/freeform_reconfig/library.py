@@ -9,18 +9,19 @@ curricula and benchmarks have rungs; ``PAIR_DIFFICULTY`` records the order.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
+from scipy.spatial.distance import pdist
 
 from . import kernels
 from .configuration import (
+    BOND_DISTANCE,
     CONTACT_DISTANCE,
     MAX_COORDINATE,
     MIN_CENTRE_DISTANCE,
     Configuration,
-    bond_matrix,
-    bonds_of,
 )
 
 FULL_TURN = 2 * np.pi
@@ -174,7 +175,24 @@ def random_configuration(
     # valid by construction (validating was a third of the time): every module touches its
     # anchor and keeps ``closest`` from the others, and a shape of N modules lies within N
     # diameters of the origin
-    return Configuration(positions=positions, bonds=bonds_of(bond_matrix(positions)))
+    return Configuration(positions=positions, bonds=_touching_pairs(positions))
+
+
+def _touching_pairs(positions: np.ndarray) -> frozenset[tuple[int, int]]:
+    """``bonds_of(bond_matrix(positions))`` without the square matrix: the same distances
+    (``pdist``'s, which ``bond_matrix`` lays out), in their condensed order, that of the pairs
+    (i, j), i < j, row by row."""
+    first, second = _upper_pairs(len(positions))
+    touching = pdist(positions) <= BOND_DISTANCE
+    return frozenset(zip(first[touching].tolist(), second[touching].tolist(), strict=True))
+
+
+@functools.lru_cache(maxsize=16)
+def _upper_pairs(num_modules: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.triu_indices(num_modules, k=1)``, kept per size (read only)."""
+    first, second = np.triu_indices(num_modules, k=1)
+    first.flags.writeable = second.flags.writeable = False
+    return first, second
 
 
 def _grown_positions(num_modules: int, rng: np.random.Generator, closest: float) -> np.ndarray:

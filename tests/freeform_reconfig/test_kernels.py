@@ -385,3 +385,15 @@ def test_compiled_growth_is_the_python_growth():
                 assert grown.bonds == plain.bonds
             assert fast.bit_generator.state == slow.bit_generator.state
             assert fast.random() == slow.random()
+
+
+def test_random_shapes_bonds_are_those_of_their_bond_matrix():
+    """The bonds of a grown shape, found from the condensed distances, are ``bonds_of`` its
+    bond matrix: shapes of every size up to 30, and lattice shapes (many exact contacts)."""
+    from freeform_reconfig.configuration import bond_matrix, bonds_of
+
+    rng = np.random.default_rng(14)
+    shapes = [random_configuration(n, rng).positions for n in range(1, 31) for _ in range(3)]
+    shapes += [library.shape(name).positions for name in sorted(library.SHAPES)]
+    for positions in shapes:
+        assert library._touching_pairs(positions) == bonds_of(bond_matrix(positions))
