@@ -57,6 +57,7 @@ bounds prune little and every hypothesis of a big lens is refined). See
 from __future__ import annotations
 
 import collections
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -325,7 +326,7 @@ class _SlotRaster:
         self.shape = np.ceil((slots.max(axis=0) + margin - self.origin) / RASTER_CELL).astype(int)
         self._unsigned_shape = self.shape.astype(np.uintp)
         if compiled:
-            nearest = np.empty(int(np.prod(self.shape)), dtype=np.intp)
+            nearest = np.empty(int(self.shape[0]) * int(self.shape[1]), dtype=np.intp)
             distances = np.empty(len(nearest))
             tied = kernels.raster_nearest(
                 np.ascontiguousarray(slots, dtype=np.float64),
@@ -391,6 +392,26 @@ def _slot_raster(slots: np.ndarray, margin: float, compiled: bool = False) -> _S
     else:
         _RASTER_CACHE.move_to_end(key)
     return raster
+
+
+@functools.lru_cache(maxsize=16)
+def _module_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.triu_indices(n, k=1)``: the pairs (a, b), a < b, row by row (kept per size, read
+    only: every search of that size asks for them)."""
+    return _read_only(np.triu_indices(n, k=1))
+
+
+@functools.lru_cache(maxsize=16)
+def _ordered_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.nonzero(~np.eye(n, dtype=bool))``: the ordered pairs (s, t), s != t, row by row
+    (kept per size, read only)."""
+    return _read_only(np.nonzero(~np.eye(n, dtype=bool)))
+
+
+def _read_only(arrays):
+    for array in arrays:
+        array.flags.writeable = False
+    return arrays
 
 
 class _Search:
@@ -481,7 +502,7 @@ class _Search:
         of the batches to refine, as ``requests``)."""
         points, slots, tol, n = self.points, self.slots, self.tolerance, self.n
         module_gaps, slot_gaps = cdist(points, points), cdist(slots, slots)
-        first, second = np.triu_indices(n, k=1)
+        first, second = _module_pairs(n)
         gaps = module_gaps[first, second]
         # bound 1: the modules in the lens of (a, b), a and b included; big lenses first
         lens = (module_gaps[first] <= gaps[:, None] + EPSILON) & (
@@ -490,7 +511,7 @@ class _Search:
         lens_counts = lens.sum(axis=1)
         order = np.argsort(-lens_counts, kind="stable")
         # ordered slot pairs sorted by gap, for the windows |gap(a, b) - gap(s, t)| <= 2 tol
-        slot_from, slot_to = np.nonzero(~np.eye(n, dtype=bool))
+        slot_from, slot_to = _ordered_pairs(n)
         by_gap = np.argsort(slot_gaps[slot_from, slot_to], kind="stable")
         slot_from, slot_to = slot_from[by_gap], slot_to[by_gap]
         sorted_slot_gaps = slot_gaps[slot_from, slot_to]
