@@ -795,26 +795,26 @@ def nearest_modules(distances, sensing_radius, nearest):
     k = nearest.shape[2]
     kept = min(k + 1, n)  # the k nearest and the next, to see a tie at the k-th place
     order = np.empty(kept, dtype=np.int64)
+    near = np.empty(kept)  # their distances
     ambiguous = np.zeros((num_worlds, n), dtype=np.bool_)
     for w in range(num_worlds):
         for i in range(n):
             size = 0
             for j in range(n):
                 d = distances[w, i, j]
-                if size == kept and d >= distances[w, i, order[size - 1]]:
+                if size == kept and d >= near[size - 1]:
                     continue  # not among the kept (ties keep the earlier module, stably)
                 place = size if size < kept else kept - 1
-                while place > 0 and distances[w, i, order[place - 1]] > d:
-                    order[place] = order[place - 1]
+                while place > 0 and near[place - 1] > d:
+                    order[place], near[place] = order[place - 1], near[place - 1]
                     place -= 1
                 if size < kept:
                     size += 1
-                order[place] = j
+                order[place], near[place] = j, d
             for r in range(k):
                 nearest[w, i, r] = order[r]
             for r in range(min(k, size - 1)):
-                d = distances[w, i, order[r]]
-                if d <= sensing_radius and d == distances[w, i, order[r + 1]]:
+                if near[r] <= sensing_radius and near[r] == near[r + 1]:
                     ambiguous[w, i] = True
     return ambiguous
 
