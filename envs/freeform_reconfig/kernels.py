@@ -13,7 +13,11 @@ order: ``a * b - c * d``, ``sqrt(x * x + y * y)`` (numba compiles without fast-m
 fused multiply-adds and no reordering), comparisons and minima, which round nothing. The
 trigonometry of the rolling arcs (``arctan2``, ``hypot``, ``cos``, ``sin``) is not here: numpy
 and the C library may differ there in the last bit, so the arcs' substep goals are computed by
-numpy, as ``World`` computes them, and handed to :func:`roll_worlds`.
+numpy, as ``World`` computes them, and handed to :func:`roll_worlds`. The one exception is
+:func:`grow_shape`, whose ``cos`` and ``sin`` are the C library's: numpy's float64 loops call
+the same functions on this project's machines (equal on 2 million angles when it was written),
+and its test against the Python loop, with the digest of pinned shapes, would catch a numpy
+that does not. ``tanh`` and the neighbours' sort of the observations stay numpy's too.
 
 Each kernel's numpy twin, for the record of what it replaces: :func:`choose_pivots` and
 :func:`roll_worlds` ``BatchedWorld.choose_pivots``/``_roll``/``_update_modules``/
@@ -22,12 +26,19 @@ Each kernel's numpy twin, for the record of what it replaces: :func:`choose_pivo
 :func:`freeform_reconfig.env.sharing_is_optimal`; :func:`slot_geometry` the vector env's
 ``_refresh_geometry``; :func:`raster_nearest` the k-d tree query of
 ``metrics._SlotRaster``; :func:`nearest_slots` ``metrics._inverse_apply`` then
-``_BatchRows.nearest``; :func:`fit_moments` the sums of ``metrics._fit``.
+``_BatchRows.nearest``; :func:`fit_moments` the sums of ``metrics._fit``;
+:func:`hypothesis_bounds` the third bound of ``metrics._Search._hypotheses`` (``_pair_radius``
+and ``_SlotRaster.lower_distance``); :func:`minimax_reweight` the reweighting of the minimax
+passes of ``metrics._refine``; :func:`nearest_modules` and :func:`observe_worlds` the numpy
+path of :func:`freeform_reconfig.observations.observe` (numpy still sorts the rows whose
+order of equal distances shows in an observation, and computes every ``tanh``);
+:func:`clip_actions` the vector env's action check; :func:`grow_shape` the Python loop of
+``library.random_configuration`` (``library._grown_positions``).
 
 ``cache=True``: the compiled code is kept beside this file (``__pycache__``), so only the first
-process after a change of this file pays the compilation (all kernels: some 10 s on an idle
-core of the project's machine, 20 s under load); later processes load it in a fraction of a
-second. ``nogil``: nothing here needs the interpreter.
+process after a change of this file pays the compilation (all kernels: some 15 s of CPU on
+the project's machine, 30 s of wall clock at a load of 6); later processes load it in a
+fraction of a second. ``nogil``: nothing here needs the interpreter.
 """
 
 from __future__ import annotations

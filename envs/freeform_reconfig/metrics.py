@@ -169,9 +169,10 @@ def congruence_many(
     motion and search alone), so the numpy calls of a round are paid once, not per search.
     The vector env scores the worlds that end on the same step with it.
 
-    ``compiled``: the slot look-ups of the refinements and the searches' slot rasters by the
-    compiled kernels of :mod:`freeform_reconfig.kernels` (the same results bit for bit; the
-    tests compare the two paths).
+    ``compiled``: the slot look-ups, fit sums and minimax reweighting of the refinements, the
+    pair hypotheses' third bound and the searches' slot rasters by the compiled kernels of
+    :mod:`freeform_reconfig.kernels` (the same results bit for bit; the tests compare the two
+    paths).
     """
     pairs = [
         (_as_configuration(c, "configuration"), _as_configuration(t, "target")) for c, t in pairs

@@ -25,23 +25,26 @@ rewards, conflicts, termination, the episode metrics. The worlds are stepped tog
 ``parallel_env(**env_kwargs)`` does with the same seed and actions (the tests compare them).
 
 Where the time goes (random actions on ``pair="random"``, N = 12, B = 32, episodes of 200
-steps: CPU time of one process per vector step, on the project's shared 2-core machine at a
-load of 6-12, where ``benchmarks/env_throughput.py`` times it beside the parallel env). With
-the compiled kernels of :mod:`freeform_reconfig.kernels` (``compiled=True``, the default;
-``compiled=False`` is the plain numpy path that the tests hold them to, bit for bit): 3.1 ms
-a vector step (10k world-steps per CPU second at that load), of which the episode metrics
-25% (the congruence search of the 32 worlds that end together, once per 200 steps: some
-150 ms then, side by side in ``metrics.congruence_many``, its slot look-ups, rasters and fit
-sums compiled, its hypotheses, rotations and ICP bookkeeping still numpy), re-sharing the
-free slots 14% (the certificate is a kernel; the solver for the two or three worlds a step
-that it cannot certify, and the bookkeeping of changed assignments), observations 14%
-(:func:`freeform_reconfig.observations.observe`), resets 13% (random pairs 5%, the target
-placement ``env._place_target`` 6%), the world's step 9%, infos and their neighbour lists
-7%, action checks 4%, slot geometry, rewards, mean fields and settling the rest. The plain
-path in the same conditions: 7.1 ms (the world's step 29%, re-sharing 20%, the metrics 19%,
-settling 7.5%, observations 7%, resets 6%). So the remaining cost is the end of an episode
-(congruence and the new pairs, together some 40% of the time) and observations, which are
-no longer small-array overhead of the world.
+steps: CPU time of one process per vector step, pinned to one core of the project's shared
+2-core machine at a load of 5-6, main's code before this round (5b584c7) measured right after
+in the same conditions). With the compiled kernels of :mod:`freeform_reconfig.kernels`
+(``compiled=True``, the default; ``compiled=False`` is the plain numpy path that the tests
+hold them to, bit for bit): 1.74 ms a vector step (2.37 ms before), of which the episode
+metrics 23% (the congruence search of the 32 worlds that end together, once per 200 steps:
+some 75 ms then, 105 ms before, side by side in ``metrics.congruence_many``; its slot
+look-ups, rasters, fit sums, minimax reweighting and the pair hypotheses' third bound are
+compiled, its pair windows, rotations, ICP bookkeeping and final polish are numpy, call by
+call and search by search), re-sharing the free slots 15% (the certificate is a kernel; the
+solver for the three or so worlds a step that it cannot certify, each of which then changes
+its sharing), observations 14% (two kernels, numpy's sort for the rows whose equal distances
+show and numpy's ``tanh``; the rest is the arrays handed to them), the world's step 12.5%
+(the arcs' trigonometry in numpy a third of it), resets 10% (the target placement
+``env._place_target`` most of it: random shapes are grown by a kernel, and a named pair's
+placement is computed once), slot geometry 3.4%, mean fields 3.3%, infos and their neighbour
+lists 2.7%, settling 2.6%, checking shapes formed off their slots 1.9%, rewards, actions and
+turn-taking the rest. So no one part is most of the time any more: what is left is numpy's
+cost per call in the congruence search's per-search work, the solver's loop, the target
+placement and the world's arcs, each a tenth of a step or less.
 
 Infos (a gymnasium vector info dict: arrays with a leading slot axis, with ``_key`` masks):
 ``mean_field_reward``, ``global_reward`` (floats), ``module_index`` (int: i of slot b*N+i),
