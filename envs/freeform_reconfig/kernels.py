@@ -382,6 +382,9 @@ def uncertified_sharings(costs, free, worlds, margin, max_rounds, unique_up_to):
             for j in range(n):
                 if free[b, j] and costs[b, i, j] < costs[b, i, i]:
                     nearest_held = False
+                    break
+            if not nearest_held:
+                break
         if nearest_held:
             continue
         if n > unique_up_to:
@@ -400,6 +403,9 @@ def uncertified_sharings(costs, free, worlds, margin, max_rounds, unique_up_to):
             for j in range(n):
                 if weights[i, j] + weights[j, i] < 0:  # a cheaper swap of two slots
                     certified = False
+                    break
+            if not certified:
+                break
         if certified:
             for j in range(n):
                 potentials[j] = 0.0

@@ -267,7 +267,12 @@ class FreeformReconfigVectorEnv(VectorEnv):
         # the step's neighbourhood, as FreeformReconfigEnv.step's
         step_neighbours = self._neighbours() | bonded_before | outcome.contacts
         mean_field = mean_field_rewards(rewards, step_neighbours)
-        global_reward = np.broadcast_to(rewards.mean(axis=-1, keepdims=True), rewards.shape)
+        # rewards.mean(axis=-1): the same sum and division, without its wrapper
+        global_reward = np.repeat(
+            np.add.reduce(rewards, axis=-1, keepdims=True) / self.num_modules,
+            self.num_modules,
+            axis=-1,
+        )
 
         self._update_assignment(outcome.moving.any(axis=-1))
         if reference.termination == "distributed":
