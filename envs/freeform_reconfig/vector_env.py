@@ -444,8 +444,10 @@ class FreeformReconfigVectorEnv(VectorEnv):
         """(B,) As ``FreeformReconfigEnv._shape_formed_off_slots``, in the worlds of the mask."""
         limit = SHAPE_CHECK_TOLERANCES * self.reference.slot_tolerance
         near = worlds & (self._slot_distance <= limit).all(axis=-1)
-        changed = np.any(self.world.positions != self._shape_checked_at, axis=(-2, -1))
         formed = np.zeros(self.num_worlds, dtype=bool)
+        if not near.any():  # the common case: no world needs its positions compared
+            return formed
+        changed = np.any(self.world.positions != self._shape_checked_at, axis=(-2, -1))
         for b in np.flatnonzero(near & changed):
             self._shape_checked_at[b] = self.world.positions[b]
             formed[b] = shape_formed(self.configuration(b), self.target_configuration(b))
