@@ -13,7 +13,11 @@ order: ``a * b - c * d``, ``sqrt(x * x + y * y)`` (numba compiles without fast-m
 fused multiply-adds and no reordering), comparisons and minima, which round nothing. The
 trigonometry of the rolling arcs (``arctan2``, ``hypot``, ``cos``, ``sin``) is not here: numpy
 and the C library may differ there in the last bit, so the arcs' substep goals are computed by
-numpy, as ``World`` computes them, and handed to :func:`roll_worlds`.
+numpy, as ``World`` computes them, and handed to :func:`roll_worlds`. The one exception is
+:func:`grow_shape`, whose ``cos`` and ``sin`` are the C library's: numpy's float64 loops call
+the same functions on this project's machines (equal on 2 million angles when it was written),
+and its test against the Python loop, with the digest of pinned shapes, would catch a numpy
+that does not. ``tanh`` and the neighbours' sort of the observations stay numpy's too.
 
 Each kernel's numpy twin, for the record of what it replaces: :func:`choose_pivots` and
 :func:`roll_worlds` ``BatchedWorld.choose_pivots``/``_roll``/``_update_modules``/
@@ -22,12 +26,19 @@ Each kernel's numpy twin, for the record of what it replaces: :func:`choose_pivo
 :func:`freeform_reconfig.env.sharing_is_optimal`; :func:`slot_geometry` the vector env's
 ``_refresh_geometry``; :func:`raster_nearest` the k-d tree query of
 ``metrics._SlotRaster``; :func:`nearest_slots` ``metrics._inverse_apply`` then
-``_BatchRows.nearest``; :func:`fit_moments` the sums of ``metrics._fit``.
+``_BatchRows.nearest``; :func:`fit_moments` the sums of ``metrics._fit``;
+:func:`hypothesis_bounds` the third bound of ``metrics._Search._hypotheses`` (``_pair_radius``
+and ``_SlotRaster.lower_distance``); :func:`minimax_reweight` the reweighting of the minimax
+passes of ``metrics._refine``; :func:`nearest_modules` and :func:`observe_worlds` the numpy
+path of :func:`freeform_reconfig.observations.observe` (numpy still sorts the rows whose
+order of equal distances shows in an observation, and computes every ``tanh``);
+:func:`clip_actions` the vector env's action check; :func:`grow_shape` the Python loop of
+``library.random_configuration`` (``library._grown_positions``).
 
 ``cache=True``: the compiled code is kept beside this file (``__pycache__``), so only the first
-process after a change of this file pays the compilation (all kernels: some 10 s on an idle
-core of the project's machine, 20 s under load); later processes load it in a fraction of a
-second. ``nogil``: nothing here needs the interpreter.
+process after a change of this file pays the compilation (all kernels: some 15 s of CPU on
+the project's machine, 30 s of wall clock at a load of 6); later processes load it in a
+fraction of a second. ``nogil``: nothing here needs the interpreter.
 """
 
 from __future__ import annotations
@@ -36,6 +47,7 @@ import numba
 import numpy as np
 
 from .configuration import BOND_DISTANCE
+from .observations import MAX_BONDS, NEIGHBOUR_FEATURES, OWN_FEATURES
 from .world import MIN_ROLLING_SPEED, PENETRATION_DISTANCE, ROUNDING_SLACK
 
 _compile = numba.njit(cache=True, nogil=True)
@@ -370,6 +382,9 @@ def uncertified_sharings(costs, free, worlds, margin, max_rounds, unique_up_to):
             for j in range(n):
                 if free[b, j] and costs[b, i, j] < costs[b, i, i]:
                     nearest_held = False
+                    break
+            if not nearest_held:
+                break
         if nearest_held:
             continue
         if n > unique_up_to:
@@ -388,6 +403,9 @@ def uncertified_sharings(costs, free, worlds, margin, max_rounds, unique_up_to):
             for j in range(n):
                 if weights[i, j] + weights[j, i] < 0:  # a cheaper swap of two slots
                     certified = False
+                    break
+            if not certified:
+                break
         if certified:
             for j in range(n):
                 potentials[j] = 0.0
@@ -415,27 +433,51 @@ def uncertified_sharings(costs, free, worlds, margin, max_rounds, unique_up_to):
 @_compile
 def raster_nearest(slots, origin, shape, cell_size, nearest, distances):
     """Per cell of a grid (row-major, ``shape`` cells from ``origin``, ``cell_size`` wide):
-    the nearest slot to the cell's centre and its distance, by trying every slot. Returns the
-    mask of cells where two slots are equally near (the caller asks the k-d tree of the plain
-    path there, so that ties fall as they always fell)."""
-    columns = shape[1]
-    tied = np.zeros(shape[0] * columns, dtype=np.bool_)
-    for row in range(shape[0]):
+    the nearest slot to the cell's centre and its distance. Returns the mask of cells where
+    two slots are equally near (the caller asks the k-d tree of the plain path there, so that
+    ties fall as they always fell).
+
+    Each squared distance is ``dx * dx + dy * dy`` as the plain path computes it; the slots
+    are tried in the order of their ``dx * dx`` to the cell's row, up to the first whose
+    ``dx * dx`` alone exceeds the best (an addition of a square never makes a sum smaller, so
+    no slot left is as near). So the nearest slot of a cell with one is the one that trying
+    every slot finds, and a tie is a tie."""
+    rows, columns = shape[0], shape[1]
+    count = slots.shape[0]
+    tied = np.zeros(rows * columns, dtype=np.bool_)
+    y_squares = np.empty((columns, count))  # dy * dy per column and slot: the same every row
+    for column in range(columns):
+        y = origin[1] + (column + 0.5) * cell_size
+        for k in range(count):
+            dy = y - slots[k, 1]
+            y_squares[column, k] = dy * dy
+    x_squares = np.empty(count)
+    order = np.empty(count, dtype=np.int64)
+    for row in range(rows):
         x = origin[0] + (row + 0.5) * cell_size
+        for k in range(count):
+            dx = x - slots[k, 0]
+            x_squares[k] = dx * dx
+            place = k  # insertion into the order of dx * dx
+            while place > 0 and x_squares[order[place - 1]] > x_squares[k]:
+                order[place] = order[place - 1]
+                place -= 1
+            order[place] = k
         for column in range(columns):
-            y = origin[1] + (column + 0.5) * cell_size
             cell = row * columns + column
-            best, second, index = np.inf, np.inf, 0
-            for k in range(slots.shape[0]):
-                dx, dy = x - slots[k, 0], y - slots[k, 1]
-                squared = dx * dx + dy * dy
+            best, index, attained = np.inf, 0, 0
+            for r in range(count):
+                k = order[r]
+                if x_squares[k] > best:
+                    break
+                squared = x_squares[k] + y_squares[column, k]
                 if squared < best:
-                    best, second, index = squared, best, k
-                elif squared < second:
-                    second = squared
+                    best, index, attained = squared, k, 1
+                elif squared == best:
+                    attained += 1
             nearest[cell] = index
             distances[cell] = np.sqrt(best)
-            tied[cell] = second == best
+            tied[cell] = attained > 1
     return tied
 
 
@@ -650,3 +692,283 @@ def neighbour_ids(adjacency, distances, radius, ids):
                 ids[row, j] = -1
             widest = max(widest, count)
     return widest
+
+
+@_compile
+def observe_worlds(
+    offsets,
+    distances,
+    adjacency,
+    slot_offsets,
+    squashed_slot_distance,
+    done,
+    moved,
+    target_bond_share,
+    nearest,
+    sensing_radius,
+    max_neighbours,
+    slot_frame,
+    turn_taking,
+    requested,
+    squashed_wait,
+    priority,
+    observations,
+):
+    """The observations of (W, N) modules into ``observations`` (W, N, size), zeroed, as
+    :func:`freeform_reconfig.observations.observe` computes them (its docstring has the
+    layout). What rounds differently in numba or needs numpy's own order is handed in:
+    ``squashed_slot_distance`` and ``squashed_wait`` (numpy's ``tanh``) and ``nearest``
+    (numpy's ``argsort`` of each row of ``distances``, cut to the neighbours observed: its
+    order among equal distances is that of numpy's sort). Each value is computed in float64
+    by the operations ``observe`` does, then stored as float32; vectors in the slot frame are
+    rotated from their float32 values, as ``into_frames`` rotates the stored ones.
+    ``max_neighbours``: the observation's neighbour slots (``nearest`` may fill fewer)."""
+    num_worlds, n = done.shape
+    k = nearest.shape[2]
+    own, per_neighbour = OWN_FEATURES, NEIGHBOUR_FEATURES
+    turn_block = own + per_neighbour * max_neighbours
+    bonded = np.zeros(k, dtype=np.bool_)
+    seen = np.zeros(k, dtype=np.bool_)
+    reached = np.zeros(k, dtype=np.bool_)
+    queue = np.empty(k, dtype=np.int64)
+    for w in range(num_worlds):
+        for i in range(n):
+            row = observations[w, i]
+            ox, oy = slot_offsets[w, i, 0], slot_offsets[w, i, 1]
+            distance = np.sqrt(ox * ox + oy * oy)
+            safe = distance if distance > 0 else 1.0
+            row[0], row[1] = ox / safe, oy / safe
+            cos, sin = (ox / safe if distance > 0 else 1.0), oy / safe
+            if slot_frame:
+                x, y = np.float64(row[0]), np.float64(row[1])
+                row[0], row[1] = cos * x + sin * y, -sin * x + cos * y
+            row[2] = squashed_slot_distance[w, i]
+            bonds = 0
+            for j in range(n):
+                if adjacency[w, i, j]:
+                    bonds += 1
+            row[3] = bonds / MAX_BONDS
+            row[4], row[5], row[6] = done[w, i], target_bond_share[w, i], moved[w, i]
+            if turn_taking:
+                row[turn_block] = requested[w, i]
+                row[turn_block + 1] = squashed_wait[w, i]
+                row[turn_block + 2] = priority[w, i]
+            for r in range(k):
+                j = nearest[w, i, r]
+                seen[r] = distances[w, i, j] <= sensing_radius
+                bonded[r] = seen[r] and adjacency[w, i, j]
+                if not seen[r]:
+                    continue  # a padded slot: all zeros, as observe leaves it
+                at = own + per_neighbour * r
+                row[at] = offsets[w, i, j, 0] / sensing_radius
+                row[at + 1] = offsets[w, i, j, 1] / sensing_radius
+                if slot_frame:
+                    x, y = np.float64(row[at]), np.float64(row[at + 1])
+                    row[at], row[at + 1] = cos * x + sin * y, -sin * x + cos * y
+                row[at + 2] = adjacency[w, i, j]
+                row[at + 3], row[at + 4], row[at + 5] = moved[w, j], done[w, j], 1.0
+                if turn_taking:
+                    at = turn_block + 4 + 2 * r
+                    row[at], row[at + 1] = requested[w, j], priority[w, j]
+            if not turn_taking:
+                continue
+            # cut vertex (observations.local_cut_vertex): the bonded, sensed neighbours are
+            # not all joined by bonds among the sensed ones; a search from the first of them
+            first = -1
+            for r in range(k):
+                reached[r] = False
+                if bonded[r] and first < 0:
+                    first = r
+            cut = False
+            if first >= 0:
+                reached[first] = True
+                queue[0], head, tail = first, 0, 1
+                while head < tail:
+                    a = queue[head]
+                    head += 1
+                    for c in range(k):
+                        joined = adjacency[w, nearest[w, i, a], nearest[w, i, c]]
+                        if joined and seen[c] and not reached[c]:
+                            reached[c] = True
+                            queue[tail] = c
+                            tail += 1
+                for r in range(k):
+                    if bonded[r] and not reached[r]:
+                        cut = True
+            row[turn_block + 3] = cut
+
+
+@_compile
+def nearest_modules(distances, sensing_radius, nearest):
+    """Each row's ``k = nearest.shape[2]`` nearest modules, nearest first, into ``nearest``
+    (W, N, k), by a stable insertion: ``np.argsort(distances, axis=-1)[..., :k]`` wherever
+    the order of equal distances does not show in an observation. numpy's sort is not stable
+    (its order among equal distances is its own), so the rows where it may show are
+    returned, (W, N) bool, for numpy to sort: two equal distances within ``sensing_radius``
+    among the k nearest, or one at the k-th place shared with the next module (which of the
+    two is observed). Equal distances beyond the radius do not show: those neighbours are
+    all zeros whatever their order."""
+    num_worlds, n = distances.shape[0], distances.shape[1]
+    k = nearest.shape[2]
+    kept = min(k + 1, n)  # the k nearest and the next, to see a tie at the k-th place
+    order = np.empty(kept, dtype=np.int64)
+    near = np.empty(kept)  # their distances
+    ambiguous = np.zeros((num_worlds, n), dtype=np.bool_)
+    for w in range(num_worlds):
+        for i in range(n):
+            size = 0
+            for j in range(n):
+                d = distances[w, i, j]
+                if size == kept and d >= near[size - 1]:
+                    continue  # not among the kept (ties keep the earlier module, stably)
+                place = size if size < kept else kept - 1
+                while place > 0 and near[place - 1] > d:
+                    order[place], near[place] = order[place - 1], near[place - 1]
+                    place -= 1
+                if size < kept:
+                    size += 1
+                order[place], near[place] = j, d
+            for r in range(k):
+                nearest[w, i, r] = order[r]
+            for r in range(min(k, size - 1)):
+                if near[r] <= sensing_radius and near[r] == near[r + 1]:
+                    ambiguous[w, i] = True
+    return ambiguous
+
+
+@_compile
+def hypothesis_bounds(
+    rotations,
+    translations,
+    points,
+    module_mid,
+    gap,
+    lens,
+    first,
+    second,
+    tolerance,
+    epsilon,
+    origin,
+    shape,
+    cell_size,
+    cell_lower,
+    margin,
+    counts,
+):
+    """The congruence search's third bound of each pair hypothesis h (``metrics._Search.
+    _hypotheses``): ``counts[h]``, the lens modules (mask ``lens[h]``) whose raster lower
+    bound on their distance to a slot under the motion (R_h, t_h) is within their
+    ``metrics._pair_radius``, the pair (``first[h]``, ``second[h]``) counted anyway. Each
+    radius and lower bound by numpy's operations in numpy's order, so each comparison, and
+    the count, is numpy's; the raster: ``origin``, ``shape`` (cells), ``cell_size``,
+    ``cell_lower`` (row-major) and ``margin`` (the bound outside)."""
+    num_rows, n = lens.shape
+    two_tolerances = 2 * tolerance
+    for h in range(num_rows):
+        g = gap[h]
+        wide = max(g, epsilon)
+        largest = min(1.0, two_tolerances / wide)
+        kappa = np.sqrt(2 - 2 * np.sqrt(1 - largest * largest)) / largest
+        r00, r01 = rotations[h, 0, 0], rotations[h, 0, 1]
+        r10, r11 = rotations[h, 1, 0], rotations[h, 1, 1]
+        tx, ty = translations[h, 0], translations[h, 1]
+        count = 0
+        for i in range(n):
+            if i == first[h] or i == second[h]:
+                count += 1
+                continue
+            if not lens[h, i]:
+                continue
+            dx, dy = points[i, 0] - module_mid[h, 0], points[i, 1] - module_mid[h, 1]
+            reach = np.sqrt(dx * dx + dy * dy) + two_tolerances
+            if g > two_tolerances:
+                stretch = 2 * kappa * reach / wide
+                spread = tolerance * np.sqrt(1 + stretch * stretch)
+            else:
+                spread = tolerance + 2 * reach
+            radius = tolerance + spread + epsilon
+            x, y = points[i, 0] - tx, points[i, 1] - ty
+            cell_x = np.floor((r00 * x + r10 * y - origin[0]) / cell_size)
+            cell_y = np.floor((r01 * x + r11 * y - origin[1]) / cell_size)
+            lower = margin
+            if 0 <= cell_x < shape[0] and 0 <= cell_y < shape[1]:
+                lower = cell_lower[int(cell_x) * shape[1] + int(cell_y)]
+            if lower <= radius:
+                count += 1
+        counts[h] = count
+
+
+@_compile
+def minimax_reweight(rotations, translations, points, point_row, source, weights, epsilon):
+    """One reweighting of the congruence refinement's minimax passes (``metrics._refine``),
+    in place: each weight times its module's residual under row h's motion, |R_h^T (p -
+    t_h) - s| (``_inverse_apply`` less ``source``, as numpy computes it), then each row
+    divided by its sum (numpy's, :func:`_pairwise_sum`) or ``epsilon`` if larger.
+    ``points[point_row[h]]``: row h's modules (N at most ``PAIRWISE_BLOCK``)."""
+    num_rows, n = weights.shape
+    for h in range(num_rows):
+        p = point_row[h]
+        r00, r01 = rotations[h, 0, 0], rotations[h, 0, 1]
+        r10, r11 = rotations[h, 1, 0], rotations[h, 1, 1]
+        tx, ty = translations[h, 0], translations[h, 1]
+        row = weights[h]
+        for i in range(n):
+            x, y = points[p, i, 0] - tx, points[p, i, 1] - ty
+            gx = r00 * x + r10 * y - source[h, i, 0]
+            gy = r01 * x + r11 * y - source[h, i, 1]
+            row[i] = row[i] * np.sqrt(gx * gx + gy * gy)
+        total = max(_pairwise_sum(row, n), epsilon)
+        for i in range(n):
+            row[i] = row[i] / total
+
+
+@_compile
+def clip_actions(commands):
+    """The vector env's action check, in place on ``commands`` (slots, 3): returns the first
+    slot with a value that is not finite (-1 if none; then nothing is changed), else clips
+    every value to [-1, 1] and divides each velocity (the first two values) by its norm
+    where that exceeds 1, as ``np.clip`` then the division by ``np.maximum(norm, 1.0)``."""
+    slots, size = commands.shape
+    for slot in range(slots):
+        for k in range(size):
+            if not np.isfinite(commands[slot, k]):
+                return slot
+    for slot in range(slots):
+        for k in range(size):
+            value = commands[slot, k]
+            if value < -1.0:
+                commands[slot, k] = -1.0
+            elif value > 1.0:
+                commands[slot, k] = 1.0
+        x, y = commands[slot, 0], commands[slot, 1]
+        divisor = max(np.sqrt(x * x + y * y), 1.0)
+        commands[slot, 0], commands[slot, 1] = x / divisor, y / divisor
+    return -1
+
+
+@_compile
+def grow_shape(rng, contact_distance, closest, full_turn, positions):
+    """``library.random_configuration``'s growth, into ``positions`` (N, 2): module 0 at the
+    origin, then each new module touching a uniformly drawn placed one at a uniform angle,
+    refused if it comes closer than ``closest`` to any placed module. The same draws from
+    ``rng`` in the same order (numba's ``Generator.integers`` and ``random`` are numpy's, on
+    the same bit generator, its buffered half-words included) and the same arithmetic (the
+    C library's ``cos`` and ``sin``, which numpy's float64 loops call too), so the same
+    shape and the same generator state after it (the tests hold it to the Python loop)."""
+    n = positions.shape[0]
+    positions[0, 0], positions[0, 1] = 0.0, 0.0
+    placed = 1
+    while placed < n:
+        anchor = rng.integers(0, placed)
+        angle = full_turn * rng.random()
+        x = positions[anchor, 0] + contact_distance * np.cos(angle)
+        y = positions[anchor, 1] + contact_distance * np.sin(angle)
+        clear = True
+        for k in range(placed):
+            dx, dy = positions[k, 0] - x, positions[k, 1] - y
+            if not np.sqrt(dx * dx + dy * dy) >= closest:
+                clear = False
+                break
+        if clear:
+            positions[placed, 0], positions[placed, 1] = x, y
+            placed += 1

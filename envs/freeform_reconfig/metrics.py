@@ -57,6 +57,7 @@ bounds prune little and every hypothesis of a big lens is refined). See
 from __future__ import annotations
 
 import collections
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -168,9 +169,10 @@ def congruence_many(
     motion and search alone), so the numpy calls of a round are paid once, not per search.
     The vector env scores the worlds that end on the same step with it.
 
-    ``compiled``: the slot look-ups of the refinements and the searches' slot rasters by the
-    compiled kernels of :mod:`freeform_reconfig.kernels` (the same results bit for bit; the
-    tests compare the two paths).
+    ``compiled``: the slot look-ups, fit sums and minimax reweighting of the refinements, the
+    pair hypotheses' third bound and the searches' slot rasters by the compiled kernels of
+    :mod:`freeform_reconfig.kernels` (the same results bit for bit; the tests compare the two
+    paths).
     """
     pairs = [
         (_as_configuration(c, "configuration"), _as_configuration(t, "target")) for c, t in pairs
@@ -325,7 +327,7 @@ class _SlotRaster:
         self.shape = np.ceil((slots.max(axis=0) + margin - self.origin) / RASTER_CELL).astype(int)
         self._unsigned_shape = self.shape.astype(np.uintp)
         if compiled:
-            nearest = np.empty(int(np.prod(self.shape)), dtype=np.intp)
+            nearest = np.empty(int(self.shape[0]) * int(self.shape[1]), dtype=np.intp)
             distances = np.empty(len(nearest))
             tied = kernels.raster_nearest(
                 np.ascontiguousarray(slots, dtype=np.float64),
@@ -393,6 +395,26 @@ def _slot_raster(slots: np.ndarray, margin: float, compiled: bool = False) -> _S
     return raster
 
 
+@functools.lru_cache(maxsize=16)
+def _module_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.triu_indices(n, k=1)``: the pairs (a, b), a < b, row by row (kept per size, read
+    only: every search of that size asks for them)."""
+    return _read_only(np.triu_indices(n, k=1))
+
+
+@functools.lru_cache(maxsize=16)
+def _ordered_pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``np.nonzero(~np.eye(n, dtype=bool))``: the ordered pairs (s, t), s != t, row by row
+    (kept per size, read only)."""
+    return _read_only(np.nonzero(~np.eye(n, dtype=bool)))
+
+
+def _read_only(arrays):
+    for array in arrays:
+        array.flags.writeable = False
+    return arrays
+
+
 class _Search:
     """Best-first search over pair hypotheses, pruned by upper bounds (module docstring)."""
 
@@ -406,6 +428,8 @@ class _Search:
     ):
         self.points, self.slots, self.tolerance = points, slots, tolerance
         self.n = len(points)
+        # the third bound of the pair hypotheses by a kernel (the same counts as numpy's)
+        self.compiled = compiled
         self.refinements_left = np.inf if max_refinements is None else max_refinements
         self.exhausted = False  # the budget stopped the search before the bounds did
         margin = REFINE_CAPS[0] * tolerance + 1.0
@@ -479,7 +503,7 @@ class _Search:
         of the batches to refine, as ``requests``)."""
         points, slots, tol, n = self.points, self.slots, self.tolerance, self.n
         module_gaps, slot_gaps = cdist(points, points), cdist(slots, slots)
-        first, second = np.triu_indices(n, k=1)
+        first, second = _module_pairs(n)
         gaps = module_gaps[first, second]
         # bound 1: the modules in the lens of (a, b), a and b included; big lenses first
         lens = (module_gaps[first] <= gaps[:, None] + EPSILON) & (
@@ -488,7 +512,7 @@ class _Search:
         lens_counts = lens.sum(axis=1)
         order = np.argsort(-lens_counts, kind="stable")
         # ordered slot pairs sorted by gap, for the windows |gap(a, b) - gap(s, t)| <= 2 tol
-        slot_from, slot_to = np.nonzero(~np.eye(n, dtype=bool))
+        slot_from, slot_to = _ordered_pairs(n)
         by_gap = np.argsort(slot_gaps[slot_from, slot_to], kind="stable")
         slot_from, slot_to = slot_from[by_gap], slot_to[by_gap]
         sorted_slot_gaps = slot_gaps[slot_from, slot_to]
@@ -545,14 +569,37 @@ class _Search:
         module_mid, slot_mid = (points[a] + points[b]) / 2, (slots[s] + slots[t]) / 2
         translations = module_mid - np.einsum("hij,hj->hi", rotations, slot_mid)
         # bound 3: lens modules within their radius of a slot under h (a and b count anyway)
-        radius = _pair_radius(
-            gap[:, None], np.linalg.norm(points[None] - module_mid[:, None], axis=2), tol
-        )
-        local = _inverse_apply(rotations, translations, points)
-        near = lens & (self.raster.lower_distance(local) <= radius)
-        rows = np.arange(len(a))
-        near[rows, a] = near[rows, b] = True
-        bounds = np.minimum(near.sum(axis=1), slot_lens[keep])
+        if self.compiled:
+            near_counts = np.empty(len(a), dtype=np.int64)
+            raster = self.raster
+            kernels.hypothesis_bounds(
+                rotations,
+                translations,
+                points,
+                module_mid,
+                gap,
+                lens,
+                a,
+                b,
+                tol,
+                EPSILON,
+                raster.origin,
+                raster.shape,
+                RASTER_CELL,
+                raster.cell_lower,
+                float(raster.margin),
+                near_counts,
+            )
+        else:
+            radius = _pair_radius(
+                gap[:, None], np.linalg.norm(points[None] - module_mid[:, None], axis=2), tol
+            )
+            local = _inverse_apply(rotations, translations, points)
+            near = lens & (self.raster.lower_distance(local) <= radius)
+            rows = np.arange(len(a))
+            near[rows, a] = near[rows, b] = True
+            near_counts = near.sum(axis=1)
+        bounds = np.minimum(near_counts, slot_lens[keep])
         candidates = np.nonzero(bounds > self.best_count)[0]
         candidates = candidates[np.argsort(-bounds[candidates], kind="stable")]
         for start in range(0, len(candidates), REFINE_BATCH):
@@ -732,13 +779,26 @@ def _refine(rows, rotations: np.ndarray, translations: np.ndarray) -> None:
     gaps, nearest = np.tile(gaps, (branches, 1)), np.tile(nearest, (branches, 1))
     weights = (gaps <= caps).astype(float)
     source = rows.source(nearest)
+    # the reweighting by a kernel (the same weights) where the fit has one too
+    reweight_compiled = rows.compiled and weights.shape[1] <= kernels.PAIRWISE_BLOCK
     for step in range(1, MINIMAX_PASSES + 1):
         rotations, translations = _fit(rows, weights, nearest, rotations, translations, source)
-        # residual of each module from its slot: |p - (R s + t)| = |R^T (p - t) - s|
-        local = _inverse_apply(rotations, translations, rows.motion_points)
-        if step % MINIMAX_COUNT_EVERY == 0:  # the count of these motions, from that too
+        if step % MINIMAX_COUNT_EVERY == 0:  # the count of these motions
             rows.offer_best(rotations, translations, rows.locate(rotations, translations, tol)[0])
-        residual = local - source
+        # residual of each module from its slot: |p - (R s + t)| = |R^T (p - t) - s|
+        if reweight_compiled:
+            points = rows.motion_points
+            kernels.minimax_reweight(
+                np.ascontiguousarray(rotations),
+                np.ascontiguousarray(translations),
+                points,
+                np.arange(len(weights)) if len(points) > 1 else np.zeros(len(weights), int),
+                source,
+                weights,
+                EPSILON,
+            )
+            continue
+        residual = _inverse_apply(rotations, translations, rows.motion_points) - source
         weights = weights * np.sqrt(
             residual[..., 0] * residual[..., 0] + residual[..., 1] * residual[..., 1]
         )
@@ -761,7 +821,7 @@ def _fit(rows, weights, nearest, rotations, translations, source=None):
     enough = _sum((weights > 0), 1) >= 2
     if source is None:
         source = rows.source(nearest)
-    if getattr(rows, "compiled", False) and weights.shape[1] <= kernels.PAIRWISE_BLOCK:
+    if rows.compiled and weights.shape[1] <= kernels.PAIRWISE_BLOCK:
         means, products = np.empty((len(weights), 4)), np.empty((len(weights), 2))
         point_row = np.arange(len(weights)) if len(points) > 1 else np.zeros(len(weights), int)
         kernels.fit_moments(

@@ -25,23 +25,26 @@ rewards, conflicts, termination, the episode metrics. The worlds are stepped tog
 ``parallel_env(**env_kwargs)`` does with the same seed and actions (the tests compare them).
 
 Where the time goes (random actions on ``pair="random"``, N = 12, B = 32, episodes of 200
-steps: CPU time of one process per vector step, on the project's shared 2-core machine at a
-load of 6-12, where ``benchmarks/env_throughput.py`` times it beside the parallel env). With
-the compiled kernels of :mod:`freeform_reconfig.kernels` (``compiled=True``, the default;
-``compiled=False`` is the plain numpy path that the tests hold them to, bit for bit): 3.1 ms
-a vector step (10k world-steps per CPU second at that load), of which the episode metrics
-25% (the congruence search of the 32 worlds that end together, once per 200 steps: some
-150 ms then, side by side in ``metrics.congruence_many``, its slot look-ups, rasters and fit
-sums compiled, its hypotheses, rotations and ICP bookkeeping still numpy), re-sharing the
-free slots 14% (the certificate is a kernel; the solver for the two or three worlds a step
-that it cannot certify, and the bookkeeping of changed assignments), observations 14%
-(:func:`freeform_reconfig.observations.observe`), resets 13% (random pairs 5%, the target
-placement ``env._place_target`` 6%), the world's step 9%, infos and their neighbour lists
-7%, action checks 4%, slot geometry, rewards, mean fields and settling the rest. The plain
-path in the same conditions: 7.1 ms (the world's step 29%, re-sharing 20%, the metrics 19%,
-settling 7.5%, observations 7%, resets 6%). So the remaining cost is the end of an episode
-(congruence and the new pairs, together some 40% of the time) and observations, which are
-no longer small-array overhead of the world.
+steps: CPU time of one process per vector step, pinned to one core of the project's shared
+2-core machine at a load of 5-6, main's code before this round (5b584c7) measured right after
+in the same conditions). With the compiled kernels of :mod:`freeform_reconfig.kernels`
+(``compiled=True``, the default; ``compiled=False`` is the plain numpy path that the tests
+hold them to, bit for bit): 1.74 ms a vector step (2.37 ms before), of which the episode
+metrics 23% (the congruence search of the 32 worlds that end together, once per 200 steps:
+some 75 ms then, 105 ms before, side by side in ``metrics.congruence_many``; its slot
+look-ups, rasters, fit sums, minimax reweighting and the pair hypotheses' third bound are
+compiled, its pair windows, rotations, ICP bookkeeping and final polish are numpy, call by
+call and search by search), re-sharing the free slots 15% (the certificate is a kernel; the
+solver for the three or so worlds a step that it cannot certify, each of which then changes
+its sharing), observations 14% (two kernels, numpy's sort for the rows whose equal distances
+show and numpy's ``tanh``; the rest is the arrays handed to them), the world's step 12.5%
+(the arcs' trigonometry in numpy a third of it), resets 10% (the target placement
+``env._place_target`` most of it: random shapes are grown by a kernel, and a named pair's
+placement is computed once), slot geometry 3.4%, mean fields 3.3%, infos and their neighbour
+lists 2.7%, settling 2.6%, checking shapes formed off their slots 1.9%, rewards, actions and
+turn-taking the rest. So no one part is most of the time any more: what is left is numpy's
+cost per call in the congruence search's per-search work, the solver's loop, the target
+placement and the world's arcs, each a tenth of a step or less.
 
 Infos (a gymnasium vector info dict: arrays with a leading slot axis, with ``_key`` masks):
 ``mean_field_reward``, ``global_reward`` (floats), ``module_index`` (int: i of slot b*N+i),
@@ -156,6 +159,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
         self._travelled = np.zeros(shape)
         self._steps = np.zeros(self.num_worlds, dtype=np.int64)
         self._pair_names = [""] * self.num_worlds
+        self._placements: dict = {}  # per named pair: see _library_placement
         self._has_reset = False
 
     # --- reset -----------------------------------------------------------------------------
@@ -181,11 +185,12 @@ class FreeformReconfigVectorEnv(VectorEnv):
             name = reference._pair_names[rng.integers(len(reference._pair_names))]
             if name == library.RANDOM_PAIR:
                 start, target = library.random_pair(self.num_modules, rng)
+                placement = _place_target(start, target), target.adjacency()
             else:
                 start, target = reference._pairs[name]
+                placement = self._library_placement(name, start, target)
             self._pair_names[b] = name
-            self._target_slots[b], self._assignment[b] = _place_target(start, target)
-            self._slot_adjacency[b] = target.adjacency()
+            (self._target_slots[b], self._assignment[b]), self._slot_adjacency[b] = placement
             # drawn where FreeformReconfigEnv.reset draws it: after the pair
             fresh = new_turn_taking(self.num_modules, reference.turn_taking_observations, rng)
             self._turns.priority[b] = fresh.priority
@@ -212,6 +217,15 @@ class FreeformReconfigVectorEnv(VectorEnv):
         self._settle_arrivals(worlds)
         self._update_assignment(worlds)
         self._settle_arrivals(worlds)
+
+    def _library_placement(self, name: str, start: Configuration, target: Configuration):
+        """``_place_target(start, target)`` and the target's bonds for a named pair, computed at
+        its first episode and kept: a named pair always starts from the same configuration,
+        and the placement depends on nothing else (the arrays are copied out, never changed)."""
+        placement = self._placements.get(name)
+        if placement is None:
+            placement = self._placements[name] = _place_target(start, target), target.adjacency()
+        return placement
 
     # --- step: validate actions -> move -> bonds and conflicts -> rewards -> obs and infos ---
 
@@ -257,7 +271,12 @@ class FreeformReconfigVectorEnv(VectorEnv):
         # the step's neighbourhood, as FreeformReconfigEnv.step's
         step_neighbours = self._neighbours() | bonded_before | outcome.contacts
         mean_field = mean_field_rewards(rewards, step_neighbours)
-        global_reward = np.broadcast_to(rewards.mean(axis=-1, keepdims=True), rewards.shape)
+        # rewards.mean(axis=-1): the same sum and division, without its wrapper
+        global_reward = np.repeat(
+            np.add.reduce(rewards, axis=-1, keepdims=True) / self.num_modules,
+            self.num_modules,
+            axis=-1,
+        )
 
         self._update_assignment(outcome.moving.any(axis=-1))
         if reference.termination == "distributed":
@@ -305,21 +324,25 @@ class FreeformReconfigVectorEnv(VectorEnv):
                 f"actions must have shape ({self.num_envs}, {ACTION_SIZE}) (slots x action), "
                 f"got {commands.shape}"
             )
-        finite = np.isfinite(commands).all(axis=1)
-        if not finite.all():
-            slot = int(np.flatnonzero(~finite)[0])
+        if self.compiled:  # the check, the clip and the cap in one pass (the same values)
+            slot = kernels.clip_actions(commands)
+        else:
+            finite = np.isfinite(commands).all(axis=1)
+            slot = -1 if finite.all() else int(np.flatnonzero(~finite)[0])
+        if slot >= 0:
             world, module = divmod(slot, self.num_modules)
             raise ValueError(
                 f"action of slot {slot} (world {world}, module_{module}) is not finite: "
                 f"{commands[slot].tolist()}"
             )
-        np.clip(commands, -1.0, 1.0, out=commands)
-        velocities = commands[:, :2]
-        # np.linalg.norm(velocities, axis=1, keepdims=True): the same sum and root, without
-        # its wrapper
-        x, y = velocities[:, 0], velocities[:, 1]
-        norms = np.sqrt(x * x + y * y)[:, None]
-        np.divide(velocities, np.maximum(norms, 1.0), out=velocities)
+        if not self.compiled:
+            np.clip(commands, -1.0, 1.0, out=commands)
+            velocities = commands[:, :2]
+            # np.linalg.norm(velocities, axis=1, keepdims=True): the same sum and root,
+            # without its wrapper
+            x, y = velocities[:, 0], velocities[:, 1]
+            norms = np.sqrt(x * x + y * y)[:, None]
+            np.divide(velocities, np.maximum(norms, 1.0), out=velocities)
         return commands.reshape(self.num_worlds, self.num_modules, ACTION_SIZE)
 
     # --- derived state (FreeformReconfigEnv's, with a world axis) ---------------------------
@@ -328,11 +351,16 @@ class FreeformReconfigVectorEnv(VectorEnv):
         """(B, N, 2): each module's slot; kept by ``_reassigned`` as the assignment changes."""
         return self._module_slots
 
-    def _reassigned(self) -> None:
-        """Recompute the modules' slots after a change of ``_target_slots`` or ``_assignment``."""
-        self._module_slots = np.take_along_axis(
-            self._target_slots, self._assignment[..., None], axis=1
-        )
+    def _reassigned(self, worlds: np.ndarray | None = None) -> None:
+        """Recompute the modules' slots after a change of ``_target_slots`` or ``_assignment``
+        (in the worlds of the mask ``worlds``; all by default)."""
+        if worlds is None:
+            self._module_slots = np.take_along_axis(
+                self._target_slots, self._assignment[..., None], axis=1
+            )
+            return
+        (index,) = np.nonzero(worlds)
+        self._module_slots[index] = self._target_slots[index[:, None], self._assignment[index]]
 
     def _refresh_geometry(self) -> None:
         if self.compiled:
@@ -374,7 +402,6 @@ class FreeformReconfigVectorEnv(VectorEnv):
         """As ``FreeformReconfigEnv._update_assignment``, in the worlds of the mask."""
         if not self.reference.reassign_slots:
             return
-        changed = np.zeros(self.num_worlds, dtype=bool)
         free = ~self._done
         held = self._slots_of_modules()
         # as reassign_free_slots: the solver runs only where the certificate fails, and the
@@ -396,29 +423,35 @@ class FreeformReconfigVectorEnv(VectorEnv):
             distances = np.sqrt(np.einsum("bijk,bijk->bij", gaps, gaps))
             unsettled = worlds & free.any(axis=-1)
             unsettled &= ~sharing_is_optimal(distances, free & unsettled[:, None])
-        everyone = free.all(axis=-1)
-        for b in np.flatnonzero(unsettled):
-            free_modules = np.flatnonzero(free[b])
-            # with every module free the costs are the whole matrix (no copy by np.ix_)
+        solve = np.flatnonzero(unsettled)
+        if not len(solve):
+            return
+        changed = np.zeros(self.num_worlds, dtype=bool)
+        modules = np.arange(self.num_modules)
+        for b in solve:
+            free_modules = modules[free[b]]
+            # with every module free the costs are the whole matrix (no copy)
             costs = distances[b]
-            if not everyone[b]:
-                costs = costs[np.ix_(free_modules, free_modules)]
+            if len(free_modules) < self.num_modules:
+                costs = costs[free_modules[:, None], free_modules]
             _, columns = linear_sum_assignment(costs)
-            if np.any(columns != np.arange(len(free_modules))):
+            if np.any(columns != modules[: len(columns)]):
                 held_slots = self._assignment[b, free_modules]
                 self._assignment[b, free_modules] = held_slots[columns]
                 changed[b] = True
         if changed.any():
             self.world.target_adjacency[changed] = self._module_target_adjacency(changed)
-            self._reassigned()
+            self._reassigned(changed)
             self._refresh_geometry()
 
     def _shapes_formed_off_slots(self, worlds: np.ndarray) -> np.ndarray:
         """(B,) As ``FreeformReconfigEnv._shape_formed_off_slots``, in the worlds of the mask."""
         limit = SHAPE_CHECK_TOLERANCES * self.reference.slot_tolerance
         near = worlds & (self._slot_distance <= limit).all(axis=-1)
-        changed = np.any(self.world.positions != self._shape_checked_at, axis=(-2, -1))
         formed = np.zeros(self.num_worlds, dtype=bool)
+        if not near.any():  # the common case: no world needs its positions compared
+            return formed
+        changed = np.any(self.world.positions != self._shape_checked_at, axis=(-2, -1))
         for b in np.flatnonzero(near & changed):
             self._shape_checked_at[b] = self.world.positions[b]
             formed[b] = shape_formed(self.configuration(b), self.target_configuration(b))
@@ -473,6 +506,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
             max_neighbours=reference.max_neighbours,
             turn_taking=self._turns if reference.turn_taking_observations else None,
             frame=reference.observation_frame,
+            compiled=self.compiled,
         )
         return observations.reshape(self.num_envs, -1)
 
