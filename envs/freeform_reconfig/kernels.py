@@ -47,7 +47,6 @@ import numba
 import numpy as np
 
 from .configuration import BOND_DISTANCE
-from .observations import MAX_BONDS, NEIGHBOUR_FEATURES, OWN_FEATURES
 from .world import MIN_ROLLING_SPEED, PENETRATION_DISTANCE, ROUNDING_SLACK
 
 _compile = numba.njit(cache=True, nogil=True)
@@ -707,6 +706,7 @@ def observe_worlds(
     nearest,
     sensing_radius,
     max_neighbours,
+    layout,
     slot_frame,
     turn_taking,
     requested,
@@ -722,10 +722,12 @@ def observe_worlds(
     order among equal distances is that of numpy's sort). Each value is computed in float64
     by the operations ``observe`` does, then stored as float32; vectors in the slot frame are
     rotated from their float32 values, as ``into_frames`` rotates the stored ones.
-    ``max_neighbours``: the observation's neighbour slots (``nearest`` may fill fewer)."""
+    ``max_neighbours``: the observation's neighbour slots (``nearest`` may fill fewer);
+    ``layout``: (own entries, entries per neighbour, most bonds), the observations module's
+    constants, handed in so that this module imports nothing of it."""
     num_worlds, n = done.shape
     k = nearest.shape[2]
-    own, per_neighbour = OWN_FEATURES, NEIGHBOUR_FEATURES
+    own, per_neighbour, max_bonds = layout
     turn_block = own + per_neighbour * max_neighbours
     bonded = np.zeros(k, dtype=np.bool_)
     seen = np.zeros(k, dtype=np.bool_)
@@ -747,7 +749,7 @@ def observe_worlds(
             for j in range(n):
                 if adjacency[w, i, j]:
                     bonds += 1
-            row[3] = bonds / MAX_BONDS
+            row[3] = bonds / max_bonds
             row[4], row[5], row[6] = done[w, i], target_bond_share[w, i], moved[w, i]
             if turn_taking:
                 row[turn_block] = requested[w, i]

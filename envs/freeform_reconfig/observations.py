@@ -64,6 +64,8 @@ import math
 
 import numpy as np
 
+from . import kernels
+
 # Slot distances are squashed so that near slots are resolved finely and far ones saturate;
 # two diameters is about where a module starts to arrive.
 SLOT_DISTANCE_SCALE = 2.0
@@ -246,8 +248,6 @@ def _observe_compiled(
     not (``tanh``, whose last bit may differ in numba, and the order of the neighbours whose
     equal distances numpy's sort orders its own way) and the kernels the rest, world by
     world."""
-    # imported here: the kernels read this module's layout constants at their import
-    from . import kernels
 
     n = distances.shape[-1]
     worlds = math.prod(distances.shape[:-2])
@@ -279,6 +279,7 @@ def _observe_compiled(
         nearest,
         float(sensing_radius),
         int(max_neighbours),
+        (OWN_FEATURES, NEIGHBOUR_FEATURES, MAX_BONDS),
         frame == "slot",
         turn_taking is not None,
         requested,
