@@ -2,7 +2,11 @@
 
 ``rllib-altruism evaluate CHECKPOINT`` and ``rllib-altruism render CHECKPOINT`` (and the
 comparison, `rllib_altruism.studies.comparison`) run a policy trained by ``train file`` (or ``meta
-file``) on :func:`freeform_reconfig.parallel_env` in this process: no Ray, no EnvRunners.
+file``) in this process: no Ray, no EnvRunners. A trained policy's episodes of one task run
+side by side as the worlds of one :func:`freeform_reconfig.vector_env` (`evaluate_batched`:
+the same episodes as one at a time on :func:`freeform_reconfig.parallel_env`, 5 to 16 times
+faster side by side: ``benchmarks/evaluation_speed.py``; the floors, which read a parallel
+env, run one at a time).
 Each robot acts on its own observation only, through the one shared RLModule (the paper's
 decentralised execution); by default an action is the mode of the policy's action distribution
 (``stochastic=True`` samples it, as training did).
@@ -250,25 +254,77 @@ class TrainedPolicy:
             torch.manual_seed(seed)
 
     def __call__(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        agents = list(observations)
+        inputs = self._distribution_inputs(self.observed(observations))
+        return dict(zip(agents, self._actions(inputs), strict=True))
+
+    def act_on_worlds(
+        self, observations: np.ndarray, entries: np.ndarray, generator_states: list | None
+    ) -> np.ndarray:
+        """The actions of B worlds' robots at once: what calling the policy on each world's
+        observation dict gives, world by world, in one forward pass over all their rows.
+
+        Args:
+            observations: (B, N, size) the env's observations (a vector env's, by world).
+            entries: (N, k) what the checkpoint's observation pieces append to robot i's
+                observation (`appended_entries`: constant per robot in evaluation).
+            generator_states: When sampling, world b's torch generator state, which its
+                rows draw from and which is replaced by the state after the draw (so world b's
+                draws are those of `reseed` and one call per step, whatever its batchmates);
+                None for the mode.
+
+        Returns:
+            (B, N, action size) float32.
+        """
+        worlds, robots = observations.shape[:2]
+        rows = observations.reshape(worlds * robots, -1)
+        if entries.shape[1]:
+            rows = np.concatenate([rows, np.tile(entries, (worlds, 1))], axis=1, dtype=rows.dtype)
+        inputs = self._distribution_inputs(rows)
+        if not self.stochastic:
+            return self._actions(inputs).reshape(worlds, robots, -1)
         import torch
 
-        agents = list(observations)
-        batch = {"obs": torch.as_tensor(self.observed(observations))}
+        actions = []
+        for b in range(worlds):
+            torch.set_rng_state(generator_states[b])
+            actions.append(self._actions(inputs[b * robots : (b + 1) * robots]))
+            generator_states[b] = torch.get_rng_state()
+        return np.stack(actions)
+
+    def appended_entries(self, num_robots: int) -> np.ndarray:
+        """(num_robots, k): the entries the observation pieces append to robot i's
+        observation, from `observed` itself (in evaluation they depend on the robot only:
+        its alpha, the LCF distribution's mean)."""
+        size = int(np.prod(self.module.observation_space.shape)) - len(self.observation_pieces)
+        blank = {f"module_{i}": np.zeros(size, np.float32) for i in range(num_robots)}
+        return self.observed(blank)[:, size:]
+
+    def _distribution_inputs(self, rows: np.ndarray):
+        import torch
+
+        batch = {"obs": torch.as_tensor(rows)}
         with torch.no_grad():
             if self.stochastic:
-                outputs = self.module.forward_exploration(batch)
+                return self.module.forward_exploration(batch)["action_dist_inputs"]
+            return self.module.forward_inference(batch)["action_dist_inputs"]
+
+    def _actions(self, inputs) -> np.ndarray:
+        """Rows of distribution inputs -> actions in the action space (sampled from torch's
+        global generator, or the mode)."""
+        import torch
+
+        with torch.no_grad():
+            if self.stochastic:
                 dist_class = self.module.get_exploration_action_dist_cls()
-                actions = dist_class.from_logits(outputs["action_dist_inputs"]).sample()
+                actions = dist_class.from_logits(inputs).sample()
             else:
-                outputs = self.module.forward_inference(batch)
                 dist_class = self.module.get_inference_action_dist_cls()
-                dist = dist_class.from_logits(outputs["action_dist_inputs"])
-                actions = dist.to_deterministic().sample()
+                actions = dist_class.from_logits(inputs).to_deterministic().sample()
         # RLlib's module-to-env pipeline unsquashes into the action space (here [-1, 1], where
         # that is the identity) and clips what still lies outside.
         space = self.module.action_space
-        actions = np.clip(actions.numpy(), space.low, space.high).astype(np.float32)
-        return dict(zip(agents, actions, strict=True))
+        return np.clip(actions.numpy(), space.low, space.high).astype(np.float32)
 
     def observed(self, observations: dict[str, np.ndarray]) -> np.ndarray:
         """The robots' observations as the policy reads them, one row per agent in order:
@@ -578,6 +634,7 @@ def evaluate(
     seed: int = 0,
     progress: bool | None = None,
     check: Callable | None = None,
+    batched: bool | None = None,
 ) -> list[EpisodeRecord]:
     """Runs ``episodes`` episodes of each task, seeds ``seed``, ``seed + 1``, ...
 
@@ -588,9 +645,21 @@ def evaluate(
         seed: The first episode's seed.
         progress: Show a progress bar over episodes on stderr (None: when it is a terminal).
         check: ``check(env, where)`` before a task's first episode (`TrainedPolicy.check_env`).
+        batched: Run a task's episodes side by side, as the worlds of one
+            :func:`freeform_reconfig.vector_env` (world b: the episode of seed ``seed + b``),
+            the policy acting on all their robots in one forward pass (`evaluate_batched`);
+            else one episode at a time on a parallel env. The same episodes either way (the
+            vector env is the parallel env world by world; the tests hold both paths to it).
+            None: batched for a `TrainedPolicy` (floor policies read a parallel env).
     """
     from tqdm import tqdm
 
+    if batched is None:
+        batched = isinstance(policy, TrainedPolicy)
+    if batched and not isinstance(policy, TrainedPolicy):
+        raise EvaluationError(
+            f"evaluate: batched evaluation needs a TrainedPolicy, not {type(policy).__name__}"
+        )
     records = []
     with (
         one_torch_thread(),
@@ -602,6 +671,10 @@ def evaluate(
             env = make_env(task)
             if check is not None:
                 check(env, f"pair {task.pair!r} with {env.num_modules} modules")
+            if batched:
+                env.close()
+                records += evaluate_batched(policy, task, episodes=episodes, seed=seed, bar=bar)
+                continue
             for k in range(episodes):
                 reseed = getattr(policy, "reseed", None)  # a trained policy's sampling
                 if reseed is not None:
@@ -616,6 +689,70 @@ def evaluate(
                 bar.update()
             env.close()
     return records
+
+
+def evaluate_batched(
+    policy: TrainedPolicy, task: Task, *, episodes: int, seed: int = 0, bar=None
+) -> list[EpisodeRecord]:
+    """The episodes of seeds ``seed`` ... ``seed + episodes - 1`` of one task, as the worlds of
+    one vector env (which seeds world b as ``parallel_env(...).reset(seed=seed + b)``),
+    stepped together until each has ended once: `evaluate`'s records, in seed order.
+
+    Why: the per-episode cost of the parallel env and of a 12-row forward pass dominates an
+    evaluation; B worlds step at a fraction of B times one world's cost, and one forward pass
+    serves all their robots. A sampling policy draws world b's actions from a torch generator
+    seeded ``seed + b`` at the reset (as `TrainedPolicy.reseed` then one call per step would):
+    each episode is the one the one-at-a-time path runs. torch's global generator is restored
+    afterwards.
+    """
+    import torch
+
+    try:
+        env = freeform_reconfig.vector_env(num_worlds=episodes, **task.env_kwargs)
+    except (ValueError, TypeError) as error:
+        raise EvaluationError(first_line(error)) from None
+    robots = env.num_modules
+    entries = policy.appended_entries(robots)
+    found: dict[int, EpisodeRecord] = {}
+    with torch.random.fork_rng(devices=[]):
+        states = None
+        if policy.stochastic:
+            states = []
+            for b in range(episodes):
+                torch.manual_seed(seed + b)
+                states.append(torch.get_rng_state())
+        observations, _ = env.reset(seed=seed)
+        while len(found) < episodes:
+            by_world = observations.reshape(episodes, robots, -1)
+            running = [b for b in range(episodes) if b not in found]
+            actions = np.zeros((episodes, robots, env.single_action_space.shape[0]), np.float32)
+            running_states = None if states is None else [states[b] for b in running]
+            actions[running] = policy.act_on_worlds(by_world[running], entries, running_states)
+            if states is not None:
+                for b, state in zip(running, running_states, strict=True):
+                    states[b] = state
+            observations, _, _, _, step_infos = env.step(actions.reshape(env.num_envs, -1))
+            metrics = step_infos.get(infos.EPISODE_METRICS)
+            if metrics is None:
+                continue
+            for b in np.flatnonzero(step_infos[f"_{infos.EPISODE_METRICS}"][::robots]):
+                if b in found:
+                    continue  # a world that ended before and ran on (its next episode)
+                values = {
+                    key: float(column[b * robots])
+                    for key, column in metrics.items()
+                    if not key.startswith("_")
+                }
+                final = {
+                    "start": env.configuration(b).to_list(),
+                    "target": env.target_configuration(b).to_list(),
+                }
+                found[b] = EpisodeRecord(task.pair, robots, seed + int(b), values, final)
+                if bar is not None:
+                    bar.set_postfix_str(task.pair, refresh=False)
+                    bar.update()
+    env.close()
+    return [found[b] for b in range(episodes)]
 
 
 @contextlib.contextmanager

@@ -240,7 +240,7 @@ def test_a_checkpoint_restores_the_lcf_distribution(ray_session, tmp_path):
 
 def test_evaluate_feeds_a_copo_policy_its_lcf_mean(ray_session, tmp_path):
     import freeform_reconfig
-    from rllib_altruism.studies.evaluation import load_policy, run_episode
+    from rllib_altruism.studies.evaluation import Task, evaluate, load_policy, run_episode
 
     algo = copo(True).build_algo()
     try:
@@ -263,4 +263,10 @@ def test_evaluate_feeds_a_copo_policy_its_lcf_mean(ray_session, tmp_path):
     policy.module.forward_inference = spy
     record = run_episode(env, policy, seed=0)
     assert seen and record is not None
+    np.testing.assert_allclose(np.concatenate(seen), float(mean), rtol=1e-6)
+    # the batched path (all worlds' robots in one forward pass) appends the same entry
+    seen.clear()
+    task = Task("training", {**ENV_CONFIG, "max_steps": 5})
+    evaluate(policy, [task], episodes=3, progress=False, batched=True)
+    assert sum(len(rows) for rows in seen) == 3 * 5 * env.num_modules
     np.testing.assert_allclose(np.concatenate(seen), float(mean), rtol=1e-6)

@@ -24,6 +24,7 @@ from rllib_altruism.callbacks import NUM_WORLD_STEPS_SAMPLED_LIFETIME
 from rllib_altruism.studies.cli import main
 from rllib_altruism.studies.evaluation import (
     EvaluationError,
+    Task,
     evaluate,
     evaluation_tasks,
     load_policy,
@@ -466,3 +467,61 @@ def test_a_sampled_evaluation_is_the_same_whenever_it_runs(tiny_trial):
     assert [r.final_configuration for r in first] == [r.final_configuration for r in again]
     other = evaluate(sampled, tasks, episodes=1, seed=8, progress=False)
     assert other[0].final_configuration != first[0].final_configuration
+
+
+# ---- the batched path ---------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("stochastic", [False, True], ids=["deterministic", "sampled"])
+def test_batched_evaluation_runs_the_episodes_of_the_one_at_a_time_path(stochastic):
+    """Each episode of `evaluate`'s batched path (a task's episodes as the worlds of one vector
+    env, one forward pass over all robots) is the episode the one-at-a-time path runs on the
+    parallel env with the same seed: metrics and final configuration, exactly. On pairs whose
+    episodes end at different steps (the congruence termination at a low threshold), so
+    worlds that ended run on beside the others; with an observation piece (alpha)."""
+    import torch
+
+    torch.manual_seed(0)
+    policy = _alpha_observing_policy()
+    policy.stochastic = stochastic
+    policy.module.set_alpha(np.linspace(-0.5, 0.6, 12))
+    tasks = [
+        Task("line_to_U", {"pair": "line_to_U", "max_steps": 30}),
+        Task(
+            "random",
+            {"pair": "random", "max_steps": 60, "termination": "congruence",
+             "congruence_threshold": 0.3},
+        ),
+    ]  # fmt: skip
+    one_at_a_time = evaluate(policy, tasks, episodes=6, seed=11, progress=False, batched=False)
+    batched = evaluate(policy, tasks, episodes=6, seed=11, progress=False, batched=True)
+    assert [r.to_json() for r in batched] == [r.to_json() for r in one_at_a_time]
+    assert [r.metrics for r in batched] == [r.metrics for r in one_at_a_time]
+    lengths = {r.metrics["reconfiguration_time"] for r in batched if r.pair == "random"}
+    assert len(lengths) > 1  # the worlds did end at different steps
+    assert [r.seed for r in batched] == [11, 12, 13, 14, 15, 16] * 2
+
+
+def test_a_batched_sampled_evaluation_does_not_depend_on_its_batch():
+    """Sampled: episode k draws from its own seed, so it is the same whether it runs among 5
+    episodes or alone, and the global generator is left as it was."""
+    import torch
+
+    torch.manual_seed(0)
+    policy = _alpha_observing_policy()
+    policy.stochastic = True
+    tasks = [Task("line_to_L", {"pair": "line_to_L", "max_steps": 20})]
+    together = evaluate(policy, tasks, episodes=5, seed=3, progress=False, batched=True)
+    before = torch.get_rng_state()
+    alone = evaluate(policy, tasks, episodes=1, seed=6, progress=False, batched=True)
+    assert torch.equal(torch.get_rng_state(), before)
+    assert alone[0].to_json() == together[3].to_json()
+    assert together[0].final_configuration != together[1].final_configuration
+
+
+def test_floor_policies_cannot_be_batched():
+    from freeform_reconfig.policies import floor_policy
+
+    tasks = [Task("line_to_L", {"pair": "line_to_L", "max_steps": 5})]
+    with pytest.raises(EvaluationError, match="batched evaluation needs a TrainedPolicy"):
+        evaluate(floor_policy("greedy"), tasks, episodes=1, batched=True)
