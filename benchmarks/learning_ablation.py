@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 from floors import rewrite_marked_block  # benchmarks/floors.py, beside this script
 
-from freeform_reconfig.infos import GO_REQUEST_RATE
+from freeform_reconfig.infos import FROZEN_TAIL, GO_REQUEST_RATE
 from rllib_altruism.callbacks import CONGRUENCE, SUCCESS
 from rllib_altruism.studies.comparison import runner
 from rllib_altruism.studies.comparison.report import aggregate, mean_curve
@@ -130,8 +130,8 @@ def summarise(results: dict, records: dict[str, dict]) -> dict:
             cells = algorithm["modes"].get(mode, {}).get(TRAINING_SET)
             if cells is None:
                 continue
-            for metric in (CONGRUENCE, SUCCESS, GO_REQUEST_RATE):
-                if metric in cells:  # the go rate: only in trials evaluated since it exists
+            for metric in (CONGRUENCE, SUCCESS, GO_REQUEST_RATE, FROZEN_TAIL):
+                if metric in cells:  # a metric only in the trials evaluated since it exists
                     row[f"{metric}_{mode}"] = cells[metric]
             margins = [c - best_floor_mean for c in cells[CONGRUENCE]["per_seed"]]
             row[f"margin_{mode}"] = _cell(margins)
@@ -203,8 +203,9 @@ def markdown(results: dict, summary: dict) -> str:
         "",
         "| arm | seeds | congruence det. | congruence sampled | det. − sampled | "
         "success det. | success sampled | margin det. | margin sampled | go rate det. | "
-        "go rate sampled | entropy end | conflicts/attempt end |",
-        "|---" * 13 + "|",
+        "go rate sampled | frozen tail det. | frozen tail sampled | entropy end | "
+        "conflicts/attempt end |",
+        "|---" * 15 + "|",
     ]
     for label, row in summary["rows"].items():
         cells = [
@@ -217,6 +218,8 @@ def markdown(results: dict, summary: dict) -> str:
             _fmt(row.get("margin_sampled"), signed=True),
             _fmt(row.get(f"{GO_REQUEST_RATE}_deterministic")),
             _fmt(row.get(f"{GO_REQUEST_RATE}_sampled")),
+            _fmt(row.get(f"{FROZEN_TAIL}_deterministic")),
+            _fmt(row.get(f"{FROZEN_TAIL}_sampled")),
             _fmt(row.get("final_entropy")),
             _fmt(row.get("final_conflicts_per_attempt")),
         ]
@@ -236,8 +239,8 @@ def readme_table(document: dict) -> str:
         f"mean over the training pairs: {document['best_floor_mean']:.3f}.",
         "",
         "| arm | seeds | congruence det. | congruence sampled | det. − sampled | "
-        "margin det. | margin sampled | go rate det. | go rate sampled |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "margin det. | margin sampled | go rate det. | go rate sampled | frozen tail det. |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for label, row in document["rows"].items():
         cells = [
@@ -248,6 +251,7 @@ def readme_table(document: dict) -> str:
             _fmt(row.get("margin_sampled"), signed=True),
             _fmt(row.get(f"{GO_REQUEST_RATE}_deterministic")),
             _fmt(row.get(f"{GO_REQUEST_RATE}_sampled")),
+            _fmt(row.get(f"{FROZEN_TAIL}_deterministic")),
         ]
         lines.append(f"| {label} | {len(row['seeds'])} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"

@@ -75,7 +75,10 @@ Rewards
       ``moved_conflict_rate``: the conflict rate among the modules that moved at all; each also
       per kind, ``collision_per_attempt``, ``moved_break_rate``, ...), ``go_request_rate``
       (attempts over the module-steps begun not done: how seldom modules hold to serve as
-      pivots; 1 if none ever does), ``attempts`` and
+      pivots; 1 if none ever does), ``frozen_tail`` (the share of the episode's steps after
+      the last one in which any module rolled: how long the world stood still at the end, as a
+      deterministic policy's does once its observations repeat; 1 if nothing ever rolled),
+      ``attempts`` and
       ``diameters_travelled`` (totals over the modules), ``reconfiguration_time``, ``success``,
       and ``congruence_exact`` (0 when the search budget ``EPISODE_CONGRUENCE_REFINEMENTS``
       made ``congruence`` a lower bound: only at large N with few modules in place).
@@ -380,6 +383,7 @@ class FreeformReconfigEnv(ParallelEnv):
         self._step_conflicts = np.zeros_like(self._conflict_counts)
         self._attempts = np.zeros(self.num_modules, dtype=np.int64)
         self._open_steps = np.zeros(self.num_modules, dtype=np.int64)
+        self._last_roll_step = 0  # the last step in which some module rolled (0: none yet)
         self._travelled = np.zeros(self.num_modules)
         self._succeeded = False
         self._shape_checked_at = np.full_like(self.world.positions, np.nan)  # never checked
@@ -417,6 +421,8 @@ class FreeformReconfigEnv(ParallelEnv):
         self._step_conflicts = conflicts
         self._attempts += wants_to_move
         self._open_steps += ~done_at_start
+        if outcome.moving.any():
+            self._last_roll_step = self.steps
         self._travelled += np.linalg.norm(self.world.positions - positions_before, axis=1)
 
         rewards = module_rewards(
@@ -596,6 +602,7 @@ class FreeformReconfigEnv(ParallelEnv):
             open_steps=self._open_steps,
             travelled=self._travelled,
             success=self._succeeded,
+            last_roll_step=self._last_roll_step,
         )
 
     # --- rendering -------------------------------------------------------------------------
@@ -642,6 +649,7 @@ def episode_metrics(
     open_steps: np.ndarray,
     travelled: np.ndarray,
     success: bool,
+    last_roll_step: int,
     congruence_result=None,
 ) -> dict[str, float]:
     """The episode's metrics (see the module docstring for each key).
@@ -650,7 +658,8 @@ def episode_metrics(
     and kind (N x 3, ``CONFLICT_KINDS``), its length, and per module the attempted moves (steps
     in which it asked to go while not done), the steps it began not done (``open_steps``) and
     the diameters it travelled; ``success``: it
-    terminated (every module on its slot, or the congruence threshold reached).
+    terminated (every module on its slot, or the congruence threshold reached);
+    ``last_roll_step``: the last step in which some module rolled (0 if none ever did).
     ``congruence_result``: ``congruence(configuration, target, max_refinements=
     EPISODE_CONGRUENCE_REFINEMENTS)`` when the caller computed it already (the vector env
     scores the worlds that end together in one ``metrics.congruence_many`` call).
@@ -671,6 +680,7 @@ def episode_metrics(
         keys.SUCCESS: float(success),
         keys.ATTEMPTS: total_attempts,
         keys.GO_REQUEST_RATE: total_attempts / open_total if open_total else 0.0,
+        keys.FROZEN_TAIL: (steps - last_roll_step) / steps if steps else 0.0,
         keys.DIAMETERS_TRAVELLED: total_travelled,
     }
 

@@ -31,6 +31,10 @@ ATTEMPTS = "attempts"
 # attempts over the module-steps spent not done: how often a module that could hold (and so be
 # a pivot for its neighbours) asks to go instead; 1 means no module ever takes a turn to hold
 GO_REQUEST_RATE = "go_request_rate"
+# the share of an episode's steps after the last one in which any module rolled: a world that
+# stands still stays so under a deterministic policy (its observations repeat), so this is how
+# much of the episode such a policy spent frozen; 1 if nothing ever rolled
+FROZEN_TAIL = "frozen_tail"
 DIAMETERS_TRAVELLED = "diameters_travelled"
 # avoidance measures that do not saturate when every module must move, over all kinds
 CONFLICTS_PER_ATTEMPT = "conflicts_per_attempt"
@@ -70,6 +74,7 @@ LOGGED_EPISODE_METRICS = (
     CONFLICTS_PER_DIAMETER,
     MOVED_CONFLICT_RATE,
     GO_REQUEST_RATE,
+    FROZEN_TAIL,
     *(kind_per_attempt(kind) for kind in CONFLICT_KINDS),
     *(moved_kind_rate(kind) for kind in CONFLICT_KINDS),
     RECONFIGURATION_TIME,

@@ -155,6 +155,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
         self._conflict_counts = np.zeros((*shape, len(CONFLICT_KINDS)), dtype=np.int64)
         self._attempts = np.zeros(shape, dtype=np.int64)
         self._open_steps = np.zeros(shape, dtype=np.int64)
+        self._last_roll_step = np.zeros(self.num_worlds, dtype=np.int64)
         self._shape_checked_at = np.full((*shape, 2), np.nan)
         self._travelled = np.zeros(shape)
         self._steps = np.zeros(self.num_worlds, dtype=np.int64)
@@ -209,6 +210,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
         self._conflict_counts[worlds] = 0
         self._attempts[worlds] = 0
         self._open_steps[worlds] = 0
+        self._last_roll_step[worlds] = 0
         self._shape_checked_at[worlds] = np.nan  # never checked
         self._travelled[worlds] = 0.0
         self._ended[worlds] = False
@@ -255,6 +257,8 @@ class FreeformReconfigVectorEnv(VectorEnv):
         self._conflict_counts += conflicts
         self._attempts += wants_to_move
         self._open_steps += open_at_start
+        rolled = outcome.moving.any(axis=-1)
+        self._last_roll_step[rolled] = self._steps[rolled]
         travel = self.world.positions - positions_before  # np.linalg.norm's sum and root:
         self._travelled += np.sqrt(
             travel[..., 0] * travel[..., 0] + travel[..., 1] * travel[..., 1]
@@ -485,6 +489,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
                 open_steps=self._open_steps[b],
                 travelled=self._travelled[b],
                 success=bool(succeeded[b]),
+                last_roll_step=int(self._last_roll_step[b]),
                 congruence_result=result,
             )
             for key, value in values.items():

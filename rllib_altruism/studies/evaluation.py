@@ -75,6 +75,8 @@ EPISODE_METRICS = (
     infos.MOVED_CONFLICT_RATE,
     # how often a module that could hold (and be a pivot) asks to go instead
     infos.GO_REQUEST_RATE,
+    # how much of the episode the world stood still at its end (a deterministic policy's stall)
+    infos.FROZEN_TAIL,
     *(infos.kind_per_attempt(kind) for kind in CONFLICT_KINDS),
     *(infos.kind_per_diameter(kind) for kind in CONFLICT_KINDS),
     *(infos.moved_kind_rate(kind) for kind in CONFLICT_KINDS),
@@ -89,6 +91,7 @@ TABLE_METRICS = (
     infos.CONFLICTS_PER_ATTEMPT,
     infos.MOVED_CONFLICT_RATE,
     infos.GO_REQUEST_RATE,
+    infos.FROZEN_TAIL,
     *(infos.kind_count(kind) for kind in CONFLICT_KINDS),
     infos.RECONFIGURATION_TIME,
 )
@@ -812,6 +815,7 @@ _SHORT_NAMES = {
     "conflicts_per_attempt": "conflicts/attempt",
     "moved_conflict_rate": "movers' conflict rate",
     "go_request_rate": "go rate",
+    "frozen_tail": "frozen tail",
 }
 
 

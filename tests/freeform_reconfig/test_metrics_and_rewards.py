@@ -242,10 +242,13 @@ def test_avoidance_metrics_match_hand_counts():
     observations, _ = env.reset(seed=2)
     attempts, travelled, open_steps = np.zeros(12), np.zeros(12), np.zeros(12)
     counts = np.zeros((12, 3))
+    last_roll = 0
     while env.agents:
         actions = policy(observations)
         done_before, before = env.done_mask.copy(), env.world.positions.copy()
         observations, _, _, _, infos = env.step(actions)
+        if env.last_moved.any():
+            last_roll = env.steps
         asked = np.array([actions[a][2] > 0 for a in env.possible_agents])
         attempts += asked & ~done_before
         open_steps += ~done_before
@@ -256,6 +259,7 @@ def test_avoidance_metrics_match_hand_counts():
     assert metrics["attempts"] == attempts.sum()
     assert metrics["go_request_rate"] == pytest.approx(attempts.sum() / open_steps.sum())
     assert 0 < metrics["go_request_rate"] < 1  # random play both asks and holds
+    assert metrics["frozen_tail"] == pytest.approx((env.steps - last_roll) / env.steps)
     assert metrics["diameters_travelled"] == pytest.approx(travelled.sum())
     assert metrics["conflicts_per_attempt"] == pytest.approx(counts.sum() / attempts.sum())
     assert metrics["conflicts_per_diameter"] == pytest.approx(counts.sum() / travelled.sum())
@@ -313,3 +317,24 @@ def test_the_go_request_rate_is_one_for_always_going_and_zero_for_holding(policy
     while env.agents:
         observations, _, _, _, infos = env.step(policy(observations))
     assert infos["module_0"]["episode_metrics"]["go_request_rate"] == rate
+
+
+def test_the_frozen_tail_counts_the_steps_after_the_last_roll():
+    """Hold still: nothing ever rolls, the whole episode is frozen (1). Greedy on line_to_U
+    goes for a while and then stands still for good: the share of steps after its last roll,
+    counted by hand (the deterministic stall the metric is there to show)."""
+    env = freeform_reconfig.parallel_env(pair="line_to_U", max_steps=40)
+    observations, _ = env.reset(seed=0)
+    while env.agents:
+        observations, _, _, _, infos = env.step(hold_still_policy(observations))
+    assert infos["module_0"]["episode_metrics"]["frozen_tail"] == 1.0
+    observations, _ = env.reset(seed=0)
+    rolled_at = []
+    while env.agents:
+        observations, _, _, _, infos = env.step(greedy_policy(observations))
+        if env.last_moved.any():
+            rolled_at.append(env.steps)
+    assert rolled_at, "greedy rolls at first"
+    expected = (env.steps - rolled_at[-1]) / env.steps
+    assert 0 < expected < 1
+    assert infos["module_0"]["episode_metrics"]["frozen_tail"] == pytest.approx(expected)

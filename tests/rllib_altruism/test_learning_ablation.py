@@ -40,3 +40,21 @@ def test_only_without_patterns_runs_the_whole_plan(ablation, fresh_plan):
 def test_a_pattern_that_matches_no_trial_is_named(ablation, fresh_plan):
     with pytest.raises(SystemExit, match="AltruismPPO.gausian"):
         ablation.only_matching(fresh_plan, ["AltruismPPO.gausian_seed*"])
+
+
+def test_the_freeze_diagnosis_classes_a_frozen_step_by_what_holds_it():
+    """Three modules in a line, 0-1-2 bonded; module 2 is done and holds."""
+    import numpy as np
+
+    classes = _benchmark("freeze_diagnosis").frozen_step_class
+    bonded = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], dtype=bool)
+    no_collision = np.zeros(3, dtype=bool)
+    # 0 and 1 both go: 1 has the holding 2 as pivot, so someone could roll; it collided
+    assert classes(np.array([1, 1, 0], bool), bonded, np.array([0, 1, 0], bool)) == "collision loop"
+    # the same without a collision: a request too small to roll
+    assert classes(np.array([1, 1, 0], bool), bonded, no_collision) == "other"
+    # 1 and 2 cut off from 0: 0 and 1 go with only each other to roll on
+    apart = bonded & ~np.eye(3, k=1, dtype=bool) & ~np.eye(3, k=-1, dtype=bool)
+    apart[0, 1] = apart[1, 0] = True
+    assert classes(np.array([1, 1, 0], bool), apart, no_collision) == "no pivot"
+    assert classes(np.zeros(3, bool), bonded, no_collision) == "all hold"

@@ -20,7 +20,7 @@ import numpy as np
 from ray.rllib.core import DEFAULT_MODULE_ID
 
 from freeform_reconfig import RANDOM_PAIR
-from freeform_reconfig.infos import CONFLICTS_PER_ATTEMPT, GO_REQUEST_RATE
+from freeform_reconfig.infos import CONFLICTS_PER_ATTEMPT, FROZEN_TAIL, GO_REQUEST_RATE
 from freeform_reconfig.policies import (
     COIN_FLIP_GRID,
     DETERMINISTIC_FLOORS,
@@ -44,6 +44,7 @@ from rllib_altruism.studies.comparison.spec import (
     headline_mode,
 )
 from rllib_altruism.studies.evaluation import (
+    EPISODE_METRICS,
     EVALUATION_MODES,
     EvaluationError,
     Task,
@@ -65,6 +66,7 @@ _CURVE_COLUMNS = {
     "success": f"env_runners/{SUCCESS}",
     "conflicts_per_attempt": f"env_runners/{CONFLICTS_PER_ATTEMPT}",
     "go_request_rate": f"env_runners/{GO_REQUEST_RATE}",
+    "frozen_tail": f"env_runners/{FROZEN_TAIL}",
 }
 # The policy's entropy, under the shared RLModule's id of either sampling path.
 _ENTROPY_COLUMNS = tuple(
@@ -327,8 +329,8 @@ def _evaluate_checkpoint(
 
 def learning_curve(frame) -> list[dict[str, float]]:
     """The trial's env steps, congruence, conflict rate, success, conflicts per attempted
-    move, go request rate and the policy's entropy, per iteration (None where a column is
-    missing)."""
+    move, go request rate, frozen tail and the policy's entropy, per iteration (None where a
+    column is missing)."""
     if frame is None or _CURVE_COLUMNS["env_steps"] not in frame:
         return []
     rows = []
@@ -371,6 +373,8 @@ def floor_results(comparison: Comparison, sets: dict[str, list[Task]], out_dir: 
             "episodes": spec.evaluation_episodes,
             "seed": spec.evaluation_seed,
             "episodes_per_named_pair_of_a_deterministic_floor": 1,
+            # what a floor episode records: a metric added since makes the floors run again
+            "metrics": list(EPISODE_METRICS),
         }
     )
     cache = out_dir / "floors.json"
