@@ -28,7 +28,7 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 
 import freeform_reconfig
-from freeform_reconfig.bounds import time_lower_bound
+from freeform_reconfig.bounds import infeasibility, time_lower_bound
 from freeform_reconfig.planner import CONFLICT, STALL_CLASSES, PlannerPolicy
 
 STEP_LIMIT = "step limit"
@@ -49,12 +49,16 @@ def run_episode(env, seed: int) -> dict:
     policy = PlannerPolicy(env)
     observations, _ = env.reset(seed=seed)
     bound = time_lower_bound(env)
+    # a proof that no plan at all succeeds from the reset (done modules wall something in)
+    proof = infeasibility(env)
     while env.agents:
         observations, *_ = env.step(policy(observations))
         if policy.stalled:
             break
     metrics = env.episode_metrics()
     success = bool(metrics["success"])
+    # where it stopped, the same proof: a state the planner's own moves made hopeless
+    end_proof = None if success else infeasibility(env)
     time_taken = int(env.steps)
     stall = None if success else (policy.stall_reason or STEP_LIMIT)
     if success:
@@ -98,6 +102,11 @@ def run_episode(env, seed: int) -> dict:
         # move again, so pieces can only be joined by filling the slots between them, and a
         # deadlock with several pieces is the modules still to move left as their only link
         "done_pieces": done_pieces(env),
+        # why no plan can succeed from the reset (None: no proof, which does not prove it
+        # feasible); see freeform_reconfig.bounds.infeasibility
+        "infeasible_at_reset": proof.reason if proof else None,
+        # the same proof on the state a failure stopped in
+        "infeasible_at_end": end_proof.reason if end_proof else None,
     }
 
 
@@ -120,9 +129,22 @@ def summarise(runs: list[dict]) -> dict:
             stalls[r["stall"]] = stalls.get(r["stall"], 0) + 1
         if r["failure"]:
             failures[r["failure"]] = failures.get(r["failure"], 0) + 1
+    feasible = [r for r in runs if not r["infeasible_at_reset"]]
     return {
         "episodes": len(runs),
         "success": float(np.mean([r["success"] for r in runs])),
+        # the target is judged on these: the pairs not proven infeasible at reset
+        "proven_infeasible": len(runs) - len(feasible),
+        "not_proven_infeasible": len(feasible),
+        "successes_not_proven_infeasible": int(sum(r["success"] for r in feasible)),
+        "success_not_proven_infeasible": (
+            float(np.mean([r["success"] for r in feasible])) if feasible else None
+        ),
+        # failures of pairs feasible as far as we know that stopped in a state proven
+        # hopeless: the planner's own moves (or the settling they caused) walled it in
+        "failures_ending_proven_infeasible": int(
+            sum(1 for r in feasible if not r["success"] and r["infeasible_at_end"])
+        ),
         "congruence": float(np.mean([r["congruence"] for r in runs])),
         "collisions": int(sum(r["collisions"] for r in runs)),
         "loops": int(sum(r["loops"] for r in runs)),
@@ -264,6 +286,38 @@ def report(result: dict) -> str:
                 f"{m['mean_planning_seconds']:.2f} / {m['max_planning_seconds']:.2f} | {failures} "
                 f"| {m.get('failures_in_pieces', '-')} |"
             )
+        lines += [
+            "",
+            "Feasibility (`freeform_reconfig.bounds.infeasibility`: a proof that no sequence of"
+            " actions succeeds, from done modules walling in a slot or a module; no proof does"
+            " not prove a pair feasible). The 95% target is judged on the pairs not proven"
+            " infeasible at reset:",
+            "",
+            "| random pairs | episodes | proven infeasible at reset | not proven infeasible "
+            "| of these, successes | success on them | failures that stopped in a state "
+            "proven infeasible |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for size, entry in result["random"].items():
+            m = entry["summary"]
+            rate = m.get("success_not_proven_infeasible")
+            lines.append(
+                f"| {size} modules | {m['episodes']} | {m.get('proven_infeasible', '-')} "
+                f"| {m.get('not_proven_infeasible', '-')} "
+                f"| {m.get('successes_not_proven_infeasible', '-')} "
+                f"| {f'{rate:.2f}' if rate is not None else '-'} "
+                f"| {m.get('failures_ending_proven_infeasible', '-')} |"
+            )
+        lines += ["", "Failed episodes (seed: class, why; the proof, if any, at reset / at the end):", ""]
+        for size, entry in result["random"].items():
+            for r in entry["episodes"]:
+                if r["success"]:
+                    continue
+                lines.append(
+                    f"* {size} modules, seed {r['seed']}: {_why(r)}; proof at reset: "
+                    f"{r.get('infeasible_at_reset') or 'none'}; at the end: "
+                    f"{r.get('infeasible_at_end') or 'none'}"
+                )
         lines += ["", "Why the planner stalled (episodes), per size:", ""]
         for size, entry in result["random"].items():
             stalls = entry["summary"]["stalls"]

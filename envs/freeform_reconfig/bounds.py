@@ -32,6 +32,29 @@ mover rolls over are wherever they are at that moment, not at their start or tar
 positions, so a shortest roll over the start and target structures is an estimate, not a
 bound (a mover can roll over a module in transit, or through a gap another module just left).
 The bound holds for the env's distributed termination (and ``congruence_threshold`` = 1).
+
+Proofs that no plan succeeds (:func:`infeasibility`). The same two facts (done modules never
+move; no centre comes near one) can make the bound infinite: the done modules may wall in a
+pocket of the plane, and a module can never leave its pocket nor a slot be reached from
+outside it. An episode succeeds only when every module off its slot ends within
+``SHAPE_CHECK_TOLERANCES`` slot tolerances (0.5) of a free slot of its own (all done, or the
+shape formed a little off the slots), so if the modules cannot share the free slots among
+them with each slot reachable from its module's pocket (a bipartite matching, scipy), no
+sequence of actions succeeds, conflicts allowed. A proof of that, not an estimate:
+
+* a centre keeps ``PROOF_CLEARANCE`` (0.975) from every done module along any motion: the
+  world stops a mover before it comes closer than 0.98 at the end of any quarter step, and
+  the chord between two quarter steps (0.05 long at most) dips below that by under 0.001,
+  so the path joining its positions by chords never crosses a gap narrower than 1.95;
+  settling moves a module up to 0.25 straight onto a slot, which ends its travel (it is
+  done), so a slot it settles on is one within 0.5 of a point it rolled to;
+* the pockets are found on a raster (``PROOF_CELL``): a cell is blocked only when all of it
+  lies within the clearance of a done module, and free cells touching at an edge or a
+  corner are joined (8-connectivity), so any continuous path runs through joined free
+  cells: two cells in different pieces of the raster are in different pockets of the plane
+  (the raster can only join pockets, never part them);
+* it says nothing about connectivity or conflicts: a pair it does not prove infeasible may
+  still be one (a planner's failure on it is not proven to be the planner's fault).
 """
 
 from __future__ import annotations
@@ -42,7 +65,10 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra, maximum_bipartite_matching
 
+from scipy.ndimage import label as label_cells
+
 from .configuration import MIN_CENTRE_DISTANCE
+from .env import SHAPE_CHECK_TOLERANCES
 from .world import MAX_STEP_DISTANCE
 
 # Sides of the polygon that stands in for each done module's disk: more is tighter (the
@@ -51,6 +77,22 @@ from .world import MAX_STEP_DISTANCE
 POLYGON_SIDES = 12
 # Slack on lengths and in the visibility test, far below any length that matters.
 LENGTH_SLACK = 1e-9
+# Distance a module centre keeps from every done module along any motion, in the proofs of
+# infeasibility: the world keeps 0.98 (MIN_CENTRE_DISTANCE) at the end of every quarter step,
+# and the chord between two quarter steps (at most 0.05 long) comes no closer than
+# sqrt(0.98^2 - 0.025^2) = 0.9797; 0.975 leaves room for rounding.
+PROOF_CLEARANCE = MIN_CENTRE_DISTANCE - 0.005
+# Raster cell of those proofs: fine enough that a gap the clearance leaves open between two
+# done modules (1.95 apart) is resolved to within 0.03, coarse enough for a few tens of ms at
+# 48 modules.
+PROOF_CELL = 0.02
+# Room round every module and slot in the raster: beyond the clearance, so that the raster's
+# border is free and joins everything outside the structure.
+PROOF_MARGIN = 2.0
+# Why a reset cannot succeed (the first that holds, most specific first).
+SHUT_SLOT = "a free slot is shut in by done modules: no module can reach it"
+SHUT_MODULE = "a module still to move is shut in by done modules: it can reach no free slot"
+POCKET_COUNT = "a pocket walled in by done modules holds more modules than free slots (or fewer)"
 
 
 @dataclass
@@ -219,3 +261,121 @@ def _visible(a, b, centres, normals, apothem, radius) -> np.ndarray:
         crosses &= np.all(depth < -1e-7, axis=1)
         visible[near[crosses]] = False
     return visible
+
+
+# --- proofs that no plan succeeds ----------------------------------------------------------
+
+
+@dataclass
+class Infeasibility:
+    """A proof that no sequence of actions succeeds from this state: its reason, and the
+    modules and free slots it is about (module ids and slot indices of the env)."""
+
+    reason: str
+    modules: np.ndarray
+    slots: np.ndarray
+
+
+def infeasibility(env) -> Infeasibility | None:
+    """A proof that the current state of a reset ``parallel_env`` can no longer succeed, or
+    None when there is none (which does not prove it feasible). See the module docstring."""
+    done = np.asarray(env.done_mask, dtype=bool)
+    held = np.zeros(len(env._target_slots), dtype=bool)
+    held[env._assignment[done]] = True
+    return pocket_infeasibility(
+        env.world.positions[~done],
+        env._target_slots[~held],
+        env.world.positions[done],
+        reach=SHAPE_CHECK_TOLERANCES * env.slot_tolerance,
+        modules=np.flatnonzero(~done),
+        slot_ids=np.flatnonzero(~held),
+    )
+
+
+def pocket_infeasibility(
+    starts, slots, fixed, *, reach, modules=None, slot_ids=None
+) -> Infeasibility | None:
+    """A proof that modules at ``starts`` cannot each end within ``reach`` of a slot of their
+    own among ``slots`` while the modules ``fixed`` never move, or None. ``modules`` and
+    ``slot_ids`` only label the result."""
+    starts = np.asarray(starts, dtype=float).reshape(-1, 2)
+    slots = np.asarray(slots, dtype=float).reshape(-1, 2)
+    fixed = np.asarray(fixed, dtype=float).reshape(-1, 2)
+    modules = np.arange(len(starts)) if modules is None else np.asarray(modules)
+    slot_ids = np.arange(len(slots)) if slot_ids is None else np.asarray(slot_ids)
+    reachable = pocket_reach(starts, slots, fixed, reach)
+    matching = maximum_bipartite_matching(
+        csr_matrix(reachable.astype(np.int8)), perm_type="column"
+    )
+    if np.all(matching >= 0):
+        return None
+    shut_slots = ~reachable.any(axis=0)
+    if shut_slots.any():
+        return Infeasibility(SHUT_SLOT, modules[:0], slot_ids[shut_slots])
+    shut_modules = ~reachable.any(axis=1)
+    if shut_modules.any():
+        return Infeasibility(SHUT_MODULE, modules[shut_modules], slot_ids[:0])
+    # Hall's condition fails on some set of modules: the unmatched ones and every slot they
+    # reach are the pocket to name
+    unmatched = matching < 0
+    return Infeasibility(
+        POCKET_COUNT, modules[unmatched], slot_ids[reachable[unmatched].any(axis=0)]
+    )
+
+
+def pocket_reach(starts, slots, fixed, reach) -> np.ndarray:
+    """(modules x slots) bool: some point of the module's pocket (the piece of the plane its
+    centre can reach keeping ``PROOF_CLEARANCE`` from every ``fixed`` centre) lies within
+    ``reach`` of the slot. A superset of what any motion reaches (see the module docstring)."""
+    starts = np.asarray(starts, dtype=float).reshape(-1, 2)
+    slots = np.asarray(slots, dtype=float).reshape(-1, 2)
+    fixed = np.asarray(fixed, dtype=float).reshape(-1, 2)
+    if not len(fixed) or not len(starts) or not len(slots):
+        return np.ones((len(starts), len(slots)), dtype=bool)
+    everything = np.vstack([starts, slots, fixed])
+    low = everything.min(axis=0) - PROOF_MARGIN
+    high = everything.max(axis=0) + PROOF_MARGIN
+    shape = tuple(np.ceil((high - low) / PROOF_CELL).astype(int) + 1)
+    half_diagonal = PROOF_CELL * np.sqrt(0.5)
+    # a cell (the square round its centre) is blocked when all of it lies within the
+    # clearance of one fixed centre: its centre within the clearance less half a diagonal
+    blocked = _cells_within(fixed, PROOF_CLEARANCE - half_diagonal, low, shape)
+    pieces, _ = label_cells(~blocked, structure=np.ones((3, 3), dtype=bool))
+    cells = np.rint((starts - low) / PROOF_CELL).astype(int)
+    start_piece = pieces[cells[:, 0], cells[:, 1]]
+    if np.any(start_piece == 0):  # a module within the clearance of a done one
+        raise ValueError("a module centre lies within PROOF_CLEARANCE of a fixed module")
+    reachable = np.zeros((len(starts), len(slots)), dtype=bool)
+    # the cells any of whose points lies within reach of the slot: their centres lie within
+    # reach plus half a diagonal of it, and so within reach plus a diagonal of the centre of
+    # the slot's own cell (its offsets are exact)
+    di, dj = _disk_offsets(reach + 2 * half_diagonal)
+    slot_cells = np.rint((slots - low) / PROOF_CELL).astype(int)
+    for k, (i, j) in enumerate(slot_cells):
+        rows = np.clip(i + di, 0, shape[0] - 1)
+        near = np.unique(pieces[rows, np.clip(j + dj, 0, shape[1] - 1)])
+        reachable[:, k] = np.isin(start_piece, near[near > 0])
+    return reachable
+
+
+def _disk_offsets(radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets (rows, columns) of the cells whose centres lie within ``radius`` of a cell's."""
+    span = int(np.ceil(radius / PROOF_CELL))
+    di, dj = np.meshgrid(np.arange(-span, span + 1), np.arange(-span, span + 1), indexing="ij")
+    inside = (di * di + dj * dj) * PROOF_CELL**2 <= radius**2
+    return di[inside], dj[inside]
+
+
+def _cells_within(centres, radius, low, shape) -> np.ndarray:
+    """Bool raster: cells whose centres lie within ``radius`` of some centre (exactly)."""
+    blocked = np.zeros(shape, dtype=bool)
+    span = int(np.ceil(radius / PROOF_CELL)) + 1
+    offsets = np.arange(-span, span + 1)
+    for centre in centres:
+        base = np.rint((centre - low) / PROOF_CELL).astype(int)
+        rows = np.clip(base[0] + offsets, 0, shape[0] - 1)
+        cols = np.clip(base[1] + offsets, 0, shape[1] - 1)
+        x = low[0] + PROOF_CELL * rows - centre[0]
+        y = low[1] + PROOF_CELL * cols - centre[1]
+        blocked[np.ix_(rows, cols)] |= x[:, None] ** 2 + y[None, :] ** 2 <= radius**2
+    return blocked

@@ -376,6 +376,8 @@ class PlannerPolicy:
     def __init__(self, env):
         self.env = env
         self._world = None
+        self.movers: dict[int, _Move] = {}  # (before the first call: nothing in flight)
+        self.stall_reason: str | None = None
 
     # --- episode state -------------------------------------------------------------------
 
