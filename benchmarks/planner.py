@@ -51,8 +51,20 @@ def run_episode(env, seed: int) -> dict:
     bound = time_lower_bound(env)
     # a proof that no plan at all succeeds from the reset (done modules wall something in)
     proof = infeasibility(env)
+    # who started each new done piece: a mover the planner sent to that slot, or the env
+    # settling a module the planner had not sent there (one that lay near a free slot)
+    started = {"planner": 0, "settling": 0}
+    pieces = done_pieces(env)
     while env.agents:
+        before, sent = env.done_mask.copy(), {m: move.goal_slot for m, move in policy.movers.items()}
         observations, *_ = env.step(policy(observations))
+        if (env.done_mask != before).any():
+            now = done_pieces(env)
+            if now > pieces:
+                for module in np.flatnonzero(env.done_mask & ~before):
+                    planned = sent.get(int(module)) == int(env._assignment[module])
+                    started["planner" if planned else "settling"] += 1
+            pieces = now
         if policy.stalled:
             break
     metrics = env.episode_metrics()
@@ -102,6 +114,10 @@ def run_episode(env, seed: int) -> dict:
         # move again, so pieces can only be joined by filling the slots between them, and a
         # deadlock with several pieces is the modules still to move left as their only link
         "done_pieces": done_pieces(env),
+        # steps in which the done modules came to stand in more pieces, by whose arrival:
+        # the planner's mover to the slot it was sent to, or the env settling another module
+        "pieces_started_by_planner": started["planner"],
+        "pieces_started_by_settling": started["settling"],
         # why no plan can succeed from the reset (None: no proof, which does not prove it
         # feasible); see freeform_reconfig.bounds.infeasibility
         "infeasible_at_reset": proof.reason if proof else None,
@@ -156,6 +172,13 @@ def summarise(runs: list[dict]) -> dict:
         # failures whose done modules stood in more than one piece
         "failures_in_pieces": int(
             sum(1 for r in runs if not r["success"] and r["done_pieces"] > 1)
+        ),
+        # new done pieces started in the failures (see run_episode), by whose arrival
+        "failure_pieces_started_by_planner": int(
+            sum(r.get("pieces_started_by_planner", 0) for r in runs if not r["success"])
+        ),
+        "failure_pieces_started_by_settling": int(
+            sum(r.get("pieces_started_by_settling", 0) for r in runs if not r["success"])
         ),
         "mean_bound": float(np.mean([r["bound"] for r in runs])),
         "mean_ratio": float(np.mean(ratios)) if ratios else None,
@@ -295,8 +318,9 @@ def report(result: dict) -> str:
             "",
             "| random pairs | episodes | proven infeasible at reset | not proven infeasible "
             "| of these, successes | success on them | failures that stopped in a state "
-            "proven infeasible |",
-            "|---|---|---|---|---|---|---|",
+            "proven infeasible | new done pieces in the failures, started by the planner's "
+            "movers / by the env settling others |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for size, entry in result["random"].items():
             m = entry["summary"]
@@ -306,7 +330,9 @@ def report(result: dict) -> str:
                 f"| {m.get('not_proven_infeasible', '-')} "
                 f"| {m.get('successes_not_proven_infeasible', '-')} "
                 f"| {f'{rate:.2f}' if rate is not None else '-'} "
-                f"| {m.get('failures_ending_proven_infeasible', '-')} |"
+                f"| {m.get('failures_ending_proven_infeasible', '-')} "
+                f"| {m.get('failure_pieces_started_by_planner', '-')} / "
+                f"{m.get('failure_pieces_started_by_settling', '-')} |"
             )
         lines += ["", "Failed episodes (seed: class, why; the proof, if any, at reset / at the end):", ""]
         for size, entry in result["random"].items():
