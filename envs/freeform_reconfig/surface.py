@@ -7,9 +7,11 @@ The centre's reachable set is therefore a graph: its nodes are the points where 
 circles meet (and the start and goal points), its edges the free arcs between them, weighted
 by arc length. This module builds that graph for one mover over a set of still modules and
 finds its shortest crawl to a set of goal points (Dijkstra, scipy). A goal is reached on the
-circle of a pivot near it or not at all, so a search first builds only those circles: when no
-goal lies on a free arc of any (a goal in a pocket, or under other modules: most searches that
-fail), it answers at once, without the whole graph.
+circle of a pivot near it or not at all, so a search first looks for the goals on those
+circles: when no goal lies on a free arc of any (a goal in a pocket, or under other modules),
+it answers at once, before any node or edge is made. Nodes and edges are made as arrays, all
+the arc ends (or all the points of the circles) at once, numbered in the order a loop over
+circles, arcs and ends would give them, so that Dijkstra breaks ties as it always has.
 
 Each obstacle o keeps a clearance ``D_o = min(HOP_DISTANCE, |x_start - o|)`` (less a hair):
 the mover never comes closer to o than it is now or than the contact distance, so a module
@@ -134,7 +136,6 @@ class _Circle:
         self.centre = centre
         self.radius = radius
         self.intervals = intervals
-        self.points: list[list[tuple[float, int]]] = [[] for _ in intervals]
 
     def locate(self, angle: float):
         """(interval index, unwrapped angle) of a point of the circle on a free arc, or None."""
@@ -194,28 +195,29 @@ def shortest_crawls(
     if len(pivots) == 0 or len(goals) == 0:
         return {}
     # most searches that fail place no goal on any free arc at all (the goals lie in pockets
-    # or behind other modules): the circles near the goals alone tell, at a fraction of the
-    # cost of the whole graph
+    # or behind other modules): the circles near the goals tell before any node is made
     goal_offsets = goals[None] - pivots[:, None]
     to_goals = np.hypot(goal_offsets[..., 0], goal_offsets[..., 1])
     near_goals = ((to_goals <= goal_reach) & (to_goals > 0.5)).any(axis=1)
     if not near_goals.any():
         return {}
-    part = _CrawlGraph(start, pivots, extra, extra_clearances, start_pivots, cache, near_goals)
-    if not part.add_goals(goals, goal_reach):
-        return {}
     graph = _CrawlGraph(start, pivots, extra, extra_clearances, start_pivots, cache)
+    located = graph.locate_goals(goals, goal_reach, near_goals)
+    if not located[2].any():
+        return {}
     graph.join_start()
     graph.add_hops()
-    goal_nodes = graph.add_goals(goals, goal_reach, near_goals)
+    goal_nodes = graph.add_goals(located)
     graph.add_arcs(graph.forbidden_nodes(forbidden, pivot_ids))
     distances, predecessors = graph.search()
     best: dict[int, tuple[float, int]] = {}
     for node, g in goal_nodes.items():
         if np.isfinite(distances[node]) and (g not in best or distances[node] < best[g][0]):
             best[g] = (float(distances[node]), node)
+    circles, _, angles = graph.node_table()
+    nodes = list(zip(circles.tolist(), angles.tolist(), strict=True))
     return {
-        g: _crawl(node, g, length, predecessors, graph.nodes, graph.circles, pivot_ids)
+        g: _crawl(node, g, length, predecessors, nodes, graph.circles, pivot_ids)
         for g, (length, node) in best.items()
     }
 
@@ -228,9 +230,7 @@ class _CrawlGraph:
 
     SOURCE = 0  # node 0: the start, joined to every start circle
 
-    def __init__(self, start, pivots, extra, extra_clearances, start_pivots, cache, only=None):
-        """``only``: optional (K,) bool, the pivots whose circles are built (default all;
-        a part of the graph, the same circles as in the whole)."""
+    def __init__(self, start, pivots, extra, extra_clearances, start_pivots, cache):
         self.start, k, e = start, len(pivots), len(extra)
         self.num_pivots = k
         blockers = np.vstack([pivots, extra])
@@ -241,23 +241,30 @@ class _CrawlGraph:
         self.circles: list[_Circle] = []
         self.regular: dict[int, int] = {}  # pivot -> its hop-distance circle
         # only circles near the structure's surface matter: a pivot circle fully covered by
-        # its neighbours' disks is dropped by free_intervals
-        built = np.ones(k, dtype=bool) if only is None else np.asarray(only, dtype=bool)
-        pair_offsets = pivots[built][:, None, :] - blockers[None, :, :]
-        pair_d = np.full((k, k + e), np.inf)
-        pair_d[built] = np.hypot(pair_offsets[..., 0], pair_offsets[..., 1])
-        for j in np.flatnonzero(built):
-            radius = clearances[j]
-            near = pair_d[j] < radius + clearances + 1e-12
-            near[j] = False
+        # its neighbours' disks is dropped by free_intervals. The disks that cut circle j
+        # (radius clearances[j]) are those nearer than the two clearances: all at once.
+        pair_offsets = pivots[:, None, :] - blockers[None, :, :]
+        pair_d = np.hypot(pair_offsets[..., 0], pair_offsets[..., 1])
+        cuts = pair_d < clearances[:k, None] + clearances[None, :] + 1e-12
+        cuts[np.arange(k), np.arange(k)] = False
+        rows, near = np.nonzero(cuts)  # row-major: each circle's disks in index order
+        bounds = np.searchsorted(rows, np.arange(k + 1))
+        near_positions, near_clearances = blockers[near], clearances[near]
+        for j in range(k):
+            span = slice(bounds[j], bounds[j + 1])
             intervals = _intervals(
-                cache, pivots[j], radius, blockers[near], clearances[near], ids[near]
+                cache,
+                pivots[j],
+                clearances[j],
+                near_positions[span],
+                near_clearances[span],
+                near[span],
             )
             if intervals:
                 self.regular[j] = len(self.circles)
-                self.circles.append(_Circle(j, pivots[j], radius, intervals))
+                self.circles.append(_Circle(j, pivots[j], clearances[j], intervals))
         self.start_circles = []
-        first = (self.to_start[:k] <= BOND_DISTANCE) & built
+        first = self.to_start[:k] <= BOND_DISTANCE
         if start_pivots is not None:
             first &= start_pivots
         for j in np.flatnonzero(first):
@@ -271,39 +278,63 @@ class _CrawlGraph:
                 self.start_circles.append(len(self.circles))
                 self.circles.append(_Circle(int(j), pivots[j], radius, intervals))
         self._table = None  # the circles' arcs as arrays, made when first needed
-        self.nodes: list[tuple[int, float]] = [(-1, 0.0)]  # (circle, unwrapped angle)
-        self.edges: list[tuple[int, int, float]] = []
+        # nodes (circle, its arc, unwrapped angle; node 0 the start, on no circle) and edges
+        # (from, to, length), kept as chunks of arrays in the order they were made
+        self._node_chunks = [(np.array([-1]), np.array([-1]), np.array([0.0]))]
+        self.num_nodes = 1
+        self._edge_chunks: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
 
-    def add_node(self, circle_index: int, interval: int, angle: float) -> int:
-        self.nodes.append((circle_index, angle))
-        self.circles[circle_index].points[interval].append((angle, len(self.nodes) - 1))
-        return len(self.nodes) - 1
+    def add_nodes(self, circles, arcs, angles) -> np.ndarray:
+        """Nodes at these (circle, arc, unwrapped angle) points, numbered in order: their ids."""
+        circles = np.asarray(circles, dtype=int)
+        self._node_chunks.append(
+            (circles, np.asarray(arcs, dtype=int), np.asarray(angles, dtype=float))
+        )
+        ids = self.num_nodes + np.arange(len(circles))
+        self.num_nodes += len(circles)
+        return ids
+
+    def add_edges(self, rows, cols, lengths) -> None:
+        self._edge_chunks.append(
+            (np.asarray(rows, dtype=int), np.asarray(cols, dtype=int), np.asarray(lengths, float))
+        )
+
+    def node_table(self):
+        """Every node's (circle, arc, unwrapped angle), as arrays indexed by node id."""
+        if len(self._node_chunks) > 1:
+            self._node_chunks = [tuple(np.concatenate(x) for x in zip(*self._node_chunks))]
+        return self._node_chunks[0]
 
     def join_start(self) -> None:
+        found = []
         for c in self.start_circles:
             circle = self.circles[c]
             offset = self.start - circle.centre
             where = circle.locate(np.arctan2(offset[1], offset[0]))
             if where is not None:
-                self.edges.append((self.SOURCE, self.add_node(c, where[0], where[1]), 0.0))
+                found.append((c, where[0], where[1]))
+        if found:
+            ids = self.add_nodes(*zip(*found))
+            self.add_edges(np.full(len(ids), self.SOURCE), ids, np.zeros(len(ids)))
 
     def _interval_table(self):
-        """Every circle's free arcs as padded arrays (circle, arc): starts, ends (NaN pad)."""
+        """Every circle's free arcs as padded arrays (circle, arc): starts, ends (NaN pad),
+        and the blocker ids bounding them at each end (-2 pad)."""
         if self._table is None:
-            width = max((len(c.intervals) for c in self.circles), default=0)
-            starts = np.full((len(self.circles), max(width, 1)), np.nan)
-            ends = np.full_like(starts, np.nan)
+            width = max(max((len(c.intervals) for c in self.circles), default=0), 1)
+            table = np.full((len(self.circles), width, 4), np.nan)
             for c, circle in enumerate(self.circles):
-                for k, (a, b, _, _) in enumerate(circle.intervals):
-                    starts[c, k], ends[c, k] = a, b
-            self._table = (starts, ends)
+                if circle.intervals:
+                    table[c, : len(circle.intervals)] = circle.intervals
+            ids = np.where(np.isnan(table[..., 2:]), -2, table[..., 2:]).astype(int)
+            self._table = (table[..., 0], table[..., 1], ids[..., 0], ids[..., 1])
         return self._table
 
     def locate_many(self, circle_indices, angles):
         """:meth:`_Circle.locate` for many (circle, angle) queries at once: per query, found,
         the arc index and the unwrapped angle (the first arc, then the first turn, that
         holds it, as the one-by-one search takes them)."""
-        starts, ends = self._interval_table()
+        starts, ends = self._interval_table()[:2]
         a, b = starts[circle_indices], ends[circle_indices]  # (Q, M)
         thetas = np.asarray(angles)[:, None] + _TURNS[None]  # (Q, 4)
         holds = (a[:, :, None] - ANGLE_SLACK <= thetas[:, None, :]) & (
@@ -321,30 +352,33 @@ class _CrawlGraph:
     def add_hops(self) -> None:
         """An arc's end where it touches a pivot joins that pivot's circle at that point.
 
-        The points and their places on the other circles are computed for all arc ends at
-        once; the nodes are then numbered in the order of a loop over circles, arcs and ends
-        (each end's node, then its hop's), so that the search breaks ties as it always has.
+        All arc ends at once; the nodes are numbered in the order of a loop over circles,
+        arcs and ends (each end's node, then its hop's), so that the search breaks ties as
+        it always has.
         """
-        ends = [
-            (c, interval, angle, blocker)
-            for c, circle in enumerate(self.circles)
-            for interval, (a, b, id_a, id_b) in enumerate(circle.intervals)
-            for angle, blocker in ((a, id_a), (b, id_b))
-        ]
-        if not ends:
+        if not self.circles:
             return
-        circle_of = np.array([e[0] for e in ends])
-        angle = np.array([e[2] for e in ends])
-        blocker = np.array([e[3] for e in ends])
+        starts, ends, start_ids, end_ids = self._interval_table()
+        circle_of, arc_of = np.nonzero(~np.isnan(starts))  # circle-major, then arc
+        if not len(circle_of):
+            return
+        # per arc its start, then its end
+        circle_of = np.repeat(circle_of, 2)
+        arc_of = np.repeat(arc_of, 2)
+        angle = np.stack([starts[circle_of[::2], arc_of[::2]], ends[circle_of[::2], arc_of[::2]]], 1)
+        angle = angle.ravel()
+        blocker = np.stack(
+            [start_ids[circle_of[::2], arc_of[::2]], end_ids[circle_of[::2], arc_of[::2]]], 1
+        ).ravel()
         regular = np.full(self.num_pivots + 1, -1)
         for pivot, index in self.regular.items():
             regular[pivot] = index
         is_pivot = (blocker >= 0) & (blocker < self.num_pivots)
         other = np.where(is_pivot, regular[np.where(is_pivot, blocker, self.num_pivots)], -1)
         hop = np.flatnonzero(other >= 0)
-        found = np.zeros(len(ends), dtype=bool)
-        where_arc = np.zeros(len(ends), dtype=int)
-        where_angle = np.zeros(len(ends))
+        found = np.zeros(len(angle), dtype=bool)
+        where_arc = np.zeros(len(angle), dtype=int)
+        where_angle = np.zeros(len(angle))
         if len(hop):
             centres = np.array([c.centre for c in self.circles])
             radii = np.array([c.radius for c in self.circles])
@@ -357,66 +391,90 @@ class _CrawlGraph:
                 other[hop], np.arctan2(offsets[:, 1], offsets[:, 0])
             )
             found[hop], where_arc[hop], where_angle[hop] = located, arc, theta
-        for k, (c, interval, end_angle, _) in enumerate(ends):
-            node = self.add_node(c, interval, end_angle)
-            if found[k]:
-                target = self.add_node(int(other[k]), int(where_arc[k]), where_angle[k])
-                self.edges.append((node, target, 0.0))
+        # each end's node, followed by its hop's where it has one
+        count = 1 + found
+        end_at = np.cumsum(count) - count  # position of each end's node among the new ones
+        total = int(count.sum())
+        circles = np.empty(total, dtype=int)
+        arcs = np.empty(total, dtype=int)
+        angles = np.empty(total)
+        circles[end_at], arcs[end_at], angles[end_at] = circle_of, arc_of, angle
+        hop_at = end_at[found] + 1
+        circles[hop_at], arcs[hop_at] = other[found], where_arc[found]
+        angles[hop_at] = where_angle[found]
+        ids = self.add_nodes(circles, arcs, angles)
+        self.add_edges(ids[end_at[found]], ids[hop_at], np.zeros(len(hop_at)))
 
-    def add_goals(self, goals, goal_reach, near_goals=None) -> dict[int, int]:
-        """A node where each circle comes nearest a goal within reach: node -> goal index.
-        ``near_goals``: optional (K,) bool, the pivots with a goal in reach (the others'
-        circles are skipped)."""
-        goal_nodes: dict[int, int] = {}
+    def locate_goals(self, goals, goal_reach, near_goals):
+        """Where each circle of a pivot within ``goal_reach`` of a goal comes nearest to it,
+        on a free arc: (circle, goal, found, arc, unwrapped angle) arrays, circle-major.
+        ``near_goals``: (K,) bool, the pivots with a goal in reach (the others' circles are
+        skipped). Nothing is added to the graph: no goal found, no graph needed."""
+        empty = np.zeros(0, dtype=int)
         if not self.circles:
-            return goal_nodes
+            return empty, empty, np.zeros(0, dtype=bool), empty, np.zeros(0)
         centres = np.array([c.centre for c in self.circles])
         offsets = goals[None] - centres[:, None]  # (C, G, 2)
         distances = np.hypot(offsets[..., 0], offsets[..., 1])
         reached = (distances <= goal_reach) & (distances > 0.5)
-        if near_goals is not None:
-            reached &= np.asarray(near_goals)[[c.pivot for c in self.circles]][:, None]
-        circle_of, goal_of = np.nonzero(reached)  # circle-major, as the loop
+        reached &= np.asarray(near_goals)[[c.pivot for c in self.circles]][:, None]
+        circle_of, goal_of = np.nonzero(reached)
         if not len(circle_of):
-            return goal_nodes
+            return empty, empty, np.zeros(0, dtype=bool), empty, np.zeros(0)
         picked = offsets[circle_of, goal_of]
         found, arc, theta = self.locate_many(circle_of, np.arctan2(picked[:, 1], picked[:, 0]))
-        for k in np.flatnonzero(found):
-            goal_nodes[self.add_node(int(circle_of[k]), int(arc[k]), theta[k])] = int(goal_of[k])
-        return goal_nodes
+        return circle_of, goal_of, found, arc, theta
 
-    def forbidden_nodes(self, forbidden, pivot_ids) -> set[int]:
-        """The nodes at the (pivot id, point) pairs the mover may not roll on from."""
-        cut = set()
+    def add_goals(self, located) -> dict[int, int]:
+        """A node at each goal point ``locate_goals`` found: node -> goal index."""
+        circle_of, goal_of, found, arc, theta = located
+        ids = self.add_nodes(circle_of[found], arc[found], theta[found])
+        return dict(zip(ids.tolist(), goal_of[found].tolist(), strict=True))
+
+    def _node_points(self):
+        """Every node's point (the start's: NaN), (nodes, 2)."""
+        circles, _, angles = self.node_table()
+        centres = np.array([c.centre for c in self.circles] + [[np.nan, np.nan]])
+        radii = np.array([c.radius for c in self.circles] + [np.nan])
+        return centres[circles] + radii[circles][:, None] * np.stack(
+            [np.cos(angles), np.sin(angles)], axis=1
+        )
+
+    def forbidden_nodes(self, forbidden, pivot_ids) -> np.ndarray:
+        """Per node: it is at one of the (pivot id, point) pairs the mover may not roll on
+        from."""
+        cut = np.zeros(self.num_nodes, dtype=bool)
+        if not forbidden:
+            return cut
+        circles = self.node_table()[0]
+        pivot_of = np.array([int(pivot_ids[c.pivot]) for c in self.circles] + [-1])[circles]
+        points = self._node_points()
         for pivot, point in forbidden:
-            for circle in self.circles:
-                if int(pivot_ids[circle.pivot]) != pivot:
-                    continue
-                for points in circle.points:
-                    for angle, node in points:
-                        here = circle.centre + circle.radius * np.array(
-                            [np.cos(angle), np.sin(angle)]
-                        )
-                        if np.linalg.norm(here - point) < 1e-6:
-                            cut.add(node)
+            near = np.linalg.norm(points - np.asarray(point), axis=1) < 1e-6
+            cut |= (pivot_of == pivot) & near
         return cut
 
-    def add_arcs(self, cut: set[int]) -> None:
-        """Each free arc's neighbouring points joined by their arc length (not at a cut)."""
-        for circle in self.circles:
-            for points in circle.points:
-                points.sort()
-                for (a, u), (b, v) in zip(points, points[1:], strict=False):
-                    if u not in cut and v not in cut:
-                        self.edges.append((u, v, circle.radius * (b - a)))
+    def add_arcs(self, cut: np.ndarray) -> None:
+        """Each free arc's neighbouring points joined by their arc length (not at a cut):
+        the points sorted by circle, arc, angle and node, as the edges have always been
+        made."""
+        circles, arcs, angles = self.node_table()
+        nodes = np.arange(self.num_nodes)
+        on = circles >= 0
+        order = nodes[on][np.lexsort((nodes[on], angles[on], arcs[on], circles[on]))]
+        u, v = order[:-1], order[1:]
+        same = (circles[u] == circles[v]) & (arcs[u] == arcs[v]) & ~cut[u] & ~cut[v]
+        u, v = u[same], v[same]
+        radii = np.array([c.radius for c in self.circles])
+        self.add_edges(u, v, radii[circles[u]] * (angles[v] - angles[u]))
 
     def search(self):
         """Dijkstra from the start: distances and predecessors of every node."""
-        n = len(self.nodes)
-        edges = self.edges
-        rows, cols, weights = (
-            (np.array(x) for x in zip(*edges, strict=True)) if edges else ([], [], [])
-        )
+        n = self.num_nodes
+        if self._edge_chunks:
+            rows, cols, weights = (np.concatenate(x) for x in zip(*self._edge_chunks))
+        else:
+            rows, cols, weights = np.zeros(0, int), np.zeros(0, int), np.zeros(0)
         # zero-length edges must survive the sparse matrix: a tiny positive weight
         graph = coo_matrix((np.maximum(weights, 1e-12), (rows, cols)), shape=(n, n)).tocsr()
         return dijkstra(graph, directed=False, indices=self.SOURCE, return_predecessors=True)

@@ -79,8 +79,9 @@ def _whole_graph_crawls(start, pivots, extra, clearances, goals):
     graph = _CrawlGraph(start, pivots, extra, clearances, None, None)
     graph.join_start()
     graph.add_hops()
-    goal_nodes = graph.add_goals(goals, GOAL_REACH)
-    graph.add_arcs(set())
+    every_pivot = np.ones(len(pivots), dtype=bool)
+    goal_nodes = graph.add_goals(graph.locate_goals(goals, GOAL_REACH, every_pivot))
+    graph.add_arcs(np.zeros(graph.num_nodes, dtype=bool))
     distances, _ = graph.search()
     best = {}
     for node, g in goal_nodes.items():
