@@ -1066,8 +1066,11 @@ class PlannerPolicy:
         ]
         if not covering:
             return []
-        angles = 2 * np.pi * np.arange(PARKING_ANGLES) / PARKING_ANGLES
-        ring = HOP_DISTANCE * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        # the surface points round every still module and their distances, once: a
+        # joint's and a mover's own are dropped for each pair below
+        rings = _ring_points(positions[still])
+        owner = np.repeat(np.arange(len(still)), PARKING_ANGLES)
+        to_still = np.linalg.norm(rings[:, None] - positions[still][None], axis=-1)
         zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
         for joint in covering:
             # the nearest free modules to the joint first, as many as a goal search plans
@@ -1078,14 +1081,20 @@ class PlannerPolicy:
             for module in near[:MAX_CANDIDATES]:
                 # the parts once both the joint and the mover are gone: a leaf that hangs on
                 # the joint only needs to hang on anything else
-                rest = still[(still != joint) & (still != module)]
+                kept = (still != joint) & (still != module)
+                rest = still[kept]
                 count, part = connected_components(
                     coo_matrix(adjacency[np.ix_(rest, rest)]), directed=False
                 )
-                points = (positions[rest][:, None] + ring[None]).reshape(-1, 2)
+                on_rest = kept[owner]
+                points = rings[on_rest]
+                to_rest = to_still[on_rest][:, kept]
                 if count > 1:  # a bridge sits where two modules of different parts meet it
-                    points = np.vstack([points, _bridge_points(positions[rest], part)])
-                to_rest = np.linalg.norm(points[:, None] - positions[rest][None], axis=-1)
+                    bridges = _bridge_points(positions[rest], part)
+                    points = np.vstack([points, bridges])
+                    to_rest = np.vstack(
+                        [to_rest, np.linalg.norm(bridges[:, None] - positions[rest][None], axis=-1)]
+                    )
                 # (a bridge may cover a free slot: it is parked again when that slot's turn
                 # comes)
                 fine = to_rest.min(axis=1) >= HOP_DISTANCE - 1e-6
@@ -1133,22 +1142,27 @@ class PlannerPolicy:
                 np.linalg.norm(free_positions[lonely] - positions[m], axis=1).min() for m in movable
             ]
             movable = [movable[k] for k in np.argsort(to_lonely, kind="stable")[:MAX_CANDIDATES]]
+        # the parking points round every still module and their distances, once: a
+        # module's own points and its own column are dropped for it below
+        still_ids = np.flatnonzero(~self.active)
+        rings = _ring_points(positions[still_ids])
+        owner = np.repeat(np.arange(len(still_ids)), PARKING_ANGLES)
+        to_still_all = np.linalg.norm(rings[:, None] - positions[still_ids][None], axis=-1)
+        to_slots = np.linalg.norm(rings[:, None] - free_positions[None], axis=-1)
+        off_slots = to_slots.min(axis=1) >= SLOT_CLEARANCE
+        if scaffold:
+            off_slots &= (to_slots[:, lonely] <= GOAL_REACH).any(axis=1)
+        zones = None
         for module in movable:
             covers = np.linalg.norm(free_positions - positions[module], axis=1) < SLOT_CLEARANCE
             if not scaffold and not covers.any():
                 continue
-            still = np.flatnonzero(~self.active)
-            still = still[still != module]
-            angles = 2 * np.pi * np.arange(PARKING_ANGLES) / PARKING_ANGLES
-            ring = HOP_DISTANCE * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-            points = (positions[still][:, None] + ring[None]).reshape(-1, 2)
-            to_still = np.linalg.norm(points[:, None] - positions[still][None], axis=-1)
-            to_slots = np.linalg.norm(points[:, None] - free_positions[None], axis=-1)
-            fine = (to_still.min(axis=1) >= HOP_DISTANCE - 1e-6) & (
-                to_slots.min(axis=1) >= SLOT_CLEARANCE
-            )
-            if scaffold:
-                fine &= (to_slots[:, lonely] <= GOAL_REACH).any(axis=1)
+            own = int(np.searchsorted(still_ids, module))
+            keep = owner != own
+            still = np.delete(still_ids, own)
+            points = rings[keep]
+            to_still = np.delete(to_still_all[keep], own, axis=1)
+            fine = (to_still.min(axis=1) >= HOP_DISTANCE - 1e-6) & off_slots[keep]
             if pinned:
                 count, part = connected_components(
                     coo_matrix(env.world.adjacency[np.ix_(still, still)]), directed=False
@@ -1157,7 +1171,8 @@ class PlannerPolicy:
                 fine &= ((bonded.astype(int) @ np.eye(count, dtype=int)[part]) > 0).all(axis=1)
             if not fine.any():
                 continue
-            zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
+            if zones is None:  # (no mover starts during the search: the same for all)
+                zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
             move = self._search(module, points[fine], None, free, free_positions, zones)
             if move is not None:
                 if not pinned:
@@ -1505,6 +1520,14 @@ def _first_unpicked_step(move: _Move, pivot_ids, still_positions, picks):
     if not len(bad):
         return None
     return int(pivots[bad[0]]), here[bad[0]].copy()
+
+
+def _ring_points(centres: np.ndarray) -> np.ndarray:
+    """``PARKING_ANGLES`` points at the hop distance round each centre, centre by centre:
+    where a module may sit on the surface beside it, (len(centres) * PARKING_ANGLES, 2)."""
+    angles = 2 * np.pi * np.arange(PARKING_ANGLES) / PARKING_ANGLES
+    ring = HOP_DISTANCE * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    return (centres[:, None] + ring[None]).reshape(-1, 2)
 
 
 def _bridge_points(positions: np.ndarray, part: np.ndarray) -> np.ndarray:
