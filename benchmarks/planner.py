@@ -200,6 +200,14 @@ def _row(name: str, r: dict) -> str:
     )
 
 
+def _proofs(r: dict) -> str:
+    """The episode's proofs of infeasibility, at reset and where it stopped ("" if none)."""
+    at_reset, at_end = r.get("infeasible_at_reset"), r.get("infeasible_at_end")
+    if not at_reset and not at_end:
+        return ""
+    return f"{at_reset or 'no proof'} / {at_end or 'no proof'}"
+
+
 def _why(r: dict) -> str:
     """The failure's class and, when the planner stalled, its reason."""
     if not r["failure"]:
@@ -221,9 +229,15 @@ def main(argv=None) -> dict:
     )
     args = parser.parse_args(argv)
     began = time.perf_counter()
+    # a run on fewer pairs, sizes or seeds than the benchmark's is partial, whatever it is told
+    whole = (
+        list(args.pairs) == list(freeform_reconfig.PAIRS)
+        and list(args.sizes) == list(SIZES)
+        and args.seeds == SEEDS
+    )
     result = {
         "benchmark": "planner",
-        "partial": args.partial,
+        "partial": args.partial or not whole,
         "python": platform.python_version(),
         "settings": {"max_steps": args.max_steps, "seeds": args.seeds, "sizes": args.sizes},
         "pairs": {},
@@ -277,8 +291,8 @@ def report(result: dict) -> str:
         f" {result['seconds']:.0f} s; step limit {result['settings']['max_steps']}).",
         "",
         "| pair | success | congruence | collisions | loops | breaks | held by the shield | time "
-        "| bound | time / bound | planning s | why not |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| bound | time / bound | planning s | why not | proven infeasible (at reset / at the end) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for pair, r in result["pairs"].items():
         ratio = f"{r['ratio']:.2f}" if r["ratio"] is not None else "-"
@@ -286,7 +300,8 @@ def report(result: dict) -> str:
             f"| {pair} | {int(r['success'])} | {r['congruence']:.3f} | {r['collisions']} | "
             f"{r['loops']} | {r['breaks']} | {r['shielded']} | "
             f"{r['time'] if r['time'] is not None else '-'} | "
-            f"{r['bound']} | {ratio} | {r['planning_seconds']:.2f} | {_why(r)} |"
+            f"{r['bound']} | {ratio} | {r['planning_seconds']:.2f} | {_why(r)} | "
+            f"{_proofs(r)} |"
         )
     if result["random"]:
         lines += [
@@ -340,9 +355,8 @@ def report(result: dict) -> str:
                 if r["success"]:
                     continue
                 lines.append(
-                    f"* {size} modules, seed {r['seed']}: {_why(r)}; proof at reset: "
-                    f"{r.get('infeasible_at_reset') or 'none'}; at the end: "
-                    f"{r.get('infeasible_at_end') or 'none'}"
+                    f"* {size} modules, seed {r['seed']}: {_why(r)}; proven infeasible at reset"
+                    f" / at the end: {_proofs(r) or 'no proof / no proof'}"
                 )
         lines += ["", "Why the planner stalled (episodes), per size:", ""]
         for size, entry in result["random"].items():
