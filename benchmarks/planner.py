@@ -56,7 +56,8 @@ def run_episode(env, seed: int) -> dict:
     started = {"planner": 0, "settling": 0}
     pieces = done_pieces(env)
     while env.agents:
-        before, sent = env.done_mask.copy(), {m: move.goal_slot for m, move in policy.movers.items()}
+        before = env.done_mask.copy()
+        sent = {m: move.goal_slot for m, move in policy.movers.items()}
         observations, *_ = env.step(policy(observations))
         if (env.done_mask != before).any():
             now = done_pieces(env)
@@ -291,7 +292,8 @@ def report(result: dict) -> str:
         f" {result['seconds']:.0f} s; step limit {result['settings']['max_steps']}).",
         "",
         "| pair | success | congruence | collisions | loops | breaks | held by the shield | time "
-        "| bound | time / bound | planning s | why not | proven infeasible (at reset / at the end) |",
+        "| bound | time / bound | planning s | why not "
+        "| proven infeasible (at reset / at the end) |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for pair, r in result["pairs"].items():
@@ -349,7 +351,7 @@ def report(result: dict) -> str:
                 f"| {m.get('failure_pieces_started_by_planner', '-')} / "
                 f"{m.get('failure_pieces_started_by_settling', '-')} |"
             )
-        lines += ["", "Failed episodes (seed: class, why; the proof, if any, at reset / at the end):", ""]
+        lines += ["", "Failed episodes (seed: class, why; proofs of infeasibility):", ""]
         for size, entry in result["random"].items():
             for r in entry["episodes"]:
                 if r["success"]:

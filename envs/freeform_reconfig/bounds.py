@@ -62,10 +62,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import label as label_cells
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra, maximum_bipartite_matching
-
-from scipy.ndimage import label as label_cells
 
 from .configuration import MIN_CENTRE_DISTANCE
 from .env import SHAPE_CHECK_TOLERANCES
@@ -304,9 +303,7 @@ def pocket_infeasibility(
     modules = np.arange(len(starts)) if modules is None else np.asarray(modules)
     slot_ids = np.arange(len(slots)) if slot_ids is None else np.asarray(slot_ids)
     reachable = pocket_reach(starts, slots, fixed, reach)
-    matching = maximum_bipartite_matching(
-        csr_matrix(reachable.astype(np.int8)), perm_type="column"
-    )
+    matching = maximum_bipartite_matching(csr_matrix(reachable.astype(np.int8)), perm_type="column")
     if np.all(matching >= 0):
         return None
     shut_slots = ~reachable.any(axis=0)

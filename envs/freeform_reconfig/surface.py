@@ -302,7 +302,9 @@ class _CrawlGraph:
     def node_table(self):
         """Every node's (circle, arc, unwrapped angle), as arrays indexed by node id."""
         if len(self._node_chunks) > 1:
-            self._node_chunks = [tuple(np.concatenate(x) for x in zip(*self._node_chunks))]
+            self._node_chunks = [
+                tuple(np.concatenate(x) for x in zip(*self._node_chunks, strict=True))
+            ]
         return self._node_chunks[0]
 
     def join_start(self) -> None:
@@ -314,7 +316,7 @@ class _CrawlGraph:
             if where is not None:
                 found.append((c, where[0], where[1]))
         if found:
-            ids = self.add_nodes(*zip(*found))
+            ids = self.add_nodes(*zip(*found, strict=True))
             self.add_edges(np.full(len(ids), self.SOURCE), ids, np.zeros(len(ids)))
 
     def _interval_table(self):
@@ -363,13 +365,10 @@ class _CrawlGraph:
         if not len(circle_of):
             return
         # per arc its start, then its end
+        angle = np.stack([starts[circle_of, arc_of], ends[circle_of, arc_of]], 1).ravel()
+        blocker = np.stack([start_ids[circle_of, arc_of], end_ids[circle_of, arc_of]], 1).ravel()
         circle_of = np.repeat(circle_of, 2)
         arc_of = np.repeat(arc_of, 2)
-        angle = np.stack([starts[circle_of[::2], arc_of[::2]], ends[circle_of[::2], arc_of[::2]]], 1)
-        angle = angle.ravel()
-        blocker = np.stack(
-            [start_ids[circle_of[::2], arc_of[::2]], end_ids[circle_of[::2], arc_of[::2]]], 1
-        ).ravel()
         regular = np.full(self.num_pivots + 1, -1)
         for pivot, index in self.regular.items():
             regular[pivot] = index
@@ -472,7 +471,7 @@ class _CrawlGraph:
         """Dijkstra from the start: distances and predecessors of every node."""
         n = self.num_nodes
         if self._edge_chunks:
-            rows, cols, weights = (np.concatenate(x) for x in zip(*self._edge_chunks))
+            rows, cols, weights = (np.concatenate(x) for x in zip(*self._edge_chunks, strict=True))
         else:
             rows, cols, weights = np.zeros(0, int), np.zeros(0, int), np.zeros(0)
         # zero-length edges must survive the sparse matrix: a tiny positive weight

@@ -40,7 +40,8 @@ def test_a_slot_inside_a_ring_of_done_modules_cannot_be_reached_from_outside():
 def test_a_module_inside_a_ring_with_no_slot_inside_cannot_get_out():
     walls = ring(2.0, 12)  # 1.04 apart: bonded, a closed wall
     # (a second module outside reaches both slots: the slots are not what is shut in)
-    proof = pocket_infeasibility([[0.0, 0.0], [5.0, 0.0]], [[4.0, 0.0], [6.0, 0.0]], walls, reach=REACH)
+    modules, slots = [[0.0, 0.0], [5.0, 0.0]], [[4.0, 0.0], [6.0, 0.0]]
+    proof = pocket_infeasibility(modules, slots, walls, reach=REACH)
     assert proof is not None and proof.reason == SHUT_MODULE
     assert proof.modules.tolist() == [0]
 
