@@ -181,7 +181,8 @@ def summarise(runs: list[dict]) -> dict:
         "failure_pieces_started_by_settling": int(
             sum(r.get("pieces_started_by_settling", 0) for r in runs if not r["success"])
         ),
-        "mean_bound": float(np.mean([r["bound"] for r in runs])),
+        # (over the episodes with a finite bound: None where no path exists at all)
+        "mean_bound": float(np.mean([r["bound"] for r in runs if r["bound"] is not None] or [0])),
         "mean_ratio": float(np.mean(ratios)) if ratios else None,
         "max_ratio": float(np.max(ratios)) if ratios else None,
         "mean_planning_seconds": float(np.mean([r["planning_seconds"] for r in runs])),
@@ -196,9 +197,14 @@ def _row(name: str, r: dict) -> str:
     time_ = str(r["time"]) if r["time"] is not None else "-"
     return (
         f"{name:>16} {int(r['success']):>4} {r['congruence']:>6.3f} {r['collisions']:>5} "
-        f"{r['loops']:>5} {r['breaks']:>5} {time_:>5} {r['max_steps']:>5} {r['bound']:>5} "
+        f"{r['loops']:>5} {r['breaks']:>5} {time_:>5} {r['max_steps']:>5} {_bound(r):>5} "
         f"{ratio:>5} {r['planning_seconds']:>6.2f}  {_why(r)}"
     )
+
+
+def _bound(r: dict) -> str:
+    """The time bound, or "none" where no path exists at all (a slot walled in)."""
+    return "none" if r["bound"] is None else str(r["bound"])
 
 
 def _proofs(r: dict) -> str:
@@ -302,7 +308,7 @@ def report(result: dict) -> str:
             f"| {pair} | {int(r['success'])} | {r['congruence']:.3f} | {r['collisions']} | "
             f"{r['loops']} | {r['breaks']} | {r['shielded']} | "
             f"{r['time'] if r['time'] is not None else '-'} | "
-            f"{r['bound']} | {ratio} | {r['planning_seconds']:.2f} | {_why(r)} | "
+            f"{_bound(r)} | {ratio} | {r['planning_seconds']:.2f} | {_why(r)} | "
             f"{_proofs(r)} |"
         )
     if result["random"]:

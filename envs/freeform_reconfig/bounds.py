@@ -76,6 +76,9 @@ from .world import MAX_STEP_DISTANCE
 POLYGON_SIDES = 12
 # Slack on lengths and in the visibility test, far below any length that matters.
 LENGTH_SLACK = 1e-9
+# Steps that stand for a path that does not exist (a slot walled in by done modules): above
+# any step limit, so a bottleneck assignment avoids them where it can.
+UNREACHABLE_STEPS = np.iinfo(np.int64).max // 2
 # Distance a module centre keeps from every done module along any motion, in the proofs of
 # infeasibility: the world keeps 0.98 (MIN_CENTRE_DISTANCE) at the end of every quarter step,
 # and the chord between two quarter steps (at most 0.05 long) comes no closer than
@@ -98,7 +101,10 @@ POCKET_COUNT = "a pocket walled in by done modules holds more modules than free 
 class TimeBound:
     """A lower bound on reconfiguration time and what it is made of."""
 
-    steps: int  # the bound: no episode of this reset can succeed in fewer steps
+    # the bound: no episode of this reset can succeed in fewer steps; None when no sharing of
+    # the slots gives every module a path round the done modules (none can succeed at all:
+    # see infeasibility)
+    steps: int | None
     euclidean_steps: int  # the same bottleneck with straight-line distances (a weaker bound)
     module_steps: np.ndarray  # per module off its slot: its steps under the bottleneck's sharing
     modules: np.ndarray  # the modules off their slots (rows of the cost matrices)
@@ -151,7 +157,7 @@ def lower_bound(
     steps = steps_for(lengths)
     bound, columns = bottleneck_assignment(steps)
     return TimeBound(
-        steps=bound,
+        steps=None if bound >= UNREACHABLE_STEPS else bound,
         euclidean_steps=bottleneck_assignment(steps_for(straight))[0],
         module_steps=steps[np.arange(len(steps)), columns],
         modules=modules,
@@ -161,8 +167,13 @@ def lower_bound(
 
 
 def steps_for(lengths: np.ndarray) -> np.ndarray:
-    """Fewest env steps to travel each length at MAX_STEP_DISTANCE per step."""
-    return np.ceil(np.asarray(lengths) / MAX_STEP_DISTANCE - LENGTH_SLACK).clip(0).astype(int)
+    """Fewest env steps to travel each length at MAX_STEP_DISTANCE per step
+    (``UNREACHABLE_STEPS`` for an infinite length: no path at all)."""
+    lengths = np.asarray(lengths, dtype=float)
+    steps = np.full(lengths.shape, UNREACHABLE_STEPS, dtype=np.int64)
+    finite = np.isfinite(lengths)
+    steps[finite] = np.ceil(lengths[finite] / MAX_STEP_DISTANCE - LENGTH_SLACK).clip(0)
+    return steps
 
 
 def bottleneck_assignment(costs: np.ndarray) -> tuple[int, np.ndarray]:

@@ -5,7 +5,9 @@ modules than slots; gaps just too narrow to pass are walls, gaps a module can ro
 not; and a proof is never given for a reset the planner goes on to complete.
 """
 
+import importlib.util
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -19,6 +21,8 @@ from freeform_reconfig.bounds import (
     infeasibility,
     pocket_infeasibility,
     pocket_reach,
+    steps_for,
+    time_lower_bound,
 )
 from freeform_reconfig.planner import PlannerPolicy
 
@@ -101,11 +105,7 @@ def test_no_done_modules_prove_nothing():
 def test_an_env_whose_done_modules_wall_in_its_free_slot_at_reset_is_proven_infeasible(tmp_path):
     # start: a hexagon with a tail; target: the same hexagon round its centre. The placement
     # keeps the hexagon on its slots (done at reset, never to move), walling the centre in.
-    hexagon = ring(1.0, 6).round(6).tolist()
-    pairs = {"pairs": {"walled": {"start": hexagon + [[2.0, 0.0]], "target": hexagon + [[0, 0]]}}}
-    path = tmp_path / "pairs.json"
-    path.write_text(json.dumps(pairs))
-    env = freeform_reconfig.parallel_env(num_modules=7, pairs_file=str(path), max_steps=100)
+    env = _walled_env(tmp_path)
     env.reset(seed=0)
     assert env.done_mask.sum() == 6
     proof = infeasibility(env)
@@ -142,3 +142,62 @@ def test_no_state_on_the_way_to_a_success_is_proven_infeasible(seed):
             proofs.append(infeasibility(env))
     assert env.episode_metrics()["success"], "the planner completed this pair when written"
     assert all(proof is None for proof in proofs)
+
+
+def _walled_env(tmp_path):
+    hexagon = ring(1.0, 6).round(6).tolist()
+    pairs = {"pairs": {"walled": {"start": hexagon + [[2.0, 0.0]], "target": hexagon + [[0, 0]]}}}
+    path = tmp_path / "pairs.json"
+    path.write_text(json.dumps(pairs))
+    return freeform_reconfig.parallel_env(num_modules=7, pairs_file=str(path), max_steps=100)
+
+
+def _benchmark():
+    spec = importlib.util.spec_from_file_location(
+        "benchmarks_planner", Path(__file__).parents[2] / "benchmarks" / "planner.py"
+    )
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_benchmark_keeps_a_proven_infeasible_pair_in_its_table_and_out_of_the_target(tmp_path):
+    benchmark = _benchmark()
+    walled = benchmark.run_episode(_walled_env(tmp_path), seed=0)
+    assert not walled["success"]
+    assert walled["infeasible_at_reset"] == SHUT_SLOT
+    assert walled["infeasible_at_end"] == SHUT_SLOT
+    completed = benchmark.run_episode(freeform_reconfig.parallel_env(pair="line_to_L"), seed=0)
+    assert completed["success"] and completed["infeasible_at_reset"] is None
+    summary = benchmark.summarise([walled, completed])
+    assert summary["success"] == 0.5  # over every pair
+    assert summary["proven_infeasible"] == 1
+    # the target's share: over the pairs not proven infeasible
+    assert summary["success_not_proven_infeasible"] == 1.0
+    assert summary["failures_ending_proven_infeasible"] == 0  # the one failure was so at reset
+
+
+def test_a_walled_in_slot_has_no_finite_time_bound(tmp_path):
+    # no path round the done modules reaches the slot: the bound says no time suffices
+    # (it once cast the infinite length to a negative number of steps)
+    env = _walled_env(tmp_path)
+    env.reset(seed=0)
+    bound = time_lower_bound(env)
+    assert bound.steps is None
+    assert bound.euclidean_steps >= 0  # the straight line goes through the wall
+    assert steps_for(np.array([np.inf, 0.5]))[1] == 3
+
+
+def test_the_benchmark_tables_a_pair_with_no_finite_bound(tmp_path):
+    benchmark = _benchmark()
+    run = benchmark.run_episode(_walled_env(tmp_path), seed=0)
+    assert run["bound"] is None and run["ratio"] is None
+    assert "none" in benchmark._row("walled", run)
+    result = {
+        "partial": True,
+        "seconds": 0.0,
+        "settings": {"max_steps": 100},
+        "pairs": {"walled": run},
+        "random": {},
+    }
+    assert "| walled | 0 |" in benchmark.report(result)
