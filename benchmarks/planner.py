@@ -55,10 +55,13 @@ def run_episode(env, seed: int) -> dict:
     # settling a module the planner had not sent there (one that lay near a free slot)
     started = {"planner": 0, "settling": 0}
     pieces = done_pieces(env)
+    in_flight = []  # movers per step: how much the planner moves at once
     while env.agents:
         before = env.done_mask.copy()
         sent = {m: move.goal_slot for m, move in policy.movers.items()}
-        observations, *_ = env.step(policy(observations))
+        actions = policy(observations)
+        in_flight.append(len(policy.movers))
+        observations, *_ = env.step(actions)
         if (env.done_mask != before).any():
             now = done_pieces(env)
             if now > pieces:
@@ -97,6 +100,8 @@ def run_episode(env, seed: int) -> dict:
         "euclidean_bound": bound.euclidean_steps,
         "ratio": time_taken / bound.steps if success and bound.steps else None,
         "planning_seconds": policy.planning_seconds,
+        "mean_movers": float(np.mean(in_flight)) if in_flight else 0.0,
+        "max_movers": int(max(in_flight, default=0)),
         "moves": policy.moves_started,
         "parking_moves": policy.parking_moves,
         "joint_moves": policy.joint_moves,
@@ -298,9 +303,9 @@ def report(result: dict) -> str:
         f" {result['seconds']:.0f} s; step limit {result['settings']['max_steps']}).",
         "",
         "| pair | success | congruence | collisions | loops | breaks | held by the shield | time "
-        "| bound | time / bound | planning s | why not "
+        "| bound | time / bound | movers at once (mean / max) | planning s | why not "
         "| proven infeasible (at reset / at the end) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for pair, r in result["pairs"].items():
         ratio = f"{r['ratio']:.2f}" if r["ratio"] is not None else "-"
@@ -308,7 +313,8 @@ def report(result: dict) -> str:
             f"| {pair} | {int(r['success'])} | {r['congruence']:.3f} | {r['collisions']} | "
             f"{r['loops']} | {r['breaks']} | {r['shielded']} | "
             f"{r['time'] if r['time'] is not None else '-'} | "
-            f"{_bound(r)} | {ratio} | {r['planning_seconds']:.2f} | {_why(r)} | "
+            f"{_bound(r)} | {ratio} | {r.get('mean_movers', 0):.1f} / {r.get('max_movers', '-')} "
+            f"| {r['planning_seconds']:.2f} | {_why(r)} | "
             f"{_proofs(r)} |"
         )
     if result["random"]:
