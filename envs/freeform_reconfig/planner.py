@@ -33,10 +33,11 @@ the modules already in place, in an order that encloses no free slot):
   draw apart), a mover that has arrived being an obstacle at its slot from then on (no
   collision, no bond between movers). A mover's path keeps off the settling zone of every
   free slot but its own, so the env never settles it anywhere unplanned.
-* **What the schedules cannot foresee**: the env settles any module that lies within
-  ``slot_tolerance`` of a free slot the moment the slot clears (random pairs have many: the
-  target's placement leaves modules near slots they cannot take yet), so such a module can
-  jump 0.25 after any step; and a mover that gives up its path (it was not settled, or the
+* **What the schedules cannot foresee**: the env settles a module that lies within
+  ``slot_tolerance`` of the free slot its sharing of the slots gives it (the sharing that
+  minimises the total distance, made again after every step in which something moved) the
+  moment that slot clears (random pairs have many: the target's placement leaves modules
+  near slots they cannot take yet), so such a module can jump 0.25 after any step; and a mover that gives up its path (it was not settled, or the
   world took another pivot) stops where the others' schedules did not expect it. Those
   "pending settlers" are rolled onto their slots first when they may move (unless the slot
   lies apart from the done part, see the fill order), and the slots they would land on are
@@ -100,6 +101,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .configuration import BOND_DISTANCE, MIN_CENTRE_DISTANCE
+from .env import reassign_free_slots
 from .surface import HOP_DISTANCE, shortest_crawls
 from .world import MAX_STEP_DISTANCE, MIN_ROLLING_SPEED, PENETRATION_DISTANCE, SUBSTEPS, World
 
@@ -722,20 +724,29 @@ class PlannerPolicy:
         return list(np.flatnonzero(gaps.min(axis=1) >= MIN_CENTRE_DISTANCE))
 
     def _pending_settlers(self, free_positions) -> dict[int, np.ndarray]:
-        """Still modules off their slots yet within settling distance of a free slot.
+        """Still modules off their slots yet within settling distance of the free slot the
+        env's sharing gives them.
 
-        The env settles such a module (moves it onto the slot, up to 0.25) as soon as the
-        slots' sharing gives it that slot, which can happen after any step: its bonds may
-        change at any time, so it is no pivot, its slot is an obstacle, and the still
-        structure must stay connected with it at either place.
+        The env settles such a module (moves it onto the slot, up to 0.25) as soon as it may,
+        which can happen after any step: its bonds may change at any time, so it is no pivot,
+        its slot is an obstacle, and the still structure must stay connected with it at
+        either place. The sharing is the env's own (``reassign_free_slots``, made after every
+        step in which something moved): it minimises the total distance, so a module lying
+        near a free slot that the sharing gives another is no settler, and may serve as a
+        pivot (counting every module near a free slot as one left it waiting for a sharing
+        that never came, and kept the others from rolling round it).
         """
         env = self.env
         positions = env.world.positions
+        # the sharing the env makes after the next move (it minimises the total distance,
+        # so a module near a free slot need not be given it): as things stand now
+        sharing = reassign_free_slots(positions, env._target_slots, env._assignment, ~env.done_mask)
+        sharing = env._assignment if sharing is None else sharing
         pending = {}
         for m in np.flatnonzero(~self.active & ~env.done_mask):
-            gaps = np.linalg.norm(free_positions - positions[m], axis=1)
-            if len(gaps) and gaps.min() <= env.slot_tolerance + 1e-9:
-                pending[int(m)] = free_positions[np.argmin(gaps)].copy()
+            slot = env._target_slots[sharing[m]]
+            if np.linalg.norm(slot - positions[m]) <= env.slot_tolerance + 1e-9:
+                pending[int(m)] = slot.copy()
         # kept off its slot by a module in the way, or by the env because settling would split
         # the structure: such a settler stays where it is for now
         self._blocked = {
