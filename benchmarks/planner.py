@@ -55,6 +55,7 @@ def run_episode(env, seed: int) -> dict:
     # settling a module the planner had not sent there (one that lay near a free slot)
     started = {"planner": 0, "settling": 0}
     pieces = done_pieces(env)
+    done_at_reset, pieces_at_reset = int(env.done_mask.sum()), pieces
     in_flight = []  # movers per step: how much the planner moves at once
     while env.agents:
         before = env.done_mask.copy()
@@ -120,6 +121,9 @@ def run_episode(env, seed: int) -> dict:
         # move again, so pieces can only be joined by filling the slots between them, and a
         # deadlock with several pieces is the modules still to move left as their only link
         "done_pieces": done_pieces(env),
+        # done at reset (placed on their slots by the target's placement) and their pieces
+        "done_at_reset": done_at_reset,
+        "done_pieces_at_reset": pieces_at_reset,
         # steps in which the done modules came to stand in more pieces, by whose arrival:
         # the planner's mover to the slot it was sent to, or the env settling another module
         "pieces_started_by_planner": started["planner"],
@@ -175,6 +179,9 @@ def summarise(runs: list[dict]) -> dict:
         "mean_time": float(np.mean([r["time"] for r in successes])) if successes else None,
         "max_time": int(max(r["time"] for r in successes)) if successes else None,
         "mean_done_share": float(np.mean([r["done_share"] for r in runs])),
+        "mean_done_at_reset": float(np.mean([r.get("done_at_reset", 0) for r in runs])),
+        # episodes whose done modules stood in more than one piece at reset already
+        "in_pieces_at_reset": int(sum(1 for r in runs if r.get("done_pieces_at_reset", 0) > 1)),
         # failures whose done modules stood in more than one piece
         "failures_in_pieces": int(
             sum(1 for r in runs if not r["success"] and r["done_pieces"] > 1)
@@ -347,9 +354,10 @@ def report(result: dict) -> str:
             "",
             "| random pairs | episodes | proven infeasible at reset | not proven infeasible "
             "| of these, successes | success on them | failures that stopped in a state "
-            "proven infeasible | new done pieces in the failures, started by the planner's "
-            "movers / by the env settling others |",
-            "|---|---|---|---|---|---|---|---|",
+            "proven infeasible | done at reset (mean) | in pieces at reset (episodes) "
+            "| new done pieces in the failures, started by the planner's movers / by the env "
+            "settling others |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
         for size, entry in result["random"].items():
             m = entry["summary"]
@@ -360,6 +368,7 @@ def report(result: dict) -> str:
                 f"| {m.get('successes_not_proven_infeasible', '-')} "
                 f"| {f'{rate:.2f}' if rate is not None else '-'} "
                 f"| {m.get('failures_ending_proven_infeasible', '-')} "
+                f"| {m.get('mean_done_at_reset', 0):.2f} | {m.get('in_pieces_at_reset', '-')} "
                 f"| {m.get('failure_pieces_started_by_planner', '-')} / "
                 f"{m.get('failure_pieces_started_by_settling', '-')} |"
             )
