@@ -37,8 +37,9 @@ the modules already in place, in an order that encloses no free slot):
   ``slot_tolerance`` of the free slot its sharing of the slots gives it (the sharing that
   minimises the total distance, made again after every step in which something moved) the
   moment that slot clears (random pairs have many: the target's placement leaves modules
-  near slots they cannot take yet), so such a module can jump 0.25 after any step; and a mover that gives up its path (it was not settled, or the
-  world took another pivot) stops where the others' schedules did not expect it. Those
+  near slots they cannot take yet), so such a module can jump 0.25 after any step; and a
+  mover that gives up its path (it was not settled, or the world took another pivot) stops
+  where the others' schedules did not expect it. Those
   "pending settlers" are rolled onto their slots first when they may move (unless the slot
   lies apart from the done part, see the fill order), and the slots they would land on are
   obstacles; and every step is first played in a copy of the world
