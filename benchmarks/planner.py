@@ -28,7 +28,7 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 
 import freeform_reconfig
-from freeform_reconfig.bounds import time_lower_bound
+from freeform_reconfig.bounds import infeasibility, time_lower_bound
 from freeform_reconfig.planner import CONFLICT, STALL_CLASSES, PlannerPolicy
 
 STEP_LIMIT = "step limit"
@@ -49,12 +49,33 @@ def run_episode(env, seed: int) -> dict:
     policy = PlannerPolicy(env)
     observations, _ = env.reset(seed=seed)
     bound = time_lower_bound(env)
+    # a proof that no plan at all succeeds from the reset (done modules wall something in)
+    proof = infeasibility(env)
+    # who started each new done piece: a mover the planner sent to that slot, or the env
+    # settling a module the planner had not sent there (one that lay near a free slot)
+    started = {"planner": 0, "settling": 0}
+    pieces = done_pieces(env)
+    done_at_reset, pieces_at_reset = int(env.done_mask.sum()), pieces
+    in_flight = []  # movers per step: how much the planner moves at once
     while env.agents:
-        observations, *_ = env.step(policy(observations))
+        before = env.done_mask.copy()
+        sent = {m: move.goal_slot for m, move in policy.movers.items()}
+        actions = policy(observations)
+        in_flight.append(len(policy.movers))
+        observations, *_ = env.step(actions)
+        if (env.done_mask != before).any():
+            now = done_pieces(env)
+            if now > pieces:
+                for module in np.flatnonzero(env.done_mask & ~before):
+                    planned = sent.get(int(module)) == int(env._assignment[module])
+                    started["planner" if planned else "settling"] += 1
+            pieces = now
         if policy.stalled:
             break
     metrics = env.episode_metrics()
     success = bool(metrics["success"])
+    # where it stopped, the same proof: a state the planner's own moves made hopeless
+    end_proof = None if success else infeasibility(env)
     time_taken = int(env.steps)
     stall = None if success else (policy.stall_reason or STEP_LIMIT)
     if success:
@@ -80,6 +101,8 @@ def run_episode(env, seed: int) -> dict:
         "euclidean_bound": bound.euclidean_steps,
         "ratio": time_taken / bound.steps if success and bound.steps else None,
         "planning_seconds": policy.planning_seconds,
+        "mean_movers": float(np.mean(in_flight)) if in_flight else 0.0,
+        "max_movers": int(max(in_flight, default=0)),
         "moves": policy.moves_started,
         "parking_moves": policy.parking_moves,
         "joint_moves": policy.joint_moves,
@@ -98,6 +121,18 @@ def run_episode(env, seed: int) -> dict:
         # move again, so pieces can only be joined by filling the slots between them, and a
         # deadlock with several pieces is the modules still to move left as their only link
         "done_pieces": done_pieces(env),
+        # done at reset (placed on their slots by the target's placement) and their pieces
+        "done_at_reset": done_at_reset,
+        "done_pieces_at_reset": pieces_at_reset,
+        # steps in which the done modules came to stand in more pieces, by whose arrival:
+        # the planner's mover to the slot it was sent to, or the env settling another module
+        "pieces_started_by_planner": started["planner"],
+        "pieces_started_by_settling": started["settling"],
+        # why no plan can succeed from the reset (None: no proof, which does not prove it
+        # feasible); see freeform_reconfig.bounds.infeasibility
+        "infeasible_at_reset": proof.reason if proof else None,
+        # the same proof on the state a failure stopped in
+        "infeasible_at_end": end_proof.reason if end_proof else None,
     }
 
 
@@ -120,9 +155,22 @@ def summarise(runs: list[dict]) -> dict:
             stalls[r["stall"]] = stalls.get(r["stall"], 0) + 1
         if r["failure"]:
             failures[r["failure"]] = failures.get(r["failure"], 0) + 1
+    feasible = [r for r in runs if not r["infeasible_at_reset"]]
     return {
         "episodes": len(runs),
         "success": float(np.mean([r["success"] for r in runs])),
+        # the issue's target is judged on these: the pairs not proven infeasible at reset
+        "proven_infeasible": len(runs) - len(feasible),
+        "not_proven_infeasible": len(feasible),
+        "successes_not_proven_infeasible": int(sum(r["success"] for r in feasible)),
+        "success_not_proven_infeasible": (
+            float(np.mean([r["success"] for r in feasible])) if feasible else None
+        ),
+        # failures of pairs feasible as far as we know that stopped in a state proven
+        # hopeless: the planner's own moves (or the settling they caused) walled it in
+        "failures_ending_proven_infeasible": int(
+            sum(1 for r in feasible if not r["success"] and r["infeasible_at_end"])
+        ),
         "congruence": float(np.mean([r["congruence"] for r in runs])),
         "collisions": int(sum(r["collisions"] for r in runs)),
         "loops": int(sum(r["loops"] for r in runs)),
@@ -131,11 +179,22 @@ def summarise(runs: list[dict]) -> dict:
         "mean_time": float(np.mean([r["time"] for r in successes])) if successes else None,
         "max_time": int(max(r["time"] for r in successes)) if successes else None,
         "mean_done_share": float(np.mean([r["done_share"] for r in runs])),
+        "mean_done_at_reset": float(np.mean([r.get("done_at_reset", 0) for r in runs])),
+        # episodes whose done modules stood in more than one piece at reset already
+        "in_pieces_at_reset": int(sum(1 for r in runs if r.get("done_pieces_at_reset", 0) > 1)),
         # failures whose done modules stood in more than one piece
         "failures_in_pieces": int(
             sum(1 for r in runs if not r["success"] and r["done_pieces"] > 1)
         ),
-        "mean_bound": float(np.mean([r["bound"] for r in runs])),
+        # new done pieces started in the failures (see run_episode), by whose arrival
+        "failure_pieces_started_by_planner": int(
+            sum(r.get("pieces_started_by_planner", 0) for r in runs if not r["success"])
+        ),
+        "failure_pieces_started_by_settling": int(
+            sum(r.get("pieces_started_by_settling", 0) for r in runs if not r["success"])
+        ),
+        # (over the episodes with a finite bound: None where no path exists at all)
+        "mean_bound": float(np.mean([r["bound"] for r in runs if r["bound"] is not None] or [0])),
         "mean_ratio": float(np.mean(ratios)) if ratios else None,
         "max_ratio": float(np.max(ratios)) if ratios else None,
         "mean_planning_seconds": float(np.mean([r["planning_seconds"] for r in runs])),
@@ -150,9 +209,22 @@ def _row(name: str, r: dict) -> str:
     time_ = str(r["time"]) if r["time"] is not None else "-"
     return (
         f"{name:>16} {int(r['success']):>4} {r['congruence']:>6.3f} {r['collisions']:>5} "
-        f"{r['loops']:>5} {r['breaks']:>5} {time_:>5} {r['max_steps']:>5} {r['bound']:>5} "
+        f"{r['loops']:>5} {r['breaks']:>5} {time_:>5} {r['max_steps']:>5} {_bound(r):>5} "
         f"{ratio:>5} {r['planning_seconds']:>6.2f}  {_why(r)}"
     )
+
+
+def _bound(r: dict) -> str:
+    """The time bound, or "none" where no path exists at all (a slot walled in)."""
+    return "none" if r["bound"] is None else str(r["bound"])
+
+
+def _proofs(r: dict) -> str:
+    """The episode's proofs of infeasibility, at reset and where it stopped ("" if none)."""
+    at_reset, at_end = r.get("infeasible_at_reset"), r.get("infeasible_at_end")
+    if not at_reset and not at_end:
+        return ""
+    return f"{at_reset or 'no proof'} / {at_end or 'no proof'}"
 
 
 def _why(r: dict) -> str:
@@ -176,9 +248,15 @@ def main(argv=None) -> dict:
     )
     args = parser.parse_args(argv)
     began = time.perf_counter()
+    # a run on fewer pairs, sizes or seeds than the benchmark's is partial, whatever it is told
+    whole = (
+        list(args.pairs) == list(freeform_reconfig.PAIRS)
+        and list(args.sizes) == list(SIZES)
+        and args.seeds == SEEDS
+    )
     result = {
         "benchmark": "planner",
-        "partial": args.partial,
+        "partial": args.partial or not whole,
         "python": platform.python_version(),
         "settings": {"max_steps": args.max_steps, "seeds": args.seeds, "sizes": args.sizes},
         "pairs": {},
@@ -232,8 +310,9 @@ def report(result: dict) -> str:
         f" {result['seconds']:.0f} s; step limit {result['settings']['max_steps']}).",
         "",
         "| pair | success | congruence | collisions | loops | breaks | held by the shield | time "
-        "| bound | time / bound | planning s | why not |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| bound | time / bound | movers at once (mean / max) | planning s | why not "
+        "| proven infeasible (at reset / at the end) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for pair, r in result["pairs"].items():
         ratio = f"{r['ratio']:.2f}" if r["ratio"] is not None else "-"
@@ -241,7 +320,9 @@ def report(result: dict) -> str:
             f"| {pair} | {int(r['success'])} | {r['congruence']:.3f} | {r['collisions']} | "
             f"{r['loops']} | {r['breaks']} | {r['shielded']} | "
             f"{r['time'] if r['time'] is not None else '-'} | "
-            f"{r['bound']} | {ratio} | {r['planning_seconds']:.2f} | {_why(r)} |"
+            f"{_bound(r)} | {ratio} | {r.get('mean_movers', 0):.1f} / {r.get('max_movers', '-')} "
+            f"| {r['planning_seconds']:.2f} | {_why(r)} | "
+            f"{_proofs(r)} |"
         )
     if result["random"]:
         lines += [
@@ -264,6 +345,42 @@ def report(result: dict) -> str:
                 f"{m['mean_planning_seconds']:.2f} / {m['max_planning_seconds']:.2f} | {failures} "
                 f"| {m.get('failures_in_pieces', '-')} |"
             )
+        lines += [
+            "",
+            "Feasibility (`freeform_reconfig.bounds.infeasibility`: a proof that no sequence of"
+            " actions succeeds, from done modules walling in a slot or a module; no proof does"
+            " not prove a pair feasible). The 95% target is judged on the pairs not proven"
+            " infeasible at reset:",
+            "",
+            "| random pairs | episodes | proven infeasible at reset | not proven infeasible "
+            "| of these, successes | success on them | failures that stopped in a state "
+            "proven infeasible | done at reset (mean) | in pieces at reset (episodes) "
+            "| new done pieces in the failures, started by the planner's movers / by the env "
+            "settling others |",
+            "|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for size, entry in result["random"].items():
+            m = entry["summary"]
+            rate = m.get("success_not_proven_infeasible")
+            lines.append(
+                f"| {size} modules | {m['episodes']} | {m.get('proven_infeasible', '-')} "
+                f"| {m.get('not_proven_infeasible', '-')} "
+                f"| {m.get('successes_not_proven_infeasible', '-')} "
+                f"| {f'{rate:.2f}' if rate is not None else '-'} "
+                f"| {m.get('failures_ending_proven_infeasible', '-')} "
+                f"| {m.get('mean_done_at_reset', 0):.2f} | {m.get('in_pieces_at_reset', '-')} "
+                f"| {m.get('failure_pieces_started_by_planner', '-')} / "
+                f"{m.get('failure_pieces_started_by_settling', '-')} |"
+            )
+        lines += ["", "Failed episodes (seed: class, why; proofs of infeasibility):", ""]
+        for size, entry in result["random"].items():
+            for r in entry["episodes"]:
+                if r["success"]:
+                    continue
+                lines.append(
+                    f"* {size} modules, seed {r['seed']}: {_why(r)}; proven infeasible at reset"
+                    f" / at the end: {_proofs(r) or 'no proof / no proof'}"
+                )
         lines += ["", "Why the planner stalled (episodes), per size:", ""]
         for size, entry in result["random"].items():
             stalls = entry["summary"]["stalls"]

@@ -33,11 +33,13 @@ the modules already in place, in an order that encloses no free slot):
   draw apart), a mover that has arrived being an obstacle at its slot from then on (no
   collision, no bond between movers). A mover's path keeps off the settling zone of every
   free slot but its own, so the env never settles it anywhere unplanned.
-* **What the schedules cannot foresee**: the env settles any module that lies within
-  ``slot_tolerance`` of a free slot the moment the slot clears (random pairs have many: the
-  target's placement leaves modules near slots they cannot take yet), so such a module can
-  jump 0.25 after any step; and a mover that gives up its path (it was not settled, or the
-  world took another pivot) stops where the others' schedules did not expect it. Those
+* **What the schedules cannot foresee**: the env settles a module that lies within
+  ``slot_tolerance`` of the free slot its sharing of the slots gives it (the sharing that
+  minimises the total distance, made again after every step in which something moved) the
+  moment that slot clears (random pairs have many: the target's placement leaves modules
+  near slots they cannot take yet), so such a module can jump 0.25 after any step; and a
+  mover that gives up its path (it was not settled, or the world took another pivot) stops
+  where the others' schedules did not expect it. Those
   "pending settlers" are rolled onto their slots first when they may move (unless the slot
   lies apart from the done part, see the fill order), and the slots they would land on are
   obstacles; and every step is first played in a copy of the world
@@ -100,6 +102,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .configuration import BOND_DISTANCE, MIN_CENTRE_DISTANCE
+from .env import reassign_free_slots
 from .surface import HOP_DISTANCE, shortest_crawls
 from .world import MAX_STEP_DISTANCE, MIN_ROLLING_SPEED, PENETRATION_DISTANCE, SUBSTEPS, World
 
@@ -376,6 +379,8 @@ class PlannerPolicy:
     def __init__(self, env):
         self.env = env
         self._world = None
+        self.movers: dict[int, _Move] = {}  # (before the first call: nothing in flight)
+        self.stall_reason: str | None = None
 
     # --- episode state -------------------------------------------------------------------
 
@@ -720,20 +725,29 @@ class PlannerPolicy:
         return list(np.flatnonzero(gaps.min(axis=1) >= MIN_CENTRE_DISTANCE))
 
     def _pending_settlers(self, free_positions) -> dict[int, np.ndarray]:
-        """Still modules off their slots yet within settling distance of a free slot.
+        """Still modules off their slots yet within settling distance of the free slot the
+        env's sharing gives them.
 
-        The env settles such a module (moves it onto the slot, up to 0.25) as soon as the
-        slots' sharing gives it that slot, which can happen after any step: its bonds may
-        change at any time, so it is no pivot, its slot is an obstacle, and the still
-        structure must stay connected with it at either place.
+        The env settles such a module (moves it onto the slot, up to 0.25) as soon as it may,
+        which can happen after any step: its bonds may change at any time, so it is no pivot,
+        its slot is an obstacle, and the still structure must stay connected with it at
+        either place. The sharing is the env's own (``reassign_free_slots``, made after every
+        step in which something moved): it minimises the total distance, so a module lying
+        near a free slot that the sharing gives another is no settler, and may serve as a
+        pivot (counting every module near a free slot as one left it waiting for a sharing
+        that never came, and kept the others from rolling round it).
         """
         env = self.env
         positions = env.world.positions
+        # the sharing the env makes after the next move (it minimises the total distance,
+        # so a module near a free slot need not be given it): as things stand now
+        sharing = reassign_free_slots(positions, env._target_slots, env._assignment, ~env.done_mask)
+        sharing = env._assignment if sharing is None else sharing
         pending = {}
         for m in np.flatnonzero(~self.active & ~env.done_mask):
-            gaps = np.linalg.norm(free_positions - positions[m], axis=1)
-            if len(gaps) and gaps.min() <= env.slot_tolerance + 1e-9:
-                pending[int(m)] = free_positions[np.argmin(gaps)].copy()
+            slot = env._target_slots[sharing[m]]
+            if np.linalg.norm(slot - positions[m]) <= env.slot_tolerance + 1e-9:
+                pending[int(m)] = slot.copy()
         # kept off its slot by a module in the way, or by the env because settling would split
         # the structure: such a settler stays where it is for now
         self._blocked = {
@@ -1064,8 +1078,11 @@ class PlannerPolicy:
         ]
         if not covering:
             return []
-        angles = 2 * np.pi * np.arange(PARKING_ANGLES) / PARKING_ANGLES
-        ring = HOP_DISTANCE * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        # the surface points round every still module and their distances, once: a
+        # joint's and a mover's own are dropped for each pair below
+        rings = _ring_points(positions[still])
+        owner = np.repeat(np.arange(len(still)), PARKING_ANGLES)
+        to_still = np.linalg.norm(rings[:, None] - positions[still][None], axis=-1)
         zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
         for joint in covering:
             # the nearest free modules to the joint first, as many as a goal search plans
@@ -1076,14 +1093,20 @@ class PlannerPolicy:
             for module in near[:MAX_CANDIDATES]:
                 # the parts once both the joint and the mover are gone: a leaf that hangs on
                 # the joint only needs to hang on anything else
-                rest = still[(still != joint) & (still != module)]
+                kept = (still != joint) & (still != module)
+                rest = still[kept]
                 count, part = connected_components(
                     coo_matrix(adjacency[np.ix_(rest, rest)]), directed=False
                 )
-                points = (positions[rest][:, None] + ring[None]).reshape(-1, 2)
+                on_rest = kept[owner]
+                points = rings[on_rest]
+                to_rest = to_still[on_rest][:, kept]
                 if count > 1:  # a bridge sits where two modules of different parts meet it
-                    points = np.vstack([points, _bridge_points(positions[rest], part)])
-                to_rest = np.linalg.norm(points[:, None] - positions[rest][None], axis=-1)
+                    bridges = _bridge_points(positions[rest], part)
+                    points = np.vstack([points, bridges])
+                    to_rest = np.vstack(
+                        [to_rest, np.linalg.norm(bridges[:, None] - positions[rest][None], axis=-1)]
+                    )
                 # (a bridge may cover a free slot: it is parked again when that slot's turn
                 # comes)
                 fine = to_rest.min(axis=1) >= HOP_DISTANCE - 1e-6
@@ -1131,22 +1154,27 @@ class PlannerPolicy:
                 np.linalg.norm(free_positions[lonely] - positions[m], axis=1).min() for m in movable
             ]
             movable = [movable[k] for k in np.argsort(to_lonely, kind="stable")[:MAX_CANDIDATES]]
+        # the parking points round every still module and their distances, once: a
+        # module's own points and its own column are dropped for it below
+        still_ids = np.flatnonzero(~self.active)
+        rings = _ring_points(positions[still_ids])
+        owner = np.repeat(np.arange(len(still_ids)), PARKING_ANGLES)
+        to_still_all = np.linalg.norm(rings[:, None] - positions[still_ids][None], axis=-1)
+        to_slots = np.linalg.norm(rings[:, None] - free_positions[None], axis=-1)
+        off_slots = to_slots.min(axis=1) >= SLOT_CLEARANCE
+        if scaffold:
+            off_slots &= (to_slots[:, lonely] <= GOAL_REACH).any(axis=1)
+        zones = None
         for module in movable:
             covers = np.linalg.norm(free_positions - positions[module], axis=1) < SLOT_CLEARANCE
             if not scaffold and not covers.any():
                 continue
-            still = np.flatnonzero(~self.active)
-            still = still[still != module]
-            angles = 2 * np.pi * np.arange(PARKING_ANGLES) / PARKING_ANGLES
-            ring = HOP_DISTANCE * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-            points = (positions[still][:, None] + ring[None]).reshape(-1, 2)
-            to_still = np.linalg.norm(points[:, None] - positions[still][None], axis=-1)
-            to_slots = np.linalg.norm(points[:, None] - free_positions[None], axis=-1)
-            fine = (to_still.min(axis=1) >= HOP_DISTANCE - 1e-6) & (
-                to_slots.min(axis=1) >= SLOT_CLEARANCE
-            )
-            if scaffold:
-                fine &= (to_slots[:, lonely] <= GOAL_REACH).any(axis=1)
+            own = int(np.searchsorted(still_ids, module))
+            keep = owner != own
+            still = np.delete(still_ids, own)
+            points = rings[keep]
+            to_still = np.delete(to_still_all[keep], own, axis=1)
+            fine = (to_still.min(axis=1) >= HOP_DISTANCE - 1e-6) & off_slots[keep]
             if pinned:
                 count, part = connected_components(
                     coo_matrix(env.world.adjacency[np.ix_(still, still)]), directed=False
@@ -1155,7 +1183,8 @@ class PlannerPolicy:
                 fine &= ((bonded.astype(int) @ np.eye(count, dtype=int)[part]) > 0).all(axis=1)
             if not fine.any():
                 continue
-            zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
+            if zones is None:  # (no mover starts during the search: the same for all)
+                zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
             move = self._search(module, points[fine], None, free, free_positions, zones)
             if move is not None:
                 if not pinned:
@@ -1503,6 +1532,14 @@ def _first_unpicked_step(move: _Move, pivot_ids, still_positions, picks):
     if not len(bad):
         return None
     return int(pivots[bad[0]]), here[bad[0]].copy()
+
+
+def _ring_points(centres: np.ndarray) -> np.ndarray:
+    """``PARKING_ANGLES`` points at the hop distance round each centre, centre by centre:
+    where a module may sit on the surface beside it, (len(centres) * PARKING_ANGLES, 2)."""
+    angles = 2 * np.pi * np.arange(PARKING_ANGLES) / PARKING_ANGLES
+    ring = HOP_DISTANCE * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    return (centres[:, None] + ring[None]).reshape(-1, 2)
 
 
 def _bridge_points(positions: np.ndarray, part: np.ndarray) -> np.ndarray:
