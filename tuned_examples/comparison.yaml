@@ -1,15 +1,19 @@
 # The paper's Figure 1 (mean congruence and conflict rate) for the four algorithms, under the
-# protocol below, written before any trial of this file ran under the env's v1 rules.
+# protocol below (v2), written before any trial of it ran.
 #
 #   rllib-altruism compare tuned_examples/comparison.yaml           # first run
 #   rllib-altruism compare tuned_examples/comparison.yaml --resume  # after an interruption
 #   rllib-altruism compare tuned_examples/comparison.yaml --dry-run # check it, list the trials
 #
-# Results: benchmarks/results/comparison_v1/ (comparison.md, comparison.json, *.png, trials/).
+# Results: benchmarks/results/comparison_v2/ (comparison.md, comparison.json, *.png, trials/).
 # benchmarks/results/comparison/ holds the v0 run of an earlier version of this file (3 seeds,
 # sampled headline), kept until this run is complete.
 #
-# PROTOCOL (fixed 2026-12-22; a change after the first v1 trial makes a new file, and says why)
+# PROTOCOL v2 (fixed 2026-12-22 at 09:35 UTC, before any of its trials; a change after its
+# first trial makes a new version, and says why). Why v2: v1 (commit df67998) said the IPPO
+# search's best settings replace the tuned examples' if the search ran before v1's first trial;
+# it ran after two (AltruismPPO and CoPO, seed 0), and the issue asks for its settings for all
+# four. v2 is v1 with those settings; v1's two trials stay in git history, not in v2's results.
 # * Question: does AltruismPPO, as the paper defines it, reconfigure better than IPPO, MFPPO
 #   and CoPO on the same budget and PPO settings, and by how much does each beat the best floor
 #   on each pair?
@@ -26,12 +30,13 @@
 #   observation, v0's regime) and AltruismPPO.fixed_alpha (alpha 0.5 for all, no meta step:
 #   altruism without the meta-learning). The Tune population is not a row: it costs its
 #   population size times the budget (benchmarks/meta_alpha.py compares it).
-# * PPO settings: one set for all rows (config below): the tuned examples'. RLlib's Gaussian
-#   action distribution. The learning ablation (benchmarks/learning_ablation.yaml, 200k world
-#   steps) found no change of distribution or observation that beats the best floor with
-#   deterministic actions for IPPO and AltruismPPO alike, so none is kept; the IPPO search
-#   (benchmarks/ppo_search.py) has not run: if it runs before this file's first trial, its
-#   best settings replace these for all rows.
+# * PPO settings: one set for all rows (config below): the best of the IPPO search
+#   (benchmarks/results/ppo_search/ppo_search.md: 16 settings on the ablation's IPPO.gaussian
+#   arm, ASHA to 200k world steps, one seed each, ranked by training congruence), taken as its
+#   top row whatever the other algorithms do with it. RLlib's Gaussian action distribution:
+#   the learning ablation (benchmarks/learning_ablation.yaml, 200k world steps) found no change
+#   of distribution or observation that beats the best floor with deterministic actions for
+#   IPPO and AltruismPPO alike, so none is kept.
 # * Budget: 300,000 world steps per trial (the ablation's AltruismPPO curves still rise at
 #   200k). Seeds 0-7; each seed is one unit of analysis. Trials run one at a time.
 # * Evaluation: every trial with the mode of its actions (deterministic, as a robot deploys
@@ -48,7 +53,7 @@
 #   Hedges' g; every p Holm-corrected over the table's cells, the uncorrected one beside it.
 #   The README's wording follows the corrected p, whichever way it falls.
 name: comparison
-out_dir: ../benchmarks/results/comparison_v1   # relative to this file, as held_out_pairs_file
+out_dir: ../benchmarks/results/comparison_v2   # relative to this file, as held_out_pairs_file
 algorithms:
   AltruismPPO: {config: {meta_step: true}}
   CoPO: {config: {meta_step: true}}
@@ -68,12 +73,15 @@ stochastic: false                 # the tables lead with deterministic actions; 
 floors: [hold_still, random, scripted, greedy, coin_flip, coin_flip_best]
 env_config:
   max_steps: 200                  # the floors' default episode length for these pairs
-config:                           # the tuned examples' PPO settings, for all rows
+config:                           # the IPPO search's best PPO settings, for all rows
   num_env_runners: 1              # one CPU samples, the other learns
   train_batch_size_per_learner: 4000
-  minibatch_size: 2000
-  num_epochs: 6
-  lr: 0.0003
-  gamma: 0.99
-  lambda: 0.95
+  minibatch_size: 1000
+  num_epochs: 10
+  lr: 0.00025383519597864846
+  entropy_coeff: 0.0
+  clip_param: 0.3
+  gamma: 0.98
+  lambda: 0.99
+  vf_loss_coeff: 0.5
   model_config: {fcnet_hiddens: [128, 128]}
