@@ -6,11 +6,12 @@
 
 The alpha ablation (`benchmarks/meta_alpha.py`) found that the gradient meta step at its
 default ``meta_lr`` of 0.01 barely moves alpha within 100k world steps (the spread across
-robots ends at 0.04-0.05). This sweep trains the ablation's ``gradient+obs`` regime (the
-comparison's AltruismPPO: alpha starts at 0.5, one Adam meta step per iteration, alpha in
-the observation; ``--no-obs`` for the plain ``gradient`` regime) at each ``--meta-lrs`` value,
-with the ablation's PPO settings and budget. ``meta_lr`` 0 means no meta step: alpha stays
-at 0.5 (the ablation's ``fixed_0.5``), the reference a step size must not fall behind.
+robots ends at 0.02-0.05 in ``benchmarks/results/meta_alpha/runs/``). This sweep trains the
+ablation's ``gradient+obs`` regime (the comparison's AltruismPPO: alpha starts at 0.5, one
+Adam meta step per iteration, alpha in the observation; ``--no-obs`` for the plain
+``gradient`` regime) at each ``--meta-lrs`` value, with the ablation's PPO settings and
+budget. ``meta_lr`` 0 means no meta step: alpha stays at 0.5 and is not observed (the
+ablation's ``fixed_0.5``), the reference a step size must not fall behind.
 
 Per run:
 - how far alpha moved: the spread across robots at the end (std), the mean distance of a

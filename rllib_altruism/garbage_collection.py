@@ -4,9 +4,10 @@ A vector-path ``sample()`` creates hundreds of thousands of small containers (ev
 info dict, episode lists, connector items), and so does unpickling the sampled episodes on
 the learner's side. CPython starts a young-generation pass every 700 net allocations and,
 every hundred of those, may scan every tracked object of the process: measured with the
-tuned example (``benchmarks/sampling_gc.py``), a process holding 1.2 million tracked objects
-spent 0.28 s of a 1.56 s ``sample()`` call in full passes, and unpickling one iteration's
-episodes took 0.47 s with the collector on and 0.10 s with it off. Almost nothing these
+tuned examples (``benchmarks/sampling_gc.py``, ``benchmarks/results/sampling_gc.json``, env
+v0), a process holding 1.7 million tracked objects spent 0.38 s of IPPO's 1.56 s ``sample()``
+call in collector passes (0.15 s of AltruismPPO's 1.28 s), and unpickling one iteration's
+episodes took 0.48 s with CPython's thresholds and 0.06 s under ours. Almost nothing these
 calls allocate is cyclic garbage (reference counting frees it), so the passes find little.
 
 `fewer_collections` raises the young generation's threshold for the duration of a call and

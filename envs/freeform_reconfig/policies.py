@@ -46,8 +46,8 @@ def scripted_policy(observations: dict[str, np.ndarray]) -> dict[str, np.ndarray
     pivot. It completes pairs whose leaves roll straight round to their slots
     (``line_to_hook``, ``line_to_arch``), and stalls early elsewhere: on ``line_to_L`` the
     rolling end of the line sinks into the dip beside its neighbour, which is then a leaf
-    too, the two wedge and stop, and by step ~30 nothing moves (congruence 0.75, where it
-    started); on shapes without leaves (rings, blobs) nobody ever starts. The scripted floor
+    too, the two wedge and stop, and after step 21 nothing moves (congruence 0.83, one module
+    more on its slot than at the start; ``benchmarks/results/floors.json``); on shapes without leaves (rings, blobs) nobody ever starts. The scripted floor
     a learned policy must beat.
     """
     actions = {}
