@@ -47,8 +47,9 @@ def scripted_policy(observations: dict[str, np.ndarray]) -> dict[str, np.ndarray
     (``line_to_hook``, ``line_to_arch``), and stalls early elsewhere: on ``line_to_L`` the
     rolling end of the line sinks into the dip beside its neighbour, which is then a leaf
     too, the two wedge and stop, and after step 21 nothing moves (congruence 0.83, one module
-    more on its slot than at the start; ``benchmarks/results/floors.json``); on shapes without leaves (rings, blobs) nobody ever starts. The scripted floor
-    a learned policy must beat.
+    more on its slot than at the start; ``benchmarks/results/floors.json``); on shapes
+    without leaves (rings, blobs) nobody ever starts. The scripted floor a learned policy
+    must beat.
     """
     actions = {}
     for agent, obs in observations.items():
