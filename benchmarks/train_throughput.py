@@ -34,24 +34,26 @@ from there; the run checks that the driver and its EnvRunner did), the variants 
 ``--alternations`` times, so that old and new code share the machine's load alike.
 
 Where an iteration of the comparison's row goes (one pyinstrument run of an iteration with
-the EnvRunner in the driver, ``num_env_runners=0``, on the loaded 2-core machine), with this
-code: about 60% of the CPU is learning (``learner_group.update``, 3.9 CPU s), 40% sampling
-(2.3 CPU s; 3.6 with the code before and 20 worlds). With the remote EnvRunner, the
-wall-clock split this script reports is about half and half (the episodes' transfer counts as
-sampling). Learning: the
-six epochs of 2000-row minibatches of the 128x128 actor and critic (forward, backward and
-Adam; about three quarters of it, single-threaded torch matrix products and tanh), the learner
-connector (about 12%: one no-grad critic pass over the batch, the neighbour signals,
-RLlib's bootstrap-row piece) and the meta step (about 10%: three passes over the rows that
-act). Sampling (200 steps of 240 slots): RLlib's per-slot episode bookkeeping in its
-SingleAgentEnvRunner (``add_env_step``, the episode checks and the module-to-env pieces for
-every slot at every step: about 40%), the batched worlds' step (about a quarter), the
-env-to-module pieces (the alpha entry and the observation batch: a fifth) and the RLModule's
-forward pass. Against the code before (``b9166ae``): RLlib's default of one world per EnvRunner,
-which the file left in place, made sampling take most of an iteration (about 20 ``sample()``
-calls of 200 single-world steps); with 20 worlds the alpha piece's per-episode episode-API
-calls, RLlib's per-slot ``unbatch`` and its per-row GAE loop were the largest costs of our
-own making, now array operations (each tested against the code it replaces).
+the EnvRunner in the driver, ``num_env_runners=0``, on the loaded 2-core machine; the profile
+was not committed, so only its order is given here), with this code: learning
+(``learner_group.update``) takes more of the CPU than sampling. With the remote EnvRunner,
+the wall-clock split this script reports is about half and half (the episodes' transfer
+counts as sampling; 7.8 s sampling and 8.5 s learning per iteration in the ``new_code`` row of
+``benchmarks/results/train_throughput_comparison.json``). Learning, largest first: the six
+epochs of 2000-row minibatches of the 128x128 actor and critic (forward, backward and Adam:
+most of it, single-threaded torch matrix products and tanh), the learner connector (one
+no-grad critic pass over the batch, the neighbour signals, RLlib's bootstrap-row piece) and
+the meta step (three passes over the rows that act). Sampling (200 steps of 240 slots),
+largest first: RLlib's per-slot episode bookkeeping in its SingleAgentEnvRunner
+(``add_env_step``, the episode checks and the module-to-env pieces for every slot at every
+step), the batched worlds' step, the env-to-module pieces (the alpha entry and the
+observation batch) and the RLModule's forward pass. Against the code before (``b9166ae``):
+RLlib's default of one world per EnvRunner, which the file left in place, made sampling take
+most of an iteration (20 ``sample()`` calls of 200 single-world steps; 60.7 s sampling and
+11.7 s learning per iteration in the ``old_code`` row); with 20 worlds the alpha piece's
+per-episode episode-API calls, RLlib's per-slot ``unbatch`` and its per-row GAE loop were the
+largest costs of our own making, now array operations (each tested against the code it
+replaces).
 """
 
 from __future__ import annotations

@@ -157,7 +157,8 @@ class SlotEnvRunner(SingleAgentEnvRunner):
     def _make_on_episode_callback(self, which: str, idx: int, episodes) -> None:
         # RLlib makes the on_episode_step call for every slot at every step (every robot of
         # every world): with no callback defining it, 48k calls of a no-op per 4000 world
-        # steps, 6% of a sample() call. Skipped then; every other callback as RLlib makes it.
+        # steps, a visible share of a sample() call in a profile. Skipped then; every other
+        # callback as RLlib makes it.
         if which == "on_episode_step" and not self._on_episode_step_defined:
             return
         super()._make_on_episode_callback(which, idx, episodes)

@@ -25,19 +25,21 @@ so only the pairs whose centres start within ``PENETRATION_DISTANCE`` plus twice
 arc of the step can touch (a handful per mover instead of N; ``prune_pairs`` off tests every
 pair, the plain path the tests compare it with).
 
-Where the time goes (N = 12, B = 32, random actions in the vector env; CPU time per vector
-step, measured on the project's shared 2-core machine at a load of 6-12, so read the shares
-and ratios rather than the absolute figures). The step runs by the compiled kernels of
-:mod:`freeform_reconfig.kernels` (``compiled=True``, the default): 0.28 ms for the 32 worlds,
-of which the arcs' substep goals (numpy's trigonometry, kept in numpy so that the places are
-``World``'s bit for bit) some 35%, the substeps, the movers' geometry, breaks and loops
-(:func:`kernels.roll_worlds`, one loop per world) 20%, the pivots 10%, the rest the calls
-and arrays around them. Settling arrivals (:func:`kernels.settle_worlds`) costs 0.06 ms. The
+Where the time goes (N = 12, B = 32, random actions in the vector env; a profile of the CPU
+time per vector step on the project's shared 2-core machine, of which no results file was
+committed, so only its order is given here; the vector env's speed is
+``benchmarks/results/env_throughput.json``'s). The step runs by the compiled kernels of
+:mod:`freeform_reconfig.kernels` (``compiled=True``, the default): the arcs' substep goals
+(numpy's trigonometry, kept in numpy so that the places are ``World``'s bit for bit) are the
+largest part, then the substeps, the movers' geometry, breaks and loops
+(:func:`kernels.roll_worlds`, one loop per world), then the pivots, the rest the calls and
+arrays around them; settling arrivals (:func:`kernels.settle_worlds`) are a small part. The
 numpy path (``compiled=False``, kept as the kernels' reference, and the tests hold the two to
-each other bit for bit) takes 2.1 ms for the same step and 0.54 ms for settling: about a
-hundred numpy calls per substep on arrays of a few dozen entries (the contacts' culprits,
-stops and landings, the candidate pairs), then the connectivity closures of loops and breaks.
-Before that (8734e36, 2.5 ms in a quieter hour), a third of the substeps was pymunk.
+each other bit for bit) is several times slower for both: about a hundred numpy calls per
+substep on arrays of a few dozen entries (the contacts' culprits, stops and landings, the
+candidate pairs), then the connectivity closures of loops and breaks. Before that (8734e36;
+``benchmarks/results/env_throughput_fast_paths.json`` measures the vector env against it),
+pymunk was a large part of the substeps.
 
 Cheaper than ``World`` where it can be, with the same outcome bit for bit (the tests hold each
 shortcut to the plain computation): the pairwise geometry is recomputed only in the rows and
@@ -74,9 +76,9 @@ from .world import (
 # connected structure of N unit disks spans at most N, and a start sits near its origin, so
 # 4N leaves room for every world to drift during an episode without meeting the next one.
 WORLD_SPACING_PER_MODULE = 4.0
-# Connectivity by the dense closure up to this many modules, by sparse components beyond
-# (measured: the closure takes 30 us for 32 worlds of 12, 160 us for 8 of 48 and 1.1 ms for 4
-# of 96; the sparse call 50, 80 and 110 us: they break even near 24 modules).
+# Connectivity by the dense closure up to this many modules, by sparse components beyond:
+# the closure grows with the square of N, the sparse call has a fixed cost and grows slowly;
+# a side-by-side timing of the two (not committed) put their break-even near 24 modules.
 DENSE_CONNECTIVITY_MAX_MODULES = 24
 # Rounding slack of the candidate pairs' reach (see BatchedWorld._candidate_pairs), in
 # diameters: far above the rounding of the arcs' and the distances' arithmetic.
@@ -116,7 +118,7 @@ def component_labels(adjacency: np.ndarray) -> np.ndarray:
     across the graphs of the leading axes too. Up to ``DENSE_CONNECTIVITY_MAX_MODULES`` the
     closure (:func:`reachability`) is cheapest; beyond, its N^3 loses to one
     ``scipy.sparse.csgraph.connected_components`` call on all graphs as the blocks of one
-    block-diagonal sparse graph (linear in the bonds, some 50 us of fixed cost).
+    block-diagonal sparse graph (linear in the bonds, plus a fixed cost per call).
     """
     lead, n = adjacency.shape[:-2], adjacency.shape[-1]
     flat = adjacency.reshape(-1, n, n)

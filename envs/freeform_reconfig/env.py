@@ -183,9 +183,9 @@ from .world import World
 # the two computations of a distance round (apart by ~1e-12 at MAX_COORDINATE).
 PLACEMENT_BOUND_SLACK = 1e-9
 # Hypotheses the congruence search may refine at an episode's end. Enough for the exact optimum
-# at 12 modules and nearly always at 24 (~0.1 s); at 48 modules and more, end states with few
-# modules in place would cost seconds to minutes exactly, so the metric is then the best of the
-# most promising hypotheses, a lower bound (~0.2 s at N = 48), flagged in ``congruence_exact``.
+# at 12 modules and nearly always at 24; at 48 modules and more, end states with few modules
+# in place would cost seconds to minutes exactly, so the metric is then the best of the most
+# promising hypotheses, a lower bound, flagged in ``congruence_exact``.
 # freeform_reconfig.congruence(...) without a budget gives the optimum for evaluation.
 EPISODE_CONGRUENCE_REFINEMENTS = 1024
 # Slot re-sharing skips the solver when the current sharing provably is its unique optimum
@@ -195,9 +195,10 @@ SHARING_MARGIN = 1e-9
 # Bellman-Ford rounds the certificate spends before it leaves a sharing to the solver: after
 # one step the cheaper sharings, if any, are short cycles of the modules that moved.
 SHARING_ROUNDS = 16
-# The second certificate pays up to this many modules: with 12 it skips the solver in some 9
-# of 10 worlds a step (random actions); from 48 on nearly every world holds a cheaper cycle,
-# and the search cost more than the solves it saved (measured, vector env, 384 slots).
+# The second certificate pays up to this many modules: with 12 it skips the solver in most
+# worlds a step (random actions); from 48 on nearly every world holds a cheaper cycle, and the
+# search cost more than the solves it saved (timed on the vector env, 384 slots; not
+# committed).
 SHARING_CERTIFICATE_MAX_MODULES = 24
 TERMINATIONS = ("distributed", "congruence")
 # The target shape formed a little off its world-fixed slots ends the episode too (a success):

@@ -36,9 +36,9 @@ order of equal distances shows in an observation, and computes every ``tanh``);
 ``library.random_configuration`` (``library._grown_positions``).
 
 ``cache=True``: the compiled code is kept beside this file (``__pycache__``), so only the first
-process after a change of this file pays the compilation (all kernels: some 15 s of CPU on
-the project's machine, 30 s of wall clock at a load of 6); later processes load it in a
-fraction of a second. ``nogil``: nothing here needs the interpreter.
+process after a change of this file pays the compilation of all kernels (the slow part of
+such a first start); later processes load the compiled code. ``nogil``: nothing here needs
+the interpreter.
 """
 
 from __future__ import annotations

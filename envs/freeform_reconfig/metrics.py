@@ -374,7 +374,7 @@ class _SlotRaster:
 
 
 # Rasters of recent targets: a training run scores every episode end against the same few
-# target configurations, and building the raster was 40% of a congruence call.
+# target configurations, and building the raster was a large share of a congruence call.
 _RASTER_CACHE: collections.OrderedDict = collections.OrderedDict()
 _RASTER_CACHE_SIZE = 64
 

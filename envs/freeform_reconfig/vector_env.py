@@ -24,27 +24,27 @@ rewards, conflicts, termination, the episode metrics. The worlds are stepped tog
 :class:`freeform_reconfig.batched.BatchedWorld`; world b follows exactly what
 ``parallel_env(**env_kwargs)`` does with the same seed and actions (the tests compare them).
 
-Where the time goes (random actions on ``pair="random"``, N = 12, B = 32, episodes of 200
-steps: CPU time of one process per vector step, pinned to one core of the project's shared
-2-core machine at a load of 5-6, main's code before this round (5b584c7) measured right after
-in the same conditions). With the compiled kernels of :mod:`freeform_reconfig.kernels`
-(``compiled=True``, the default; ``compiled=False`` is the plain numpy path that the tests
-hold them to, bit for bit): 1.74 ms a vector step (2.37 ms before), of which the episode
-metrics 23% (the congruence search of the 32 worlds that end together, once per 200 steps:
-some 75 ms then, 105 ms before, side by side in ``metrics.congruence_many``; its slot
-look-ups, rasters, fit sums, minimax reweighting and the pair hypotheses' third bound are
-compiled, its pair windows, rotations, ICP bookkeeping and final polish are numpy, call by
-call and search by search), re-sharing the free slots 15% (the certificate is a kernel; the
-solver for the three or so worlds a step that it cannot certify, each of which then changes
-its sharing), observations 14% (two kernels, numpy's sort for the rows whose equal distances
-show and numpy's ``tanh``; the rest is the arrays handed to them), the world's step 12.5%
-(the arcs' trigonometry in numpy a third of it), resets 10% (the target placement
-``env._place_target`` most of it: random shapes are grown by a kernel, and a named pair's
-placement is computed once), slot geometry 3.4%, mean fields 3.3%, infos and their neighbour
-lists 2.7%, settling 2.6%, checking shapes formed off their slots 1.9%, rewards, actions and
-turn-taking the rest. So no one part is most of the time any more: what is left is numpy's
-cost per call in the congruence search's per-search work, the solver's loop, the target
-placement and the world's arcs, each a tenth of a step or less.
+Where the time goes (a profile of random actions on ``pair="random"``, N = 12, B = 32,
+episodes of 200 steps, CPU time of one process per vector step on the project's shared 2-core
+machine; no results file holds that profile, so only its order is given here: the speed
+itself is ``benchmarks/env_throughput.py``'s, committed in
+``benchmarks/results/env_throughput.json``). With the compiled kernels of
+:mod:`freeform_reconfig.kernels` (``compiled=True``, the default; ``compiled=False`` is the
+plain numpy path that the tests hold them to, bit for bit), largest first: the episode
+metrics (the congruence search of the 32 worlds that end together, once per 200 steps, side
+by side in ``metrics.congruence_many``; its slot look-ups, rasters, fit sums, minimax
+reweighting and the pair hypotheses' third bound are compiled, its pair windows, rotations,
+ICP bookkeeping and final polish are numpy, call by call and search by search), re-sharing
+the free slots (the certificate is a kernel; the solver for the few worlds a step that it
+cannot certify, each of which then changes its sharing), observations (two kernels, numpy's
+sort for the rows whose equal distances show and numpy's ``tanh``; the rest is the arrays
+handed to them), the world's step (the arcs' trigonometry in numpy a good part of it), resets
+(the target placement ``env._place_target`` most of it: random shapes are grown by a kernel,
+and a named pair's placement is computed once); then, each small, slot geometry, mean
+fields, infos and their neighbour lists, settling, checking shapes formed off their slots,
+rewards, actions and turn-taking. So no one part is most of the time any more: what is left
+is numpy's cost per call in the congruence search's per-search work, the solver's loop, the
+target placement and the world's arcs.
 
 Infos (a gymnasium vector info dict: arrays with a leading slot axis, with ``_key`` masks):
 ``mean_field_reward``, ``global_reward`` (floats), ``module_index`` (int: i of slot b*N+i),

@@ -265,7 +265,8 @@ def value_targets(
     rows and flags, with the same result, bit for bit (tested against it).
 
     RLlib's GAE runs its backward recursion as a Python loop over every row (three passes
-    over a 50k-row batch: a quarter of the learner connector's time). The recursion restarts
+    over a batch of some 50k rows: a large share of the learner connector's time). The
+    recursion restarts
     after every row whose ``propagate`` flag is 0 (a chunk's end), so the rows fall into
     independent segments; here every segment of every stream runs in step, one array
     operation per position from the segment's end (at most a chunk's length), with RLlib's

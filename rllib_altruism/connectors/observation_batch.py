@@ -4,7 +4,8 @@ On the vector path every env-to-module call batches the latest observation of ev
 episode (every robot of every world). RLlib's `AddObservationsFromEpisodesToBatch` reads each
 one through ``SingleAgentEpisode.get_observations(-1)`` (its general lookback indexing) into
 a per-episode dict, and `BatchIndividualItems` then concatenates those dicts and stacks the
-items: at 240 slots the two took 14% of a ``sample()`` call, for one ``np.stack``.
+items: at 240 slots a profile found the two a visible share of a ``sample()`` call (not
+committed), for one ``np.stack``.
 
 `LatestObservationsToBatch` takes the common case directly: an EnvRunner's pipeline (not a
 learner's), single-agent episodes that are still lists (not numpy'd), each with a flat array

@@ -762,8 +762,8 @@ def evaluate_batched(
 def one_torch_thread():
     """Torch on one thread for the block: a policy acts on one swarm's rows at a time (12 rows
     through a small MLP), where more threads only wait on each other, and on a loaded
-    machine spin against the other processes: measured 74% of an evaluation's time in the
-    forward pass with torch's default threads on this 2-core machine."""
+    machine spin against the other processes: with torch's default threads a profile on this
+    2-core machine (not committed) found most of an evaluation's time in the forward pass."""
     import torch
 
     before = torch.get_num_threads()

@@ -27,7 +27,8 @@ from rllib_altruism.callbacks import (
 
 # Tune reads this variable when a run starts; "0" selects the output driven by reporters.
 _NEW_OUTPUT_SWITCH = "RAY_AIR_NEW_OUTPUT"
-# One table every 30 s: an iteration takes ~10-60 s here; Tune's 5 s floods a terminal.
+# One table every 30 s: the main job's iterations took 5-49 s here (5 s on average idle, 21 s
+# loaded: benchmarks/results/main_job/); Tune's 5 s floods a terminal.
 REPORT_EVERY_S = 30
 # Tune's Verbosity.V1_EXPERIMENT: the status tables only (2 adds a line per result naming
 # RLlib's counters, 3 every result dict).
