@@ -7,9 +7,10 @@
     python docs/make_readme_picture.py
         # without a checkpoint: the scripted floor on line_to_T
 
-The scripted floor reaches 0.58 on zigzag_to_line and never completes it, so a trained policy
-that completes it shows what learning adds. The policy acts as PPO trained it, with sampled
-actions (its mode stalls; see tuned_examples/comparison.yaml).
+The scripted floor reaches 0.58 on zigzag_to_line and never completes it
+(benchmarks/results/floors.json), so a trained policy that completes it shows what learning
+adds. The policy acts as PPO trained it, with sampled actions (with the mode the learned
+policies freeze: the frozen tail in benchmarks/results/learning_ablation/).
 """
 
 import argparse
