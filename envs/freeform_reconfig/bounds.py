@@ -85,8 +85,8 @@ UNREACHABLE_STEPS = np.iinfo(np.int64).max // 2
 # sqrt(0.98^2 - 0.025^2) = 0.9797; 0.975 leaves room for rounding.
 PROOF_CLEARANCE = MIN_CENTRE_DISTANCE - 0.005
 # Raster cell of those proofs: fine enough that a gap the clearance leaves open between two
-# done modules (1.95 apart) is resolved to within 0.03, coarse enough that a proof stays a
-# small part of a planner's episode at 48 modules.
+# done modules (1.95 apart) is resolved to within 0.03, and coarse enough to keep the raster
+# of a 48-module structure small (its cost grows with the number of cells).
 PROOF_CELL = 0.02
 # Room round every module and slot in the raster: beyond the clearance, so that the raster's
 # border is free and joins everything outside the structure.
