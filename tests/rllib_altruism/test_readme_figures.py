@@ -294,6 +294,15 @@ def test_the_conflict_costs_are_the_committed_v1_run():
         return f"{_r(mean, 2)} [{_r(low, 2)}, {_r(high, 2)}]"
 
     readme, source = _prose(), "benchmarks/results/conflict_costs.json"
+    settings = versions["v1"]["settings"]
+    _has(
+        readme,
+        f"(`conflict_costs.md`: {len(settings['pairs'])} pairs, the random, greedy and scripted "
+        f"floors' states, {settings['episodes_per_pair_and_policy']} episodes each, plus "
+        f"{settings['trained_episodes']} episodes of the main job's trained AltruismPPO on "
+        f"`{settings['trained_pairs'][0]}`; {settings['horizon']}-step horizon",
+        source,
+    )
     brk, mover, standing = v1["break"], v1["collision_with_mover"], v1["collision_with_standing"]
     _has(
         readme, f"A break costs the other modules {cost(brk, 'others_step_loss')} of reward", source
@@ -328,11 +337,24 @@ def test_the_v0_files_figures_are_their_committed_runs():
         "under env v0",
         "benchmarks/results/no_op_rows.json",
     )
-    curves = {}
+    curves, floors = {}, {}
     for pair in ("line_to_arch", "line_to_L"):
-        result = _json(f"learning_curve/paths_{pair}/learning_curve.json")
-        curves[pair] = {run: points[-1] for run, points in result["pairs"][pair]["curves"].items()}
+        result = _json(f"learning_curve/paths_{pair}/learning_curve.json")["pairs"][pair]
+        curves[pair] = {run: points[-1] for run, points in result["curves"].items()}
+        floors[pair] = result["floors"]
     source = "benchmarks/results/learning_curve/"
+    arch_hold = _r(floors["line_to_arch"]["hold_still"]["congruence"], 2)
+    _has(readme, f"(hold still: {arch_hold}; the scripted floor solves it", source)
+    assert floors["line_to_arch"]["scripted"]["success"] == 1.0
+    l_floors = {
+        name: _r(floors["line_to_L"][name]["congruence"], 2) for name in floors["line_to_L"]
+    }
+    assert l_floors["hold_still"] == l_floors["random"]
+    _has(
+        readme,
+        f"(hold still and random {l_floors['hold_still']}, scripted {l_floors['scripted']};",
+        source,
+    )
     arch = [point["congruence"] for point in curves["line_to_arch"].values()]
     arch_steps = max(point["env_steps"] for point in curves["line_to_arch"].values())
     _has(
