@@ -433,6 +433,17 @@ def test_the_v0_alpha_regimes_are_the_committed_runs():
         f"its best member trains {_k(total['line_to_U', 'population']['env_steps'], 1)} steps",
         source,
     )
+    populations = [
+        row["congruence"][0]
+        for (pair, regime), row in total.items()
+        if pair == "line_to_U" and regime.startswith("population")
+    ]
+    _has(
+        readme,
+        f"scores less at equal total steps ({_r(min(populations), 3)}-{_r(max(populations), 3)} "
+        "on `line_to_U`)",
+        source,
+    )
     members = [row["congruence"][0] for row in per_member]
     _has(readme, f"lies within {_r(min(members), 3)}-{_r(max(members), 3)} there", source)
     spreads = [
