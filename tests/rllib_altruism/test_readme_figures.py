@@ -607,3 +607,26 @@ def test_the_v0_comparison_figures_are_the_committed_comparison():
         if name == "IPPO"
     ]
     assert ippo_leads == ["line_to_L@12"]
+
+
+def test_the_ppo_search_figures_are_the_committed_search():
+    search = _json("ppo_search/ppo_search.json")
+    levels = [row["congruence"] for row in search["trials"]]
+    best, source = search["best"], "benchmarks/results/ppo_search/ppo_search.json"
+    readme = _prose()
+    _has(readme, f"reached {_r(levels[0], 3)} training congruence", source)
+    tail = f"{_r(levels[1], 3)} and {_r(levels[2], 3)}, the last {_r(levels[-1], 3)}"
+    _has(readme, f"the next two {tail}", source)
+    mantissa, exponent = f"{best['lr']:.1e}".split("e")
+    settings = (
+        f"a learning rate of {mantissa}e{int(exponent)}, {best['num_epochs']} epochs of minibatches of "
+        f"{best['minibatch_size']} rows, clip {best['clip_param']}, no entropy bonus, gamma "
+        f"{best['gamma']}, lambda {best['lambda']}"
+    )
+    assert best["entropy_coeff"] == 0.0
+    _has(readme, settings, source)
+    # and the comparison trains with exactly these settings
+    import yaml
+
+    config = yaml.safe_load((ROOT / "tuned_examples" / "comparison.yaml").read_text())["config"]
+    assert {key: config[key] for key in best} == best
