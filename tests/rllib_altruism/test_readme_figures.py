@@ -620,8 +620,8 @@ def test_the_ppo_search_figures_are_the_committed_search():
     mantissa, exponent = f"{best['lr']:.1e}".split("e")
     settings = (
         f"a learning rate of {mantissa}e{int(exponent)}, {best['num_epochs']} epochs of "
-        f"minibatches of {best['minibatch_size']} rows, clip {best['clip_param']}, no entropy bonus, gamma "
-        f"{best['gamma']}, lambda {best['lambda']}"
+        f"minibatches of {best['minibatch_size']} rows, clip {best['clip_param']}, "
+        f"no entropy bonus, gamma {best['gamma']}, lambda {best['lambda']}"
     )
     assert best["entropy_coeff"] == 0.0
     _has(readme, settings, source)
