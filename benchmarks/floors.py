@@ -233,7 +233,9 @@ def ladder_table(result: dict, planner: dict | None = None) -> str:
                 cells += ["-", "-"]
             else:
                 time_cell = f"{run['time']}" if run["success"] else "stalls"
-                cells += [f"{run['congruence']:.2f} ({time_cell})", f"{run['bound']}"]
+                # a slot no rolling path reaches has no finite bound (None): "none"
+                bound = "none" if run["bound"] is None else f"{run['bound']}"
+                cells += [f"{run['congruence']:.2f} ({time_cell})", bound]
         lines.append(f"| `{pair}` | {entry['max_steps']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -102,9 +102,10 @@ Starting state
     (``scipy.optimize.linear_sum_assignment`` on distances with a penalty per module off its
     slot that outweighs any sum of distances). That assignment is the first; with
     ``reassign_slots`` (default) the modules that are not done re-share the free slots
-    optimally after every step, so whichever module reaches a free slot takes it (rewards of a
-    step use the assignment the step started with). The target is not rotated: its
-    orientation is part of the task.
+    after every step by the least total distance (`reassign_free_slots`): a module that
+    reaches a free slot gets it unless a sharing that gives it another one is shorter in all
+    (rewards of a step use the assignment the step started with). The target is not
+    rotated: its orientation is part of the task.
 
 Termination
     ``termination="distributed"`` (default): each module decides from local information that
