@@ -16,6 +16,13 @@
 #   gated            a Bernoulli go and a Gaussian velocity that exists only when going
 #                    (rllib_altruism.action_distribution), the velocity's log-std started at -1
 #   narrow_gaussian  RLlib's Gaussian, its log-std started at -1 (std 0.37)
+#   annealed_turns   RLlib's Gaussian with one log-std that is a schedule, not learned
+#                    (log_std_schedule: 0 at the start, down to -3, std 0.05, at 150k world
+#                    steps and there to the end), and the turn-taking observations: the mode
+#                    freezes in fixed points (benchmarks/freeze_diagnosis.py) that sampled
+#                    training seldom meets; a shrinking noise makes late training meet them,
+#                    and the observations' waits change while the world stands still, so a
+#                    policy can learn to leave them. Added after the other arms had run.
 # AltruismPPO as the paper states it: personalised alphas, meta-learned (the meta step), not
 # observed.
 name: learning_ablation
@@ -49,6 +56,16 @@ algorithms:
   AltruismPPO.narrow_gaussian:
     run: AltruismPPO
     config: {meta_step: true, model_config: {initial_log_std: -1.0}}
+  IPPO.annealed_turns:
+    run: IPPO
+    config: {model_config: {free_log_std: true, log_std_schedule: [[0, 0.0], [150000, -3.0]]}}
+    env_config: {turn_taking_observations: true}
+  AltruismPPO.annealed_turns:
+    run: AltruismPPO
+    config:
+      meta_step: true
+      model_config: {free_log_std: true, log_std_schedule: [[0, 0.0], [150000, -3.0]]}
+    env_config: {turn_taking_observations: true}
 seeds: [0, 1, 2]
 env_steps: 200000
 training_pairs: [line_to_U, zigzag_to_line, square_to_blob, stairs_to_line, line_to_ring,

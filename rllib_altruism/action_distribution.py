@@ -10,6 +10,15 @@ chosen with ``model_config["action_distribution"]``:
     Optionally started narrower with ``model_config["initial_log_std"]``: the log-std
     outputs' bias starts there, so the first policy samples ``N(mean, exp(initial_log_std))``.
 
+    ``model_config["log_std_schedule"]`` (with ``free_log_std: True``) makes the log-std a
+    schedule instead of a learned parameter: ``[[world_steps, log_std], ...]``, linear in
+    between and constant beyond the ends (`log_std_at`); PPO gets no gradient for it, and
+    `rllib_altruism.callbacks` sets it after every iteration from the world steps sampled so
+    far. Why: trained with RLlib's learned noise, a policy seldom meets the fixed points its
+    mode falls into in this deterministic world (`benchmarks/freeze_diagnosis.py`), so it is
+    never taught to leave them; a noise that shrinks towards the end of training puts the
+    policy's late episodes close to its deterministic ones.
+
 ``"gated"`` (`GatedGaussian`)
     The action's structure made explicit: ``go`` is a Bernoulli decision and the velocity a
     diagonal Gaussian that exists only when the module goes. As a mixed distribution::
@@ -42,6 +51,7 @@ torch, nn = try_import_torch()
 # ---- model_config keys ----
 MODEL_ACTION_DISTRIBUTION = "action_distribution"
 MODEL_INITIAL_LOG_STD = "initial_log_std"
+MODEL_LOG_STD_SCHEDULE = "log_std_schedule"
 
 GAUSSIAN = "gaussian"
 GATED = "gated"
@@ -144,6 +154,40 @@ def log_std_outputs(distribution: str, action_space: gym.Space) -> slice:
     return slice(size, 2 * size)  # RLlib's Gaussian: [means, log-stds]
 
 
+def check_log_std_schedule(schedule: object) -> list[tuple[float, float]]:
+    """``[[world_steps, log_std], ...]`` as points, or a ``ValueError`` naming the fault: at
+    least one point, world steps from 0 and non-decreasing, log-stds finite numbers inside
+    ``(-LOG_STD_BOUND, LOG_STD_BOUND)``."""
+    key = f"model_config['{MODEL_LOG_STD_SCHEDULE}']"
+    try:
+        points = [(float(steps), float(value)) for steps, value in schedule]  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"{key} must be a list of [world_steps, log_std] pairs, got {schedule!r}"
+        ) from None
+    if not points:
+        raise ValueError(f"{key} is empty: give at least one [world_steps, log_std] pair")
+    steps = [s for s, _ in points]
+    if steps[0] < 0 or bool(np.any(np.diff(steps) < 0)):
+        raise ValueError(
+            f"{key}: world steps must start at 0 or later and not decrease, got {steps}"
+        )
+    for _, value in points:
+        if not np.isfinite(value) or not -LOG_STD_BOUND < value < LOG_STD_BOUND:
+            raise ValueError(
+                f"{key}: log-std {value!r} is not a number in "
+                f"(-{LOG_STD_BOUND:g}, {LOG_STD_BOUND:g})"
+            )
+    return points
+
+
+def log_std_at(schedule, world_steps: float) -> float:
+    """The schedule's log-std after ``world_steps`` world steps (linear between its points,
+    the end values beyond them)."""
+    points = check_log_std_schedule(schedule)
+    return float(np.interp(world_steps, [s for s, _ in points], [v for _, v in points]))
+
+
 def check_action_distribution(name: object) -> str:
     if name not in ACTION_DISTRIBUTIONS:
         raise ValueError(
@@ -172,6 +216,22 @@ class NeighbourPPOCatalog(PPOCatalog):
     @override(PPOCatalog)
     def build_pi_head(self, framework: str):
         head = super().build_pi_head(framework=framework)
+        schedule = self._model_config_dict.get(MODEL_LOG_STD_SCHEDULE)
+        if schedule is not None:
+            if (
+                not self._model_config_dict.get("free_log_std")
+                or self._distribution_name() != GAUSSIAN
+            ):
+                raise ValueError(
+                    f"model_config['{MODEL_LOG_STD_SCHEDULE}'] needs free_log_std: True and the "
+                    "gaussian action distribution (the log-std must be one parameter)"
+                )
+            with torch.no_grad():
+                head.log_std.fill_(log_std_at(schedule, 0))
+            # a schedule, not a parameter PPO moves: its gradient is always zero (so Adam's
+            # moments stay zero and it never steps)
+            head.log_std.register_hook(torch.zeros_like)
+            return head
         initial_log_std = self._model_config_dict.get(MODEL_INITIAL_LOG_STD)
         if initial_log_std is None:
             return head

@@ -36,6 +36,7 @@ from ray.rllib.utils.annotations import override
 from ray.rllib.utils.metrics import NUM_ENV_STEPS_SAMPLED_LIFETIME
 
 from freeform_reconfig import infos
+from rllib_altruism.action_distribution import MODEL_LOG_STD_SCHEDULE, log_std_at
 from rllib_altruism.mixing import MIX_ALTRUISM, MIX_COORDINATED
 
 # ---- episode metric keys: the env's `episode_metrics` keys, logged as they are (their one
@@ -52,6 +53,8 @@ INFO_EPISODE_METRICS = infos.EPISODE_METRICS
 GLOBAL_RETURN = "global_return"
 # World steps sampled so far (top-level result key): one step of all N robots of one world.
 NUM_WORLD_STEPS_SAMPLED_LIFETIME = "num_world_steps_sampled_lifetime"
+# the scheduled log-std the next iteration samples with (model_config["log_std_schedule"])
+POLICY_LOG_STD = "policy_log_std"
 
 # ---- alpha metric keys ----
 ALPHA_METRICS_KEY = "altruism_alpha"
@@ -134,6 +137,38 @@ class NeighbourPPOMetricsCallback(RLlibCallback):
         if slot_steps is not None:
             per_world_step = getattr(algorithm.config, "slots_per_env_step", 1)
             result[NUM_WORLD_STEPS_SAMPLED_LIFETIME] = float(slot_steps) / per_world_step
+        schedule = (getattr(algorithm.config, "model_config", None) or {}).get(
+            MODEL_LOG_STD_SCHEDULE
+        )
+        if schedule is not None and NUM_WORLD_STEPS_SAMPLED_LIFETIME in result:
+            log_std = log_std_at(schedule, result[NUM_WORLD_STEPS_SAMPLED_LIFETIME])
+            set_policy_log_std(algorithm, log_std)
+            result[POLICY_LOG_STD] = log_std
+
+
+def set_policy_log_std(algorithm: Any, log_std: float) -> None:
+    """Sets the scheduled log-std (``model_config["log_std_schedule"]``) of the policy on
+    the Learners and on every EnvRunner, so that the next ``sample()`` draws with it and the
+    next update's ratios compare like with like. Straight to the EnvRunners' RLModules, as
+    AltruismPPO's alpha: a weight sync would skip them, since they only take weights newer
+    (by update count) than the ones they hold."""
+
+    def set_on(module: Any) -> None:
+        if module is None:  # a local EnvRunner beside remote ones may hold no RLModule
+            return
+        import torch
+
+        modules = module.values() if isinstance(module, MultiRLModule) else [module]
+        for sub_module in modules:
+            with torch.no_grad():
+                sub_module.unwrapped().pi.log_std.fill_(log_std)
+
+    algorithm.learner_group.foreach_learner(lambda learner: set_on(learner.module))
+    for group in (algorithm.env_runner_group, getattr(algorithm, "eval_env_runner_group", None)):
+        if group is not None:
+            group.foreach_env_runner(
+                lambda runner: set_on(getattr(runner, "module", None)), local_env_runner=True
+            )
 
 
 def global_return(episode: Any, prev_episode_chunks: Any = ()) -> float:

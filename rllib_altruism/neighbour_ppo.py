@@ -67,8 +67,10 @@ from rllib_altruism.action_distribution import (
     LOG_STD_BOUND,
     MODEL_ACTION_DISTRIBUTION,
     MODEL_INITIAL_LOG_STD,
+    MODEL_LOG_STD_SCHEDULE,
     NeighbourPPOCatalog,
     check_action_distribution,
+    check_log_std_schedule,
 )
 from rllib_altruism.callbacks import NeighbourPPOMetricsCallback
 from rllib_altruism.connectors.neighbour_advantages import (
@@ -483,6 +485,20 @@ class NeighbourPPOConfig(PPOConfig):
                 f"model_config['{MODEL_INITIAL_LOG_STD}'] must be a number in "
                 f"(-{LOG_STD_BOUND:g}, {LOG_STD_BOUND:g}) or None, got {initial_log_std!r}"
             )
+        schedule = self.model_config.get(MODEL_LOG_STD_SCHEDULE)
+        if schedule is not None:
+            check_log_std_schedule(schedule)
+            if not self.model_config.get("free_log_std"):
+                raise ValueError(
+                    f"model_config['{MODEL_LOG_STD_SCHEDULE}'] needs model_config['free_log_std']"
+                    " = True (one log-std parameter to schedule), got "
+                    f"{self.model_config.get('free_log_std')!r}"
+                )
+            if self.model_config.get(MODEL_ACTION_DISTRIBUTION, GAUSSIAN) != GAUSSIAN:
+                raise ValueError(
+                    f"model_config['{MODEL_LOG_STD_SCHEDULE}'] works with the gaussian action "
+                    "distribution only"
+                )
         if self.critic_sees_neighbours and self.model_config.get("vf_share_layers"):
             raise ValueError("a neighbour-aware critic needs vf_share_layers=False, got True")
 
@@ -535,6 +551,7 @@ class NeighbourPPOConfig(PPOConfig):
                 # RLlib's Gaussian as it starts, unless model_config asks otherwise
                 MODEL_ACTION_DISTRIBUTION: GAUSSIAN,
                 MODEL_INITIAL_LOG_STD: None,
+                MODEL_LOG_STD_SCHEDULE: None,
             }
             | self._mix_model_config()
         )

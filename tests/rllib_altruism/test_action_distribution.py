@@ -17,8 +17,10 @@ from rllib_altruism.action_distribution import (
     GAUSSIAN,
     MODEL_ACTION_DISTRIBUTION,
     MODEL_INITIAL_LOG_STD,
+    MODEL_LOG_STD_SCHEDULE,
     GatedGaussian,
     NeighbourPPOCatalog,
+    log_std_at,
 )
 from rllib_altruism.rl_module import NeighbourPPOTorchRLModule
 
@@ -151,9 +153,51 @@ def test_without_initial_log_std_the_head_is_rllib_s():
         ({MODEL_ACTION_DISTRIBUTION: "beta"}, "action_distribution'] is 'beta'"),
         ({MODEL_INITIAL_LOG_STD: "small"}, "initial_log_std'] must be a number"),
         ({MODEL_INITIAL_LOG_STD: 25.0}, "initial_log_std'] must be a number"),
+        ({MODEL_LOG_STD_SCHEDULE: [[0, -1.0]]}, "needs model_config\\['free_log_std'\\]"),
+        (
+            {"free_log_std": True, MODEL_LOG_STD_SCHEDULE: [[0, -1.0], [10, 30.0]]},
+            "log-std 30.0 is not a number",
+        ),
+        (
+            {"free_log_std": True, MODEL_LOG_STD_SCHEDULE: [[100, -1.0], [10, -2.0]]},
+            "must start at 0 or later and not decrease",
+        ),
+        ({"free_log_std": True, MODEL_LOG_STD_SCHEDULE: "down"}, "list of \\[world_steps"),
+        (
+            {
+                "free_log_std": True,
+                MODEL_LOG_STD_SCHEDULE: [[0, -1.0]],
+                MODEL_ACTION_DISTRIBUTION: GATED,
+            },
+            "gaussian action distribution only",
+        ),
     ],
 )
 def test_the_config_names_a_bad_setting(model_config, fault):
     config = IPPOConfig().environment("FreeformReconfig-v1").rl_module(model_config=model_config)
     with pytest.raises(ValueError, match=fault):
         config.validate()
+
+
+def test_the_log_std_schedule_is_linear_between_its_points_and_flat_beyond():
+    schedule = [[0, 0.0], [100, -2.0], [300, -3.0]]
+    assert log_std_at(schedule, 0) == 0.0
+    assert log_std_at(schedule, 50) == pytest.approx(-1.0)
+    assert log_std_at(schedule, 200) == pytest.approx(-2.5)
+    assert log_std_at(schedule, 10_000) == -3.0
+    assert log_std_at([[0, -1.5]], 123) == -1.5
+
+
+def test_a_scheduled_log_std_starts_at_the_schedule_and_gets_no_gradient():
+    module = build_module(free_log_std=True, **{MODEL_LOG_STD_SCHEDULE: [[0, -0.5], [1000, -3.0]]})
+    torch.testing.assert_close(module.pi.log_std.detach(), torch.full((3,), -0.5))
+    output = module.forward_train({"obs": torch.rand(5, 8)})["action_dist_inputs"]
+    dist = module.get_train_action_dist_cls().from_logits(output)
+    (-dist.logp(torch.zeros(5, 3)).mean()).backward()
+    assert torch.count_nonzero(module.pi.log_std.grad) == 0
+    assert any(
+        torch.count_nonzero(p.grad) for n, p in module.named_parameters() if n != "pi.log_std"
+    )
+    optimizer = torch.optim.Adam(module.parameters(), lr=0.1)
+    optimizer.step()
+    torch.testing.assert_close(module.pi.log_std.detach(), torch.full((3,), -0.5))

@@ -29,7 +29,15 @@ from rllib_altruism import (
     NeighbourPPO,
     NeighbourPPOConfig,
 )
-from rllib_altruism.callbacks import ALPHA_METRICS_KEY, CONFLICT_RATE, CONGRUENCE, LCF_METRICS_KEY
+from rllib_altruism.action_distribution import log_std_at
+from rllib_altruism.callbacks import (
+    ALPHA_METRICS_KEY,
+    CONFLICT_RATE,
+    CONGRUENCE,
+    LCF_METRICS_KEY,
+    NUM_WORLD_STEPS_SAMPLED_LIFETIME,
+    POLICY_LOG_STD,
+)
 from rllib_altruism.connectors.columns import (
     GLOBAL_ADVANTAGES,
     NEIGHBOUR_ADVANTAGES,
@@ -519,3 +527,32 @@ def test_minibatch_size_counts_rows_against_a_batch_in_world_steps(vector_sampli
     assert accepted.minibatch_size == 2000
     with pytest.raises(ValueError, match=r"minibatch_size \(48001 rows\).*x 48 robots = 48000"):
         config(48001).validate()
+
+
+def test_a_log_std_schedule_reaches_the_env_runners_after_each_iteration(ray_session):
+    """model_config's log_std_schedule: after every iteration the policy's log-std on the
+    Learner and on the remote EnvRunner is the schedule at the world steps sampled so far
+    (PPO's update moved it nowhere: its gradient is zero), and the result reports it."""
+    schedule = [[0, 0.0], [1000, -2.0]]
+    config = tiny(IPPOConfig(), num_env_runners=1).rl_module(
+        model_config={"free_log_std": True, "log_std_schedule": schedule}
+    )
+    algo = config.build_algo()
+    module_id = algo.config.module_id
+    try:
+        for _ in range(2):
+            result = algo.train()
+            steps = result[NUM_WORLD_STEPS_SAMPLED_LIFETIME]
+            expected = log_std_at(schedule, steps)
+            assert result[POLICY_LOG_STD] == pytest.approx(expected)
+            assert 0 < steps < 1000 and expected < 0.0
+            learner_log_std = on_learners(
+                algo, lambda learner: learner.module[module_id].unwrapped().pi.log_std.tolist()
+            )[0]
+            (runner_log_std,) = algo.env_runner_group.foreach_env_runner(
+                lambda runner: shared_module(runner).pi.log_std.tolist(), local_env_runner=False
+            )
+            np.testing.assert_allclose(learner_log_std, [expected] * 3, rtol=1e-6)
+            np.testing.assert_allclose(runner_log_std, [expected] * 3, rtol=1e-6)
+    finally:
+        algo.stop()
