@@ -26,7 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from .configuration import BOND_DISTANCE
@@ -117,12 +117,22 @@ def _intervals(cache, centre, radius, blockers, clearances, ids):
     if cache is None:
         return free_intervals(centre, radius, blockers, clearances, ids)
     key = (centre.tobytes(), float(radius), blockers.tobytes(), clearances.tobytes())
+    return _remap(_local_intervals(cache, key, centre, radius, blockers, clearances), ids)
+
+
+def _local_intervals(cache, key, centre, radius, blockers, clearances):
+    """The free arcs of a circle, their ends naming blockers by position in ``blockers``."""
     local = cache.get(key)
     if local is None:
         local = free_intervals(centre, radius, blockers, clearances, np.arange(len(blockers)))
         if len(cache) > CACHE_LIMIT:
             cache.clear()
         cache[key] = local
+    return local
+
+
+def _remap(local, ids):
+    """Free arcs with their end blockers renamed by ``ids`` (a list or an array)."""
     return [
         (a, b, int(ids[i]) if i >= 0 else -1, int(ids[j]) if j >= 0 else -1) for a, b, i, j in local
     ]
@@ -250,16 +260,35 @@ class _CrawlGraph:
         rows, near = np.nonzero(cuts)  # row-major: each circle's disks in index order
         bounds = np.searchsorted(rows, np.arange(k + 1))
         near_positions, near_clearances = blockers[near], clearances[near]
+        # the cache keys of the circles, cut from the bytes of all their disks at once (the
+        # same bytes as each circle's own disks: one conversion per search, not per circle)
+        position_bytes, clearance_bytes = near_positions.tobytes(), near_clearances.tobytes()
+        row, item = near_positions.itemsize * 2, near_clearances.itemsize
+        near_ids = near.tolist()
         for j in range(k):
-            span = slice(bounds[j], bounds[j + 1])
-            intervals = _intervals(
-                cache,
-                pivots[j],
-                clearances[j],
-                near_positions[span],
-                near_clearances[span],
-                near[span],
-            )
+            a, b = int(bounds[j]), int(bounds[j + 1])
+            if cache is None:
+                intervals = free_intervals(
+                    pivots[j], clearances[j], near_positions[a:b], near_clearances[a:b], near[a:b]
+                )
+            else:
+                key = (
+                    pivots[j].tobytes(),
+                    float(clearances[j]),
+                    position_bytes[a * row : b * row],
+                    clearance_bytes[a * item : b * item],
+                )
+                local = cache.get(key)
+                if local is None:
+                    local = _local_intervals(
+                        cache,
+                        key,
+                        pivots[j],
+                        clearances[j],
+                        near_positions[a:b],
+                        near_clearances[a:b],
+                    )
+                intervals = _remap(local, near_ids[a:b])
             if intervals:
                 self.regular[j] = len(self.circles)
                 self.circles.append(_Circle(j, pivots[j], clearances[j], intervals))
@@ -323,11 +352,15 @@ class _CrawlGraph:
         """Every circle's free arcs as padded arrays (circle, arc): starts, ends (NaN pad),
         and the blocker ids bounding them at each end (-2 pad)."""
         if self._table is None:
-            width = max(max((len(c.intervals) for c in self.circles), default=0), 1)
+            counts = np.array([len(c.intervals) for c in self.circles], dtype=int)
+            width = max(int(counts.max(initial=0)), 1)
             table = np.full((len(self.circles), width, 4), np.nan)
-            for c, circle in enumerate(self.circles):
-                if circle.intervals:
-                    table[c, : len(circle.intervals)] = circle.intervals
+            if counts.sum():
+                # all circles' arcs in one array, scattered to (circle, arc)
+                flat = np.array([arc for c in self.circles for arc in c.intervals], dtype=float)
+                circle_of = np.repeat(np.arange(len(self.circles)), counts)
+                arc_of = np.arange(len(flat)) - np.repeat(np.cumsum(counts) - counts, counts)
+                table[circle_of, arc_of] = flat
             ids = np.where(np.isnan(table[..., 2:]), -2, table[..., 2:]).astype(int)
             self._table = (table[..., 0], table[..., 1], ids[..., 0], ids[..., 1])
         return self._table
@@ -475,7 +508,18 @@ class _CrawlGraph:
         else:
             rows, cols, weights = np.zeros(0, int), np.zeros(0, int), np.zeros(0)
         # zero-length edges must survive the sparse matrix: a tiny positive weight
-        graph = coo_matrix((np.maximum(weights, 1e-12), (rows, cols)), shape=(n, n)).tocsr()
+        weights = np.maximum(weights, 1e-12)
+        # the CSR matrix made directly (rows, then columns, in order): the same arrays as
+        # coo_matrix(...).tocsr() gives, at a third of the cost; with a repeated edge (whose
+        # weights tocsr sums) the sparse conversion itself
+        order = np.lexsort((cols, rows))
+        rows, cols, weights = rows[order], cols[order], weights[order]
+        if len(rows) > 1 and ((rows[1:] == rows[:-1]) & (cols[1:] == cols[:-1])).any():
+            graph = coo_matrix((weights, (rows, cols)), shape=(n, n)).tocsr()
+        else:
+            indptr = np.zeros(n + 1, dtype=np.int32)
+            np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
+            graph = csr_matrix((weights, cols.astype(np.int32), indptr), shape=(n, n))
         return dijkstra(graph, directed=False, indices=self.SOURCE, return_predecessors=True)
 
 
