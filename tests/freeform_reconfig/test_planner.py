@@ -245,3 +245,55 @@ def test_shield_holds_a_roll_that_would_collide():
         commands[mover] = (*velocity, 1.0)
         policy._shield(commands, {mover: pivot})
         assert (commands[mover, 2] < 0) == held
+
+
+def _enclosed_reference(obstacles, points):
+    """``enclosed`` the plain way: every disc painted cell by cell of its stencil (indices
+    clipped to the raster), and each point's look-up window read out cell by cell."""
+    from scipy.ndimage import label
+
+    from freeform_reconfig.planner import POCKET_CELL, POCKET_LOOKUPS, POCKET_RADIUS, _stencil
+
+    low = np.minimum(obstacles.min(axis=0), points.min(axis=0)) - 2.0
+    high = np.maximum(obstacles.max(axis=0), points.max(axis=0)) + 2.0
+    shape = tuple(np.ceil((high - low) / POCKET_CELL).astype(int) + 1)
+    blocked = np.zeros(shape, dtype=bool)
+    di, dj = _stencil(POCKET_RADIUS)
+    for i, j in np.rint((obstacles - low) / POCKET_CELL).astype(int):
+        blocked[np.clip(i + di, 0, shape[0] - 1), np.clip(j + dj, 0, shape[1] - 1)] = True
+    labels, _ = label(~blocked)
+    border = set(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]).tolist())
+    border.discard(0)
+    inside = []
+    for i, j in np.rint((points - low) / POCKET_CELL).astype(int):
+        for lookup in POCKET_LOOKUPS:
+            reach = int(np.ceil(lookup / POCKET_CELL))
+            rows = np.clip(np.arange(i - reach, i + reach + 1), 0, shape[0] - 1)
+            cols = np.clip(np.arange(j - reach, j + reach + 1), 0, shape[1] - 1)
+            window = set(labels[np.ix_(rows, cols)].ravel().tolist()) - {0}
+            if window:
+                inside.append(not window & border)
+                break
+        else:
+            inside.append(True)
+    return np.array(inside)
+
+
+def test_enclosed_matches_a_plain_raster():
+    from freeform_reconfig.planner import enclosed
+
+    rng = np.random.default_rng(3)
+    cases = []
+    for radius in (1.6, 2.4, 3.3):  # rings, with points inside, on and outside them
+        angles = np.linspace(0, 2 * np.pi, int(2 * np.pi * radius) + 1)[:-1]
+        ring = radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
+        cases.append((ring, np.vstack([ring, [[0.0, 0.0], [radius + 2, 0.0], [0.3, 0.2]]])))
+    for _ in range(40):  # random clutter, points among and round the obstacles
+        obstacles = rng.uniform(0, rng.uniform(2, 10), size=(rng.integers(1, 40), 2))
+        points = np.vstack([obstacles[:5], rng.uniform(-1, 11, size=(10, 2))])
+        cases.append((obstacles, points))
+    for obstacles, points in cases:
+        np.testing.assert_array_equal(
+            enclosed(obstacles, points), _enclosed_reference(obstacles, points)
+        )
+    assert enclosed(*cases[0])[-3] and not enclosed(*cases[0])[-2]  # the ring's middle, outside
