@@ -317,9 +317,8 @@ def enclosed(obstacles: np.ndarray, points: np.ndarray) -> np.ndarray:
     if (cells >= reach).all() and (cells + reach < np.array(shape)).all():
         # each disc as a slice of the raster (the box leaves room round every obstacle, so
         # no stencil cell falls off the raster): the same cells, at a fraction of the cost
-        disc = _disc(POCKET_RADIUS)
         for i, j in cells.tolist():
-            blocked[i - reach : i + reach + 1, j - reach : j + reach + 1] |= disc
+            blocked[i - reach : i + reach + 1, j - reach : j + reach + 1] |= _POCKET_DISC
     else:  # every disc painted at once, as a stencil of cell offsets round its nearest cell
         di, dj = _stencil(POCKET_RADIUS)
         rows = np.clip(cells[:, :1] + di[None], 0, shape[0] - 1)
@@ -328,13 +327,9 @@ def enclosed(obstacles: np.ndarray, points: np.ndarray) -> np.ndarray:
     labels, _ = ndimage_label(~blocked)
     border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     border = border[border > 0]
-    # per cell: free, and free in a part that reaches the border, counted in one raster (the
-    # second in the high bits: a window holds far fewer than 2 ** 20 cells); its running sums
-    # answer "any such cell in a window" for every point at once (a window cut at the
-    # raster's edge holds the same cells as the clipped indices of a stencil)
-    reaches_border = np.zeros(labels.max() + 1, dtype=np.int64)
-    reaches_border[border] = _BORDER_COUNT
-    sums = _summed_area((labels > 0) + reaches_border[labels])
+    # per label: its part reaches the border (a table look-up per cell, not a search)
+    reaches_border = np.zeros(labels.max() + 1, dtype=bool)
+    reaches_border[border] = True
     inside = np.ones(len(points), dtype=bool)
     pending = np.arange(len(points))
     cells = np.rint((points - low) / POCKET_CELL).astype(int)
@@ -344,37 +339,14 @@ def enclosed(obstacles: np.ndarray, points: np.ndarray) -> np.ndarray:
         if not len(pending):
             break
         reach = int(np.ceil(lookup / POCKET_CELL))
-        first = np.clip(cells[pending] - reach, 0, np.array(shape) - 1)
-        last = np.clip(cells[pending] + reach, 0, np.array(shape) - 1) + 1
-        counts = _window_counts(sums, first, last)
-        found = counts % _BORDER_COUNT > 0
-        inside[pending[found]] = counts[found] < _BORDER_COUNT
+        span = np.arange(-reach, reach + 1)
+        rows = np.clip(cells[pending, :1, None] + span[None, :, None], 0, shape[0] - 1)
+        cols = np.clip(cells[pending, 1:, None] + span[None, None, :], 0, shape[1] - 1)
+        window = labels[rows, cols].reshape(len(pending), -1)
+        found = (window > 0).any(axis=1)
+        inside[pending[found]] = ~reaches_border[window[found]].any(axis=1)
         pending = pending[~found]
     return inside
-
-
-# ``enclosed`` counts the free cells of a window and, in the bits from this one up, those of
-# a part that reaches the border (a window of the largest look-up holds 57 x 57 cells)
-_BORDER_COUNT = 2**20
-
-
-def _summed_area(counts: np.ndarray) -> np.ndarray:
-    """Running sums of a raster, padded with a zero row and column: the sum over any window
-    is four look-ups (``_window_counts``)."""
-    sums = np.zeros((counts.shape[0] + 1, counts.shape[1] + 1), dtype=np.int64)
-    np.cumsum(np.cumsum(counts, axis=0), axis=1, out=sums[1:, 1:])
-    return sums
-
-
-def _window_counts(sums: np.ndarray, first: np.ndarray, last: np.ndarray) -> np.ndarray:
-    """Per row of (first, last) corners, (P, 2) each, last exclusive: the count of cells set
-    in that window."""
-    return (
-        sums[last[:, 0], last[:, 1]]
-        - sums[first[:, 0], last[:, 1]]
-        - sums[last[:, 0], first[:, 1]]
-        + sums[first[:, 0], first[:, 1]]
-    )
 
 
 def _disc(radius: float) -> np.ndarray:
@@ -392,6 +364,10 @@ def _stencil(radius: float) -> tuple[np.ndarray, np.ndarray]:
     di, dj = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1), indexing="ij")
     inside = (di * di + dj * dj) * POCKET_CELL**2 < radius**2
     return di[inside], dj[inside]
+
+
+# the raster cells of one obstacle in ``enclosed`` (the same for every obstacle)
+_POCKET_DISC = _disc(POCKET_RADIUS)
 
 
 def is_open(slot: np.ndarray, occupied: np.ndarray) -> bool:
