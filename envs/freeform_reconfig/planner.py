@@ -103,7 +103,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .configuration import BOND_DISTANCE, MIN_CENTRE_DISTANCE
 from .env import reassign_free_slots
-from .surface import HOP_DISTANCE, shortest_crawls
+from .surface import HOP_DISTANCE, reaches_none, shortest_crawls
 from .world import MAX_STEP_DISTANCE, MIN_ROLLING_SPEED, PENETRATION_DISTANCE, SUBSTEPS, World
 
 GO, HOLD = 1.0, -1.0
@@ -426,6 +426,8 @@ class PlannerPolicy:
         self._cache: list[_Move] = []
         self._sim: World | None = None  # the shield's copy of the world
         self._circles: dict = {}  # free arcs of circles, shared by all searches
+        # per mover and still structure, what its searches of this decision reached
+        self._reaches: dict = {}
         # since the last search only movers started (none arrived, none gave up): the crawls
         # found then that pivot on none of them are still valid and are scheduled again
         self._only_starts = False
@@ -518,6 +520,7 @@ class PlannerPolicy:
             return
         env = self.env
         positions = env.world.positions
+        self._reaches = {}  # (a decision's searches share their structure; bounds memory)
         still = ~self.active
         free, free_positions = self._free_slots()
         if not len(free):
@@ -958,10 +961,29 @@ class PlannerPolicy:
             if other != module and other not in self._blocked:
                 extra.append(slot)
         clearances = [HOP_DISTANCE] * len(extra)
+        base = np.array(extra).reshape(-1, 2)
         extra += [free_positions[k] for k in zone_slots]
         clearances += [SETTLE_ZONE] * (len(extra) - len(clearances))
         picks = np.zeros(len(pivot_ids), dtype=bool)
         picks[:still_count] = self._pivots_the_world_picks(module, pivot_ids[:still_count])
+        # a search of this mover over the same pivots and the same other obstacles, with
+        # fewer settling zones, that did not reach these goals: this one cannot either
+        # (``surface.Reach``), and is not made
+        graph_key = (
+            module,
+            positions[module].tobytes(),
+            pivot_positions.tobytes(),
+            pivot_ids.tobytes(),
+            picks.tobytes(),
+            base.tobytes(),
+        )
+        zones = {free_positions[k].tobytes() for k in zone_slots}
+        for looser_zones, reach in self._reaches.get(graph_key, []):
+            if looser_zones <= zones and reaches_none(
+                reach, pivot_positions, goal_positions, GOAL_REACH
+            ):
+                return None
+        reaches = []
         forbidden = []
         for _ in range(PIVOT_RETRIES):
             crawls = shortest_crawls(
@@ -975,7 +997,11 @@ class PlannerPolicy:
                 start_pivots=picks,
                 forbidden=forbidden,
                 cache=self._circles,
+                reach_out=reaches,
             )
+            for reach in reaches:
+                self._reaches.setdefault(graph_key, []).append((frozenset(zones), reach))
+            reaches.clear()
             retry = False
             for crawl in sorted(crawls.values(), key=lambda c: c.length):
                 move = self._schedule(module, crawl, goals, free, free_positions, future)

@@ -178,6 +178,7 @@ def shortest_crawls(
     start_pivots=None,
     forbidden=(),
     cache=None,
+    reach_out=None,
 ):
     """Shortest crawls of a mover at ``start`` to each goal it can reach.
 
@@ -196,6 +197,9 @@ def shortest_crawls(
             that point (where the world would take another pivot, see the planner).
         cache: optional dict kept across calls: a circle's free arcs depend only on its
             centre, radius and the disks near it, which most searches share.
+        reach_out: optional list: a search that runs Dijkstra (with nothing ``forbidden``)
+            appends the :class:`Reach` of its graph, to answer later searches of the same
+            mover over as many obstacles or more without a search (:func:`reaches_none`).
 
     Returns ``{goal index: Crawl}``.
     """
@@ -220,6 +224,8 @@ def shortest_crawls(
     goal_nodes = graph.add_goals(located)
     graph.add_arcs(graph.forbidden_nodes(forbidden, pivot_ids))
     distances, predecessors = graph.search()
+    if reach_out is not None and not forbidden:
+        reach_out.append(Reach.of(graph, distances))
     best: dict[int, tuple[float, int]] = {}
     for node, g in goal_nodes.items():
         if np.isfinite(distances[node]) and (g not in best or distances[node] < best[g][0]):
@@ -230,6 +236,47 @@ def shortest_crawls(
         g: _crawl(node, g, length, predecessors, nodes, graph.circles, pivot_ids)
         for g, (length, node) in best.items()
     }
+
+
+@dataclass
+class Reach:
+    """The free arcs a mover's crawl reaches from its start, in one search's graph.
+
+    Goals only add points on arcs (no hop), so whether a goal is reached depends only on
+    the arc it lies on: every point of an arc that holds a reached point is reached. And a
+    graph over more obstacles (the same pivots and start, more disks to keep off) reaches
+    no more: its free arcs lie within these, and its hops are hops here. So a goal this
+    graph does not reach, no search of the same mover over as many obstacles or more
+    reaches either (:func:`reaches_none`).
+    """
+
+    graph: _CrawlGraph
+    reached: np.ndarray  # (circle, arc) bool: some node of that free arc is reached
+
+    @classmethod
+    def of(cls, graph: _CrawlGraph, distances: np.ndarray) -> Reach:
+        circles, arcs, _ = graph.node_table()
+        on = (circles >= 0) & np.isfinite(distances)
+        reached = np.zeros(graph._interval_table()[0].shape, dtype=bool)
+        reached[circles[on], arcs[on]] = True
+        return cls(graph, reached)
+
+
+def reaches_none(reach: Reach, pivots, goals, goal_reach) -> bool:
+    """No goal lies on a free arc that ``reach`` reaches, where :func:`shortest_crawls`
+    would place it (on the circle of a pivot within ``goal_reach`` of it): so a search of
+    that mover over the same pivots and as many obstacles or more finds no crawl."""
+    pivots = np.asarray(pivots, dtype=float).reshape(-1, 2)
+    goals = np.asarray(goals, dtype=float).reshape(-1, 2)
+    if len(pivots) == 0 or len(goals) == 0:
+        return True
+    goal_offsets = goals[None] - pivots[:, None]
+    to_goals = np.hypot(goal_offsets[..., 0], goal_offsets[..., 1])
+    near_goals = ((to_goals <= goal_reach) & (to_goals > 0.5)).any(axis=1)
+    if not near_goals.any():
+        return True
+    circle_of, _, found, arc, _ = reach.graph.locate_goals(goals, goal_reach, near_goals)
+    return not reach.reached[circle_of[found], arc[found]].any()
 
 
 class _CrawlGraph:
