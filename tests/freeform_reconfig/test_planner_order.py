@@ -151,3 +151,57 @@ def test_a_step_called_clear_has_no_collision_and_no_break_in_the_world():
         if not env.agents:
             env.reset(seed=5)
     assert answers[True] > 10 and answers[False] > 10
+
+
+def test_a_graph_with_fewer_zones_that_reaches_no_goal_means_no_crawl_with_more():
+    """``surface.Reach``: the search a mover skips (a search of the same decision over fewer
+    settling zones reached none of its goals) would have found no crawl; and over the same
+    zones its answer is the search's own."""
+    from freeform_reconfig.planner import SETTLE_ZONE
+    from freeform_reconfig.surface import reaches_none
+
+    rng = np.random.default_rng(5)
+    skipped = kept = 0
+    for seed in range(6):
+        env = freeform_reconfig.parallel_env(num_modules=12, pair="random")
+        env.reset(seed=seed)
+        positions = env.world.positions
+        for mover in range(0, 12, 2):
+            pivots = np.delete(positions, mover, axis=0)
+            ids = np.delete(np.arange(12), mover)
+            # settling zones: points of the surface round the structure, a few more each time
+            ring = positions[rng.integers(12, size=8)] + rng.normal(0, 0.7, (8, 2))
+            loose, tight = ring[:3], ring
+            reaches = []
+            shortest_crawls(
+                positions[mover],
+                pivots,
+                ids,
+                loose,
+                np.full(len(loose), SETTLE_ZONE),
+                env._target_slots,
+                GOAL_REACH,
+                reach_out=reaches,
+            )
+            if not reaches:
+                continue  # (no goal placed on any free arc: no graph was made)
+            for _ in range(4):
+                goals = positions[rng.integers(12, size=3)] + rng.normal(0, 0.9, (3, 2))
+                for zones in (loose, tight):
+                    crawls = shortest_crawls(
+                        positions[mover],
+                        pivots,
+                        ids,
+                        zones,
+                        np.full(len(zones), SETTLE_ZONE),
+                        goals,
+                        GOAL_REACH,
+                    )
+                    none = reaches_none(reaches[0], pivots, goals, GOAL_REACH)
+                    if none:
+                        assert not crawls
+                        skipped += 1
+                    elif zones is loose:
+                        assert crawls  # over the same obstacles: the same answer
+                        kept += 1
+    assert skipped and kept  # both answers were checked
