@@ -11,7 +11,10 @@ circle of a pivot near it or not at all, so a search first looks for the goals o
 circles: when no goal lies on a free arc of any (a goal in a pocket, or under other modules),
 it answers at once, before any node or edge is made. Nodes and edges are made as arrays, all
 the arc ends (or all the points of the circles) at once, numbered in the order a loop over
-circles, arcs and ends would give them, so that Dijkstra breaks ties as it always has.
+circles, arcs and ends would give them, so that Dijkstra breaks ties as it always has. A
+search can also hand back what it reached (:class:`Reach`): a later search of the same mover
+over as many obstacles or more, whose goals lie on none of those arcs, finds nothing, and the
+planner does not make it.
 
 Each obstacle o keeps a clearance ``D_o = min(HOP_DISTANCE, |x_start - o|)`` (less a hair):
 the mover never comes closer to o than it is now or than the contact distance, so a module

@@ -6,6 +6,8 @@
 * The crawl search's shortcut (a search whose goals lie on no free arc is answered from the
   circles near the goals alone) gives the answers of the whole graph.
 * The shield's copy of the world, re-posed body by body, stands where the env's world does.
+* A search skipped because one over fewer settling zones reached none of its goals
+  (``surface.Reach``) would have found no crawl.
 """
 
 import importlib.util
