@@ -16,10 +16,11 @@ the modules already in place, in an order that encloses no free slot):
   it touches the next module at the contact distance, then takes that module as its pivot
   (see :mod:`freeform_reconfig.surface`). Its shortest crawl to a slot is a Dijkstra search
   over the free arcs of the still modules' circles (not made when a search of the same
-  decision, over the same pivots and fewer settling zones, reached none of its goals). Each env step rolls it at most
-  ``MAX_STEP_DISTANCE`` along its arc; it asks for the velocity along the tangent of its
-  pivot, so the world's pivot choice (the still bonded neighbour whose tangent best matches)
-  is that pivot; the planner checks this with the world's own ``choose_pivots`` before acting.
+  decision, over the same pivots and fewer settling zones, reached none of its goals). Each
+  env step rolls it at most ``MAX_STEP_DISTANCE`` along its arc; it asks for the velocity
+  along the tangent of its pivot, so the world's pivot choice (the still bonded neighbour
+  whose tangent best matches) is that pivot; the planner checks this with the world's own
+  ``choose_pivots`` before acting.
 * **Connectivity.** The modules that hold still (all but the movers) always form a connected
   structure, and every mover rolls around one of them: a module starts moving only if it is
   no articulation point of the still modules' bond graph, and no still module that a mover
