@@ -15,10 +15,12 @@ the modules already in place, in an order that encloses no free slot):
 * **Motion.** A mover crawls over the structure: it rolls around a still, bonded pivot until
   it touches the next module at the contact distance, then takes that module as its pivot
   (see :mod:`freeform_reconfig.surface`). Its shortest crawl to a slot is a Dijkstra search
-  over the free arcs of the still modules' circles. Each env step rolls it at most
-  ``MAX_STEP_DISTANCE`` along its arc; it asks for the velocity along the tangent of its
-  pivot, so the world's pivot choice (the still bonded neighbour whose tangent best matches)
-  is that pivot; the planner checks this with the world's own ``choose_pivots`` before acting.
+  over the free arcs of the still modules' circles (not made when a search of the same
+  decision, over the same pivots and fewer settling zones, reached none of its goals). Each
+  env step rolls it at most ``MAX_STEP_DISTANCE`` along its arc; it asks for the velocity
+  along the tangent of its pivot, so the world's pivot choice (the still bonded neighbour
+  whose tangent best matches) is that pivot; the planner checks this with the world's own
+  ``choose_pivots`` before acting.
 * **Connectivity.** The modules that hold still (all but the movers) always form a connected
   structure, and every mover rolls around one of them: a module starts moving only if it is
   no articulation point of the still modules' bond graph, and no still module that a mover
@@ -103,7 +105,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .configuration import BOND_DISTANCE, MIN_CENTRE_DISTANCE
 from .env import reassign_free_slots
-from .surface import HOP_DISTANCE, shortest_crawls
+from .surface import HOP_DISTANCE, reaches_none, shortest_crawls
 from .world import MAX_STEP_DISTANCE, MIN_ROLLING_SPEED, PENETRATION_DISTANCE, SUBSTEPS, World
 
 GO, HOLD = 1.0, -1.0
@@ -312,15 +314,24 @@ def enclosed(obstacles: np.ndarray, points: np.ndarray) -> np.ndarray:
     high = np.maximum(obstacles.max(axis=0), points.max(axis=0)) + 2.0
     shape = tuple(np.ceil((high - low) / POCKET_CELL).astype(int) + 1)
     blocked = np.zeros(shape, dtype=bool)
-    # every disc painted at once, as a stencil of cell offsets round its nearest cell
-    di, dj = _stencil(POCKET_RADIUS)
     cells = np.rint((np.asarray(obstacles, dtype=float) - low) / POCKET_CELL).astype(int)
-    rows = np.clip(cells[:, :1] + di[None], 0, shape[0] - 1)
-    cols = np.clip(cells[:, 1:] + dj[None], 0, shape[1] - 1)
-    blocked[rows.ravel(), cols.ravel()] = True
+    reach = int(np.ceil(POCKET_RADIUS / POCKET_CELL))
+    if (cells >= reach).all() and (cells + reach < np.array(shape)).all():
+        # each disc as a slice of the raster (the box leaves room round every obstacle, so
+        # no stencil cell falls off the raster): the same cells, at a fraction of the cost
+        for i, j in cells.tolist():
+            blocked[i - reach : i + reach + 1, j - reach : j + reach + 1] |= _POCKET_DISC
+    else:  # every disc painted at once, as a stencil of cell offsets round its nearest cell
+        di, dj = _stencil(POCKET_RADIUS)
+        rows = np.clip(cells[:, :1] + di[None], 0, shape[0] - 1)
+        cols = np.clip(cells[:, 1:] + dj[None], 0, shape[1] - 1)
+        blocked[rows.ravel(), cols.ravel()] = True
     labels, _ = ndimage_label(~blocked)
     border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     border = border[border > 0]
+    # per label: its part reaches the border (a table look-up per cell, not a search)
+    reaches_border = np.zeros(labels.max() + 1, dtype=bool)
+    reaches_border[border] = True
     inside = np.ones(len(points), dtype=bool)
     pending = np.arange(len(points))
     cells = np.rint((points - low) / POCKET_CELL).astype(int)
@@ -335,9 +346,18 @@ def enclosed(obstacles: np.ndarray, points: np.ndarray) -> np.ndarray:
         cols = np.clip(cells[pending, 1:, None] + span[None, None, :], 0, shape[1] - 1)
         window = labels[rows, cols].reshape(len(pending), -1)
         found = (window > 0).any(axis=1)
-        inside[pending[found]] = ~np.isin(window[found], border).any(axis=1)
+        inside[pending[found]] = ~reaches_border[window[found]].any(axis=1)
         pending = pending[~found]
     return inside
+
+
+def _disc(radius: float) -> np.ndarray:
+    """The cells of ``_stencil(radius)`` as a square boolean mask centred on its middle cell."""
+    reach = int(np.ceil(radius / POCKET_CELL))
+    di, dj = _stencil(radius)
+    disc = np.zeros((2 * reach + 1, 2 * reach + 1), dtype=bool)
+    disc[di + reach, dj + reach] = True
+    return disc
 
 
 def _stencil(radius: float) -> tuple[np.ndarray, np.ndarray]:
@@ -346,6 +366,10 @@ def _stencil(radius: float) -> tuple[np.ndarray, np.ndarray]:
     di, dj = np.meshgrid(np.arange(-reach, reach + 1), np.arange(-reach, reach + 1), indexing="ij")
     inside = (di * di + dj * dj) * POCKET_CELL**2 < radius**2
     return di[inside], dj[inside]
+
+
+# the raster cells of one obstacle in ``enclosed`` (the same for every obstacle)
+_POCKET_DISC = _disc(POCKET_RADIUS)
 
 
 def is_open(slot: np.ndarray, occupied: np.ndarray) -> bool:
@@ -404,6 +428,8 @@ class PlannerPolicy:
         self._cache: list[_Move] = []
         self._sim: World | None = None  # the shield's copy of the world
         self._circles: dict = {}  # free arcs of circles, shared by all searches
+        # per mover and still structure, what its searches of this decision reached
+        self._reaches: dict = {}
         # since the last search only movers started (none arrived, none gave up): the crawls
         # found then that pivot on none of them are still valid and are scheduled again
         self._only_starts = False
@@ -496,6 +522,7 @@ class PlannerPolicy:
             return
         env = self.env
         positions = env.world.positions
+        self._reaches = {}  # (a decision's searches share their structure; bounds memory)
         still = ~self.active
         free, free_positions = self._free_slots()
         if not len(free):
@@ -936,10 +963,29 @@ class PlannerPolicy:
             if other != module and other not in self._blocked:
                 extra.append(slot)
         clearances = [HOP_DISTANCE] * len(extra)
+        base = np.array(extra).reshape(-1, 2)
         extra += [free_positions[k] for k in zone_slots]
         clearances += [SETTLE_ZONE] * (len(extra) - len(clearances))
         picks = np.zeros(len(pivot_ids), dtype=bool)
         picks[:still_count] = self._pivots_the_world_picks(module, pivot_ids[:still_count])
+        # a search of this mover over the same pivots and the same other obstacles, with
+        # fewer settling zones, that did not reach these goals: this one cannot either
+        # (``surface.Reach``), and is not made
+        graph_key = (
+            module,
+            positions[module].tobytes(),
+            pivot_positions.tobytes(),
+            pivot_ids.tobytes(),
+            picks.tobytes(),
+            base.tobytes(),
+        )
+        zones = {free_positions[k].tobytes() for k in zone_slots}
+        for looser_zones, reach in self._reaches.get(graph_key, []):
+            if looser_zones <= zones and reaches_none(
+                reach, pivot_positions, goal_positions, GOAL_REACH
+            ):
+                return None
+        reaches = []
         forbidden = []
         for _ in range(PIVOT_RETRIES):
             crawls = shortest_crawls(
@@ -953,7 +999,11 @@ class PlannerPolicy:
                 start_pivots=picks,
                 forbidden=forbidden,
                 cache=self._circles,
+                reach_out=reaches,
             )
+            for reach in reaches:
+                self._reaches.setdefault(graph_key, []).append((frozenset(zones), reach))
+            reaches.clear()
             retry = False
             for crawl in sorted(crawls.values(), key=lambda c: c.length):
                 move = self._schedule(module, crawl, goals, free, free_positions, future)

@@ -11,7 +11,10 @@ circle of a pivot near it or not at all, so a search first looks for the goals o
 circles: when no goal lies on a free arc of any (a goal in a pocket, or under other modules),
 it answers at once, before any node or edge is made. Nodes and edges are made as arrays, all
 the arc ends (or all the points of the circles) at once, numbered in the order a loop over
-circles, arcs and ends would give them, so that Dijkstra breaks ties as it always has.
+circles, arcs and ends would give them, so that Dijkstra breaks ties as it always has. A
+search can also hand back what it reached (:class:`Reach`): a later search of the same mover
+over as many obstacles or more, whose goals lie on none of those arcs, finds nothing, and the
+planner does not make it.
 
 Each obstacle o keeps a clearance ``D_o = min(HOP_DISTANCE, |x_start - o|)`` (less a hair):
 the mover never comes closer to o than it is now or than the contact distance, so a module
@@ -26,7 +29,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from .configuration import BOND_DISTANCE
@@ -117,12 +120,22 @@ def _intervals(cache, centre, radius, blockers, clearances, ids):
     if cache is None:
         return free_intervals(centre, radius, blockers, clearances, ids)
     key = (centre.tobytes(), float(radius), blockers.tobytes(), clearances.tobytes())
+    return _remap(_local_intervals(cache, key, centre, radius, blockers, clearances), ids)
+
+
+def _local_intervals(cache, key, centre, radius, blockers, clearances):
+    """The free arcs of a circle, their ends naming blockers by position in ``blockers``."""
     local = cache.get(key)
     if local is None:
         local = free_intervals(centre, radius, blockers, clearances, np.arange(len(blockers)))
         if len(cache) > CACHE_LIMIT:
             cache.clear()
         cache[key] = local
+    return local
+
+
+def _remap(local, ids):
+    """Free arcs with their end blockers renamed by ``ids`` (a list or an array)."""
     return [
         (a, b, int(ids[i]) if i >= 0 else -1, int(ids[j]) if j >= 0 else -1) for a, b, i, j in local
     ]
@@ -168,6 +181,7 @@ def shortest_crawls(
     start_pivots=None,
     forbidden=(),
     cache=None,
+    reach_out=None,
 ):
     """Shortest crawls of a mover at ``start`` to each goal it can reach.
 
@@ -186,6 +200,9 @@ def shortest_crawls(
             that point (where the world would take another pivot, see the planner).
         cache: optional dict kept across calls: a circle's free arcs depend only on its
             centre, radius and the disks near it, which most searches share.
+        reach_out: optional list: a search that runs Dijkstra (with nothing ``forbidden``)
+            appends the :class:`Reach` of its graph, to answer later searches of the same
+            mover over as many obstacles or more without a search (:func:`reaches_none`).
 
     Returns ``{goal index: Crawl}``.
     """
@@ -210,6 +227,8 @@ def shortest_crawls(
     goal_nodes = graph.add_goals(located)
     graph.add_arcs(graph.forbidden_nodes(forbidden, pivot_ids))
     distances, predecessors = graph.search()
+    if reach_out is not None and not forbidden:
+        reach_out.append(Reach.of(graph, distances))
     best: dict[int, tuple[float, int]] = {}
     for node, g in goal_nodes.items():
         if np.isfinite(distances[node]) and (g not in best or distances[node] < best[g][0]):
@@ -220,6 +239,47 @@ def shortest_crawls(
         g: _crawl(node, g, length, predecessors, nodes, graph.circles, pivot_ids)
         for g, (length, node) in best.items()
     }
+
+
+@dataclass
+class Reach:
+    """The free arcs a mover's crawl reaches from its start, in one search's graph.
+
+    Goals only add points on arcs (no hop), so whether a goal is reached depends only on
+    the arc it lies on: every point of an arc that holds a reached point is reached. And a
+    graph over more obstacles (the same pivots and start, more disks to keep off) reaches
+    no more: its free arcs lie within these, and its hops are hops here. So a goal this
+    graph does not reach, no search of the same mover over as many obstacles or more
+    reaches either (:func:`reaches_none`).
+    """
+
+    graph: _CrawlGraph
+    reached: np.ndarray  # (circle, arc) bool: some node of that free arc is reached
+
+    @classmethod
+    def of(cls, graph: _CrawlGraph, distances: np.ndarray) -> Reach:
+        circles, arcs, _ = graph.node_table()
+        on = (circles >= 0) & np.isfinite(distances)
+        reached = np.zeros(graph._interval_table()[0].shape, dtype=bool)
+        reached[circles[on], arcs[on]] = True
+        return cls(graph, reached)
+
+
+def reaches_none(reach: Reach, pivots, goals, goal_reach) -> bool:
+    """No goal lies on a free arc that ``reach`` reaches, where :func:`shortest_crawls`
+    would place it (on the circle of a pivot within ``goal_reach`` of it): so a search of
+    that mover over the same pivots and as many obstacles or more finds no crawl."""
+    pivots = np.asarray(pivots, dtype=float).reshape(-1, 2)
+    goals = np.asarray(goals, dtype=float).reshape(-1, 2)
+    if len(pivots) == 0 or len(goals) == 0:
+        return True
+    goal_offsets = goals[None] - pivots[:, None]
+    to_goals = np.hypot(goal_offsets[..., 0], goal_offsets[..., 1])
+    near_goals = ((to_goals <= goal_reach) & (to_goals > 0.5)).any(axis=1)
+    if not near_goals.any():
+        return True
+    circle_of, _, found, arc, _ = reach.graph.locate_goals(goals, goal_reach, near_goals)
+    return not reach.reached[circle_of[found], arc[found]].any()
 
 
 class _CrawlGraph:
@@ -250,16 +310,35 @@ class _CrawlGraph:
         rows, near = np.nonzero(cuts)  # row-major: each circle's disks in index order
         bounds = np.searchsorted(rows, np.arange(k + 1))
         near_positions, near_clearances = blockers[near], clearances[near]
+        # the cache keys of the circles, cut from the bytes of all their disks at once (the
+        # same bytes as each circle's own disks: one conversion per search, not per circle)
+        position_bytes, clearance_bytes = near_positions.tobytes(), near_clearances.tobytes()
+        row, item = near_positions.itemsize * 2, near_clearances.itemsize
+        near_ids = near.tolist()
         for j in range(k):
-            span = slice(bounds[j], bounds[j + 1])
-            intervals = _intervals(
-                cache,
-                pivots[j],
-                clearances[j],
-                near_positions[span],
-                near_clearances[span],
-                near[span],
-            )
+            a, b = int(bounds[j]), int(bounds[j + 1])
+            if cache is None:
+                intervals = free_intervals(
+                    pivots[j], clearances[j], near_positions[a:b], near_clearances[a:b], near[a:b]
+                )
+            else:
+                key = (
+                    pivots[j].tobytes(),
+                    float(clearances[j]),
+                    position_bytes[a * row : b * row],
+                    clearance_bytes[a * item : b * item],
+                )
+                local = cache.get(key)
+                if local is None:
+                    local = _local_intervals(
+                        cache,
+                        key,
+                        pivots[j],
+                        clearances[j],
+                        near_positions[a:b],
+                        near_clearances[a:b],
+                    )
+                intervals = _remap(local, near_ids[a:b])
             if intervals:
                 self.regular[j] = len(self.circles)
                 self.circles.append(_Circle(j, pivots[j], clearances[j], intervals))
@@ -323,11 +402,15 @@ class _CrawlGraph:
         """Every circle's free arcs as padded arrays (circle, arc): starts, ends (NaN pad),
         and the blocker ids bounding them at each end (-2 pad)."""
         if self._table is None:
-            width = max(max((len(c.intervals) for c in self.circles), default=0), 1)
+            counts = np.array([len(c.intervals) for c in self.circles], dtype=int)
+            width = max(int(counts.max(initial=0)), 1)
             table = np.full((len(self.circles), width, 4), np.nan)
-            for c, circle in enumerate(self.circles):
-                if circle.intervals:
-                    table[c, : len(circle.intervals)] = circle.intervals
+            if counts.sum():
+                # all circles' arcs in one array, scattered to (circle, arc)
+                flat = np.array([arc for c in self.circles for arc in c.intervals], dtype=float)
+                circle_of = np.repeat(np.arange(len(self.circles)), counts)
+                arc_of = np.arange(len(flat)) - np.repeat(np.cumsum(counts) - counts, counts)
+                table[circle_of, arc_of] = flat
             ids = np.where(np.isnan(table[..., 2:]), -2, table[..., 2:]).astype(int)
             self._table = (table[..., 0], table[..., 1], ids[..., 0], ids[..., 1])
         return self._table
@@ -475,7 +558,18 @@ class _CrawlGraph:
         else:
             rows, cols, weights = np.zeros(0, int), np.zeros(0, int), np.zeros(0)
         # zero-length edges must survive the sparse matrix: a tiny positive weight
-        graph = coo_matrix((np.maximum(weights, 1e-12), (rows, cols)), shape=(n, n)).tocsr()
+        weights = np.maximum(weights, 1e-12)
+        # the CSR matrix made directly (rows, then columns, in order): the same arrays as
+        # coo_matrix(...).tocsr() gives, at a third of the cost; with a repeated edge (whose
+        # weights tocsr sums) the sparse conversion itself
+        order = np.lexsort((cols, rows))
+        rows, cols, weights = rows[order], cols[order], weights[order]
+        if len(rows) > 1 and ((rows[1:] == rows[:-1]) & (cols[1:] == cols[:-1])).any():
+            graph = coo_matrix((weights, (rows, cols)), shape=(n, n)).tocsr()
+        else:
+            indptr = np.zeros(n + 1, dtype=np.int32)
+            np.cumsum(np.bincount(rows, minlength=n), out=indptr[1:])
+            graph = csr_matrix((weights, cols.astype(np.int32), indptr), shape=(n, n))
         return dijkstra(graph, directed=False, indices=self.SOURCE, return_predecessors=True)
 
 
