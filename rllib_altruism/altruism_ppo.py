@@ -24,7 +24,7 @@ from ray.rllib.utils.annotations import override
 
 from rllib_altruism.connectors.neighbour_signals import robot_index
 from rllib_altruism.mixing import ALPHA_PERSONAL, ALPHA_SHARED, ALPHA_SHARINGS, MIX_ALTRUISM
-from rllib_altruism.neighbour_ppo import NeighbourPPO, NeighbourPPOConfig, shared_module
+from rllib_altruism.neighbour_ppo import NeighbourPPO, NeighbourPPOConfig
 from rllib_altruism.rl_module import MODEL_INITIAL_ALPHA
 
 # Half-way altruistic: each robot weighs its neighbours' progress half as much as its own.
@@ -232,21 +232,4 @@ class AltruismPPO(NeighbourPPO):
         self._set_alpha_everywhere(np.array(vector, dtype=np.float32))
 
     def _set_alpha_everywhere(self, vector: np.ndarray) -> None:
-        module_id = self.config.module_id
-        self.learner_group.foreach_learner(
-            lambda learner: learner.module[module_id].unwrapped().set_alpha(vector)
-        )
-        # Straight to the EnvRunners' RLModules: a weight sync would skip them, because they
-        # only accept weights newer (by update count) than the ones they hold.
-        for group in (self.env_runner_group, getattr(self, "eval_env_runner_group", None)):
-            if group is not None:
-                group.foreach_env_runner(
-                    lambda runner: _set_env_runner_alpha(runner, vector), local_env_runner=True
-                )
-
-
-def _set_env_runner_alpha(env_runner: Any, alpha: np.ndarray) -> None:
-    # A local EnvRunner beside remote ones may hold no RLModule at all.
-    module = shared_module(env_runner)
-    if module is not None:
-        module.set_alpha(alpha)
+        self.foreach_policy_module(lambda module: module.set_alpha(vector))

@@ -141,34 +141,10 @@ class NeighbourPPOMetricsCallback(RLlibCallback):
             MODEL_LOG_STD_SCHEDULE
         )
         if schedule is not None and NUM_WORLD_STEPS_SAMPLED_LIFETIME in result:
+            # NeighbourPPO.set_policy_log_std: on the Learners and every EnvRunner
             log_std = log_std_at(schedule, result[NUM_WORLD_STEPS_SAMPLED_LIFETIME])
-            set_policy_log_std(algorithm, log_std)
+            algorithm.set_policy_log_std(log_std)
             result[POLICY_LOG_STD] = log_std
-
-
-def set_policy_log_std(algorithm: Any, log_std: float) -> None:
-    """Sets the scheduled log-std (``model_config["log_std_schedule"]``) of the policy on
-    the Learners and on every EnvRunner, so that the next ``sample()`` draws with it and the
-    next update's ratios compare like with like. Straight to the EnvRunners' RLModules, as
-    AltruismPPO's alpha: a weight sync would skip them, since they only take weights newer
-    (by update count) than the ones they hold."""
-
-    def set_on(module: Any) -> None:
-        if module is None:  # a local EnvRunner beside remote ones may hold no RLModule
-            return
-        import torch
-
-        modules = module.values() if isinstance(module, MultiRLModule) else [module]
-        for sub_module in modules:
-            with torch.no_grad():
-                sub_module.unwrapped().pi.log_std.fill_(log_std)
-
-    algorithm.learner_group.foreach_learner(lambda learner: set_on(learner.module))
-    for group in (algorithm.env_runner_group, getattr(algorithm, "eval_env_runner_group", None)):
-        if group is not None:
-            group.foreach_env_runner(
-                lambda runner: set_on(getattr(runner, "module", None)), local_env_runner=True
-            )
 
 
 def global_return(episode: Any, prev_episode_chunks: Any = ()) -> float:

@@ -154,6 +154,12 @@ def shared_module(env_runner: Any) -> Any:
     return module.unwrapped()
 
 
+def _on_shared_module(env_runner: Any, func: Any) -> None:
+    module = shared_module(env_runner)
+    if module is not None:  # a local EnvRunner beside remote ones may hold no RLModule
+        func(module)
+
+
 def _map_to_default_module(agent_id: Any, episode: Any = None, **kwargs) -> str:
     return DEFAULT_MODULE_ID
 
@@ -582,6 +588,34 @@ class NeighbourPPO(PPO):
         # batching (`rllib_altruism.garbage_collection`).
         with fewer_collections():
             return super().training_step()
+
+    def foreach_policy_module(self, func) -> None:
+        """``func(module)`` on the shared policy's RLModule (unwrapped) on every Learner and
+        every EnvRunner (both groups), for state that PPO's update does not move (alpha, a
+        scheduled log-std). Straight to the EnvRunners' RLModules: a weight sync would skip
+        them, since they only take weights newer (by update count) than the ones they hold.
+        """
+        module_id = self.config.module_id
+        self.learner_group.foreach_learner(
+            lambda learner: func(learner.module[module_id].unwrapped())
+        )
+        for group in (self.env_runner_group, getattr(self, "eval_env_runner_group", None)):
+            if group is not None:
+                group.foreach_env_runner(
+                    lambda runner: _on_shared_module(runner, func), local_env_runner=True
+                )
+
+    def set_policy_log_std(self, log_std: float) -> None:
+        """Sets the policy's scheduled log-std (``model_config["log_std_schedule"]``)
+        everywhere, so that the next ``sample()`` draws with it and the next update's ratios
+        compare like with like."""
+        import torch
+
+        def fill(module) -> None:
+            with torch.no_grad():
+                module.pi.log_std.fill_(log_std)
+
+        self.foreach_policy_module(fill)
 
     @override(PPO)
     def restore_from_path(self, path, *args, component=None, **kwargs) -> None:

@@ -282,7 +282,7 @@ class FreeformReconfigVectorEnv(VectorEnv):
             axis=-1,
         )
 
-        self._update_assignment(outcome.moving.any(axis=-1))
+        self._update_assignment(rolled)
         if reference.termination == "distributed":
             finished = self._done.all(axis=-1)
             finished |= self._shapes_formed_off_slots(active & ~finished)
