@@ -118,16 +118,39 @@ def time_lower_bound(env) -> TimeBound:
     Reads the true state: positions, the done modules and the placed target slots
     (``env._target_slots`` and ``env._assignment``: the env exposes slots only per module).
     """
+    state = _open_state(env)
+    return lower_bound(
+        state.starts,
+        state.slots,
+        state.fixed,
+        slot_tolerance=env.slot_tolerance,
+        modules=state.modules,
+        slot_ids=state.slot_ids,
+    )
+
+
+@dataclass(frozen=True)
+class _OpenState:
+    """What is still to do in an env's episode: the modules not done (positions, ids), the
+    slots no done module holds (positions, ids), and the done modules' positions."""
+
+    starts: np.ndarray
+    modules: np.ndarray
+    slots: np.ndarray
+    slot_ids: np.ndarray
+    fixed: np.ndarray
+
+
+def _open_state(env) -> _OpenState:
     done = np.asarray(env.done_mask, dtype=bool)
     held = np.zeros(len(env._target_slots), dtype=bool)
     held[env._assignment[done]] = True
-    return lower_bound(
-        env.world.positions[~done],
-        env._target_slots[~held],
-        env.world.positions[done],
-        slot_tolerance=env.slot_tolerance,
+    return _OpenState(
+        starts=env.world.positions[~done],
         modules=np.flatnonzero(~done),
+        slots=env._target_slots[~held],
         slot_ids=np.flatnonzero(~held),
+        fixed=env.world.positions[done],
     )
 
 
@@ -289,16 +312,14 @@ class Infeasibility:
 def infeasibility(env) -> Infeasibility | None:
     """A proof that the current state of a reset ``parallel_env`` can no longer succeed, or
     None when there is none (which does not prove it feasible). See the module docstring."""
-    done = np.asarray(env.done_mask, dtype=bool)
-    held = np.zeros(len(env._target_slots), dtype=bool)
-    held[env._assignment[done]] = True
+    state = _open_state(env)
     return pocket_infeasibility(
-        env.world.positions[~done],
-        env._target_slots[~held],
-        env.world.positions[done],
+        state.starts,
+        state.slots,
+        state.fixed,
         reach=SHAPE_CHECK_TOLERANCES * env.slot_tolerance,
-        modules=np.flatnonzero(~done),
-        slot_ids=np.flatnonzero(~held),
+        modules=state.modules,
+        slot_ids=state.slot_ids,
     )
 
 
