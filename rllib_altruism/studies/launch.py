@@ -53,6 +53,17 @@ ADDRESS_CONNECT_TIMEOUT_S = 5.0
 # Tune's experiment state files (TuneController.CKPT_FILE_TMPL); the newest name is the one
 # a restore reads.
 TUNE_EXPERIMENT_STATE_GLOB = "experiment_state-*.json"
+# The other state a restore reads, each pickled, the newest of each kind: the search
+# algorithm's (BasicVariantGenerator, SearchGenerator, Searcher) and the callbacks'. Tune
+# pickles them atomically in its driver's staging folder but copies them into the experiment
+# folder in place, so a kill mid-copy truncates them there too, and a truncated search state
+# makes Tune's restore log the error and start the experiment over.
+TUNE_PICKLED_STATE_GLOBS = (
+    "basic-variant-state-*.json",
+    "search_gen_state-*.json",
+    "searcher-state-*.pkl",
+    "callback-states-*.pkl",
+)
 # Options that would change a run: Tuner.restore continues it with the ones it started with.
 RUN_CHANGING_OPTIONS = ("stop", "config", "num_samples", "population_size")
 
@@ -395,18 +406,35 @@ def not_resumable_fault(experiment: Experiment) -> str | None:
             f"{experiment.source}: {experiment.name}: nothing to resume at {path} (no Tune "
             "experiment state there); run without --resume, or give its --storage-path"
         )
-    # Tune writes its state file in place: a run killed mid-write leaves it truncated, and
-    # Tune's restore would then silently start the experiment over.
-    states = sorted(Path(path).glob(TUNE_EXPERIMENT_STATE_GLOB)) if os.path.isdir(path) else []
+    unreadable = unreadable_tune_state(Path(path)) if os.path.isdir(path) else None
+    if unreadable is not None:
+        return (
+            f"{experiment.source}: {experiment.name}: {unreadable} is unreadable (the run "
+            "was killed while Tune wrote it), so a resume would start the experiment over; "
+            f"its checkpoints stay under {path}; run without --resume to start over"
+        )
+    return None
+
+
+def unreadable_tune_state(experiment_folder: Path) -> Path | None:
+    """The first of the state files Tune's restore reads (the newest of each kind) that does
+    not read whole, or None. Tune writes them in place: a run killed mid-write leaves one
+    truncated, and Tune's restore would then silently start the experiment over."""
+    import ray.cloudpickle as cloudpickle
+
+    states = sorted(experiment_folder.glob(TUNE_EXPERIMENT_STATE_GLOB))
     if states:
         try:
             json.loads(states[-1].read_text())
         except (OSError, ValueError):
-            return (
-                f"{experiment.source}: {experiment.name}: {states[-1]} is unreadable (the run "
-                "was killed while Tune wrote it), so a resume would start the experiment over; "
-                f"its checkpoints stay under {path}; run without --resume to start over"
-            )
+            return states[-1]
+    for pattern in TUNE_PICKLED_STATE_GLOBS:
+        pickled = sorted(experiment_folder.glob(pattern))
+        if pickled:
+            try:
+                cloudpickle.loads(pickled[-1].read_bytes())
+            except Exception:  # noqa: BLE001 - any failure to unpickle is a failed restore
+                return pickled[-1]
     return None
 
 

@@ -19,6 +19,7 @@ from rllib_altruism import AltruismPPOConfig, CoPOConfig
 from rllib_altruism.callbacks import NUM_WORLD_STEPS_SAMPLED_LIFETIME
 from rllib_altruism.rl_module import ALPHA_BUFFER, LCF_BUFFER
 from rllib_altruism.studies.cli import main
+from rllib_altruism.studies.launch import TUNE_PICKLED_STATE_GLOBS, unreadable_tune_state
 from rllib_altruism.studies.faults import EXIT_OK, EXIT_USAGE
 
 # Many: a tiny iteration takes a fraction of a second, and the kill must land mid-run.
@@ -54,6 +55,23 @@ def recorded_after_iteration(state_text: str, iteration: int) -> str | None:
     return state_text if last_result.get("training_iteration", 0) >= iteration else None
 
 
+def whole_pickled_states(experiment_folder: Path) -> dict[Path, bytes] | None:
+    """The newest of each kind of Tune's pickled state files, by path, if all read whole."""
+    import ray.cloudpickle as cloudpickle
+
+    newest = {}
+    for pattern in TUNE_PICKLED_STATE_GLOBS:
+        files = sorted(experiment_folder.glob(pattern))
+        if files:
+            newest[files[-1]] = files[-1].read_bytes()
+    try:
+        for content in newest.values():
+            cloudpickle.loads(content)
+    except Exception:  # noqa: BLE001 - caught mid-write; the next poll reads it whole
+        return None
+    return newest
+
+
 def iterations(trial: Path) -> list[int]:
     lines = (trial / "result.json").read_text().splitlines()
     return [json.loads(line)["training_iteration"] for line in lines if line.strip()]
@@ -81,7 +99,8 @@ def test_resume_continues_a_killed_experiment_from_its_last_checkpoint(
         deadline = time.monotonic() + START_TIMEOUT_S
         second = None
         last_whole_state = None
-        while last_whole_state is None:
+        last_whole_pickles = None
+        while last_whole_state is None or last_whole_pickles is None:
             assert run.poll() is None, "the run ended before its second checkpoint"
             assert time.monotonic() < deadline, "no second checkpoint in time"
             time.sleep(0.2)
@@ -89,6 +108,7 @@ def test_resume_continues_a_killed_experiment_from_its_last_checkpoint(
             states = sorted(results.glob("tiny_resume/experiment_state-*.json"))
             if second is not None and second.is_dir() and states:
                 last_whole_state = recorded_after_iteration(states[-1].read_text(), 2)
+                last_whole_pickles = whole_pickled_states(results / "tiny_resume")
         os.kill(run.pid, signal.SIGKILL)
         run.wait(timeout=30)
     finally:
@@ -98,8 +118,8 @@ def test_resume_continues_a_killed_experiment_from_its_last_checkpoint(
         with_pgid = subprocess.run(["pgrep", "-g", str(run.pid)], capture_output=True, text=True)
         for pid in with_pgid.stdout.split():
             os.kill(int(pid), signal.SIGKILL)
-    # Tune writes its state file in place; a kill that lands mid-write truncates it (the
-    # case `test_resume_refuses_a_state_file_tune_left_truncated` covers). Here the kill is
+    # Tune writes its state files in place; a kill that lands mid-write truncates one (the
+    # cases `test_resume_refuses_a_state_file_tune_left_truncated` covers). Here the kill is
     # only the test's way to stop the run: such a kill counts as one a moment earlier, when
     # the state last read whole.
     state_file = max(results.glob("tiny_resume/experiment_state-*.json"))
@@ -107,6 +127,10 @@ def test_resume_continues_a_killed_experiment_from_its_last_checkpoint(
         json.loads(state_file.read_text())
     except ValueError:
         state_file.write_text(last_whole_state)
+    for pickled, content in last_whole_pickles.items():
+        if unreadable_tune_state(results / "tiny_resume") == pickled:
+            pickled.write_bytes(content)
+    assert unreadable_tune_state(results / "tiny_resume") is None
     trial = second.parent
     before = iterations(trial)
     assert before[-1] < NUM_ITERATIONS, "killed too late to test a resume"
@@ -136,24 +160,46 @@ def test_resume_with_nothing_to_resume_is_one_line_and_exit_2(tmp_path, capsys):
     assert f"tiny_resume: nothing to resume at {results / 'tiny_resume'}" in error
 
 
-def test_resume_refuses_a_state_file_tune_left_truncated(tmp_path, capsys):
-    # Tune writes experiment_state-*.json in place; killed mid-write, it is left empty, and
-    # Tune's restore would silently start the experiment over.
+@pytest.mark.parametrize(
+    "truncated",
+    ["experiment_state-2026-12-14_00-00-00.json", "basic-variant-state-2026-12-14_00-00-00.json"],
+)
+def test_resume_refuses_a_state_file_tune_left_truncated(tmp_path, capsys, truncated):
+    # Tune writes its state files in place; killed mid-write, one is left short, and Tune's
+    # restore would log the error and silently start the experiment over.
+    import ray.cloudpickle as cloudpickle
+
     experiment_file = tmp_path / "tiny.yaml"
     experiment_file.write_text(TINY_ALTRUISM_PPO)
     results = tmp_path / "results"
     saved = results / "tiny_resume"
     saved.mkdir(parents=True)
     (saved / "tuner.pkl").write_bytes(b"")  # what Tuner.can_restore looks for
-    (saved / "experiment_state-2026-12-14_00-00-00.json").write_text("")
+    (saved / "experiment_state-2026-12-14_00-00-00.json").write_text('{"trial_data": []}')
+    whole_search_state = cloudpickle.dumps({"_counter": 1})
+    (saved / "basic-variant-state-2026-12-14_00-00-00.json").write_bytes(whole_search_state)
+    (saved / truncated).write_bytes((saved / truncated).read_bytes()[:5])
     exit_code = main(
         ["train", "file", str(experiment_file), "--storage-path", str(results), "--resume"]
     )
     error = capsys.readouterr().err
     assert exit_code == EXIT_USAGE
     assert error.count("\n") == 1, error
-    assert "experiment_state-2026-12-14_00-00-00.json is unreadable" in error
+    assert f"{truncated} is unreadable" in error
     assert "a resume would start the experiment over" in error
+
+
+def test_only_the_newest_state_file_of_a_kind_must_read_whole(tmp_path):
+    # A restore reads the newest of each kind; an older session's truncated file is ignored.
+    import ray.cloudpickle as cloudpickle
+
+    (tmp_path / "experiment_state-2026-12-14_00-00-00.json").write_text("{")
+    (tmp_path / "experiment_state-2026-12-15_00-00-00.json").write_text("{}")
+    (tmp_path / "basic-variant-state-2026-12-14_00-00-00.json").write_bytes(b"\x80")
+    (tmp_path / "basic-variant-state-2026-12-15_00-00-00.json").write_bytes(cloudpickle.dumps(1))
+    assert unreadable_tune_state(tmp_path) is None
+    (tmp_path / "callback-states-2026-12-15_00-00-00.pkl").write_bytes(b"\x80")
+    assert unreadable_tune_state(tmp_path) == tmp_path / "callback-states-2026-12-15_00-00-00.pkl"
 
 
 # ---- what a restore brings back (Tune's path: Trainable.save, then Trainable.restore) ------
