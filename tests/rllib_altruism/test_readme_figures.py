@@ -64,8 +64,12 @@ RESULTS = ROOT / "benchmarks" / "results"
 
 
 def _prose(path: Path = ROOT / "README.md") -> str:
-    """The file's text with every run of whitespace one space (the prose wraps anywhere)."""
-    return " ".join(path.read_text().split())
+    """The file's text with every run of whitespace one space (the prose wraps anywhere); in
+    a YAML file, its comments' text, as one prose."""
+    text = path.read_text()
+    if path.suffix == ".yaml":
+        text = "\n".join(line.strip().removeprefix("#") for line in text.splitlines())
+    return " ".join(text.split())
 
 
 def _r(value: float, places: int, sign: bool = False) -> str:
@@ -109,7 +113,7 @@ def test_the_main_job_figures_are_its_committed_progress():
         f"stopped after {iterations} iterations ({steps} world steps; {seconds[0]} s",
         source,
     )
-    _has(readme, f"{seconds[1]} s at a load of", source)
+    _has(readme, f"{seconds[0]} s and {seconds[1]} s of training at a load of", source)
     _has(
         readme, f"at {congruence} mean congruence in their last iteration with {success} of", source
     )
@@ -121,11 +125,15 @@ def test_the_main_job_figures_are_its_committed_progress():
         f"{_r(float(last['env_runners/congruence']), 2)}",
         source,
     )
+    # The README's picture is the earlier settings' short run's policy.
+    with (RESULTS / "main_job" / "earlier_ppo_settings" / "run2_progress.csv").open() as file:
+        pictured = list(csv.DictReader(file))[-1]
     _has(
         readme,
-        f"its last training iteration completed {_pct(float(runs[0]['env_runners/success']))}",
-        source,
+        f"its last training iteration completed {_pct(float(pictured['env_runners/success']))}",
+        "benchmarks/results/main_job/earlier_ppo_settings/run2_progress.csv",
     )
+    _has(readme, f"{_k(float(pictured['num_world_steps_sampled_lifetime']))} world steps, gradient meta step", source)
     example = _prose(ROOT / "tuned_examples" / "altruism_ppo" / "zigzag_to_line.yaml")
     _has(
         example,
@@ -631,6 +639,14 @@ def test_the_ppo_search_figures_are_the_committed_search():
 
     config = yaml.safe_load((ROOT / "tuned_examples" / "comparison.yaml").read_text())["config"]
     assert {key: config[key] for key in best} == best
+    # and so does every tuned example (their Python twins build the same configs, as
+    # test_experiment checks)
+    examples = sorted((ROOT / "tuned_examples").glob("*/*.yaml"))
+    assert len(examples) == 6, examples
+    for example in examples:
+        for name, experiment in yaml.safe_load(example.read_text()).items():
+            config = experiment["config"]
+            assert {key: config.get(key) for key in best} == best, (example, name)
 
 
 def test_the_deterministic_rules_figures_are_the_committed_run():

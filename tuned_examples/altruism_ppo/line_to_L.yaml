@@ -5,8 +5,9 @@
 #   rllib-altruism train file tuned_examples/altruism_ppo/line_to_L.yaml
 #
 # Stops at a mean episode congruence of 0.9 (the issue's target) or after one hour of training.
-# Sized for a 2-CPU machine. The PPO settings are those of benchmarks/learning_curve.py, so the
-# curve it records is what this file reproduces.
+# Sized for a 2-CPU machine. The PPO settings are the IPPO search's best, as in every tuned
+# example (benchmarks/learning_curve.py recorded its curves with the earlier ones: lr 3e-4,
+# 6 epochs of minibatches of 2000, gamma 0.99, lambda 0.95).
 altruism_ppo_line_to_L:
   run: AltruismPPO
   env: FreeformReconfig-v1
@@ -21,11 +22,15 @@ altruism_ppo_line_to_L:
     num_env_runners: 1                # one CPU samples, the other learns
     num_envs_per_env_runner: 20       # worlds stepped together (vector env): one 200-step call
     train_batch_size_per_learner: 4000  # env steps per iteration (x 12 modules = rows)
-    minibatch_size: 2000
-    num_epochs: 6
-    lr: 0.0003
-    gamma: 0.99
-    lambda: 0.95
+    # PPO: the IPPO search's best (benchmarks/results/ppo_search/), as in every tuned example
+    minibatch_size: 1000
+    num_epochs: 10
+    lr: 0.00025383519597864846
+    entropy_coeff: 0.0
+    clip_param: 0.3
+    gamma: 0.98
+    lambda: 0.99
+    vf_loss_coeff: 0.5
     model_config: {fcnet_hiddens: [128, 128]}
     # AltruismPPO: each module starts half-way altruistic; one meta step per iteration moves
     # its alpha toward a higher global return, never beyond (-0.95, 0.95).

@@ -24,11 +24,15 @@ config = (
     .env_runners(num_env_runners=0, num_envs_per_env_runner=20)
     .training(
         train_batch_size_per_learner=4000,
-        minibatch_size=2000,
-        num_epochs=6,
-        lr=3e-4,
-        gamma=0.99,
-        lambda_=0.95,
+        # PPO: the IPPO search's best (benchmarks/results/ppo_search/)
+        minibatch_size=1000,
+        num_epochs=10,
+        lr=0.00025383519597864846,
+        entropy_coeff=0.0,
+        clip_param=0.3,
+        gamma=0.98,
+        lambda_=0.99,
+        vf_loss_coeff=0.5,
         initial_alpha=0.5,
         alpha_bounds=[-0.95, 0.95],
         neighbour_signal="mean_field",

@@ -25,11 +25,15 @@ altruism_ppo_line_to_L_meta:
     num_env_runners: 0                # each member samples in its own process: two at a time
     num_envs_per_env_runner: 20       # worlds stepped together (vector env)
     train_batch_size_per_learner: 4000  # env (world) steps per iteration
-    minibatch_size: 2000
-    num_epochs: 6
-    lr: 0.0003
-    gamma: 0.99
-    lambda: 0.95
+    # PPO: the IPPO search's best (benchmarks/results/ppo_search/), as in every tuned example
+    minibatch_size: 1000
+    num_epochs: 10
+    lr: 0.00025383519597864846
+    entropy_coeff: 0.0
+    clip_param: 0.3
+    gamma: 0.98
+    lambda: 0.99
+    vf_loss_coeff: 0.5
     model_config: {fcnet_hiddens: [128, 128]}
     initial_alpha: 0.5                # every member starts half-way altruistic
     alpha_bounds: [-0.95, 0.95]

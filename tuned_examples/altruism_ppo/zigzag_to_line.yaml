@@ -6,9 +6,10 @@
 #
 #   rllib-altruism train file tuned_examples/altruism_ppo/zigzag_to_line.yaml
 #
-# Stops at a mean episode congruence of 0.9 or after one hour of training. Two runs under
-# env v1 stopped after 15 and 29 iterations (60k and 116k world steps), at 0.91 and 0.92
-# mean congruence with 38% and 22% of their last iteration's episodes completed.
+# Stops at a mean episode congruence of 0.9 or after one hour of training. With these
+# settings two runs under env v1 stopped after 21 and 26 iterations (84k and 104k world steps),
+# at 0.91 and 0.90 mean congruence with 52% and 33% of their last iteration's episodes
+# completed (benchmarks/results/main_job/).
 altruism_ppo_zigzag_to_line:
   run: AltruismPPO
   env: FreeformReconfig-v1
@@ -23,11 +24,15 @@ altruism_ppo_zigzag_to_line:
     num_env_runners: 1                # one CPU samples, the other learns
     num_envs_per_env_runner: 20       # worlds stepped together (vector env)
     train_batch_size_per_learner: 4000  # env steps per iteration (x 12 modules = rows)
-    minibatch_size: 2000
-    num_epochs: 6
-    lr: 0.0003
-    gamma: 0.99
-    lambda: 0.95
+    # PPO: the IPPO search's best (benchmarks/results/ppo_search/), as in every tuned example
+    minibatch_size: 1000
+    num_epochs: 10
+    lr: 0.00025383519597864846
+    entropy_coeff: 0.0
+    clip_param: 0.3
+    gamma: 0.98
+    lambda: 0.99
+    vf_loss_coeff: 0.5
     model_config: {fcnet_hiddens: [128, 128]}
     # AltruismPPO: each module starts half-way altruistic; one meta step per iteration moves
     # its alpha toward a higher global return, never beyond (-0.95, 0.95).

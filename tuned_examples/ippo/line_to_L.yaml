@@ -20,11 +20,15 @@ ippo_line_to_L:
     num_env_runners: 1                # one CPU samples, the other learns
     num_envs_per_env_runner: 20       # worlds stepped together (vector env): one 200-step call
     train_batch_size_per_learner: 4000  # env steps per iteration (x 12 modules = rows)
-    minibatch_size: 2000
-    num_epochs: 6
-    lr: 0.0003
-    gamma: 0.99
-    lambda: 0.95
+    # PPO: the IPPO search's best (benchmarks/results/ppo_search/), as in every tuned example
+    minibatch_size: 1000
+    num_epochs: 10
+    lr: 0.00025383519597864846
+    entropy_coeff: 0.0
+    clip_param: 0.3
+    gamma: 0.98
+    lambda: 0.99
+    vf_loss_coeff: 0.5
     model_config: {fcnet_hiddens: [128, 128]}
   checkpoint_config:
     checkpoint_frequency: 10
