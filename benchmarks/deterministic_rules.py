@@ -181,7 +181,9 @@ RULES = {
 
 def rule_policy(name: str, env) -> DeterministicRule:
     velocity, go, options = RULES[name]
-    return DeterministicRule(Layout(env.max_neighbours, env.sensing_radius), velocity, go, **options)
+    return DeterministicRule(
+        Layout(env.max_neighbours, env.sensing_radius), velocity, go, **options
+    )
 
 
 def play(pair: str, make_policy, episodes: int, seed: int) -> list[dict]:
@@ -216,7 +218,9 @@ def main(argv=None) -> dict:
         policies[f"coin_flip_{p:g}"] = lambda env, seed, p=p: CoinFlipGreedyPolicy(p, seed)
     rows = {}
     for name, make_policy in policies.items():
-        per_pair = {pair: summary(play(pair, make_policy, args.episodes, args.seed)) for pair in args.pairs}
+        per_pair = {
+            pair: summary(play(pair, make_policy, args.episodes, args.seed)) for pair in args.pairs
+        }
         rows[name] = {
             "deterministic": not name.startswith("coin_flip"),
             "mean_congruence": float(np.mean([v["congruence"] for v in per_pair.values()])),
@@ -224,7 +228,11 @@ def main(argv=None) -> dict:
             "pairs": per_pair,
         }
         cells = " ".join(f"{v['congruence']:.2f}" for v in per_pair.values())
-        print(f"{name:>16} {rows[name]['mean_congruence']:.3f} {rows[name]['mean_success']:.2f}  {cells}", flush=True)
+        print(
+            f"{name:>16} {rows[name]['mean_congruence']:.3f} "
+            f"{rows[name]['mean_success']:.2f}  {cells}",
+            flush=True,
+        )
     deterministic = {k: v for k, v in rows.items() if v["deterministic"]}
     coin_flips = {k: v for k, v in rows.items() if not v["deterministic"]}
     best_rule = max(deterministic, key=lambda k: deterministic[k]["mean_congruence"])
@@ -233,7 +241,12 @@ def main(argv=None) -> dict:
         "benchmark": "deterministic_rules",
         "python": platform.python_version(),
         "command": "python benchmarks/deterministic_rules.py",
-        "settings": {"episodes": args.episodes, "seed": args.seed, "max_steps": MAX_STEPS, "pairs": args.pairs},
+        "settings": {
+            "episodes": args.episodes,
+            "seed": args.seed,
+            "max_steps": MAX_STEPS,
+            "pairs": args.pairs,
+        },
         "rules": rows,
         "best_deterministic_rule": best_rule,
         "best_coin_flip": best_coin,
@@ -242,7 +255,10 @@ def main(argv=None) -> dict:
         # The floors' coin_flip_best: each pair's best p (so it flatters itself a little).
         "coin_flip_best_per_pair_mean": float(
             np.mean(
-                [max(v["pairs"][pair]["congruence"] for v in coin_flips.values()) for pair in args.pairs]
+                [
+                    max(v["pairs"][pair]["congruence"] for v in coin_flips.values())
+                    for pair in args.pairs
+                ]
             )
         ),
         "seconds": time.perf_counter() - start,

@@ -41,6 +41,7 @@ from rllib_altruism.studies.evaluation import (  # the project's one 95% CI and 
     mean_and_ci,
     run_episode,
 )
+from rllib_altruism.studies.marked_blocks import MarkedBlockError, rewrite_marked_block
 
 POLICIES = ("hold_still", "random", "scripted", "greedy", "coin_flip", "coin_flip_best")
 METRICS = (
@@ -247,17 +248,12 @@ def planner_results() -> dict | None:
 
 def write_readme_table(path: Path, result: dict) -> None:
     """Replace the block between README_BEGIN and README_END of ``path`` by the ladder."""
-    rewrite_marked_block(path, README_BEGIN, README_END, ladder_table(result, planner_results()))
-
-
-def rewrite_marked_block(path: Path, begin: str, end: str, body: str) -> None:
-    """Replace what lies between the markers ``begin`` and ``end`` of ``path`` by ``body``."""
-    text = path.read_text()
-    if begin not in text or end not in text:
-        raise SystemExit(f"{path}: lacks the markers {begin!r} ... {end!r}")
-    head, rest = text.split(begin, 1)
-    _, tail = rest.split(end, 1)
-    path.write_text(f"{head}{begin}\n{body.strip()}\n{end}{tail}")
+    try:
+        rewrite_marked_block(
+            path, README_BEGIN, README_END, ladder_table(result, planner_results())
+        )
+    except MarkedBlockError as error:
+        raise SystemExit(str(error)) from None
 
 
 if __name__ == "__main__":

@@ -36,14 +36,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from floors import rewrite_marked_block  # benchmarks/floors.py, beside this script
 
 from freeform_reconfig.infos import FROZEN_TAIL, GO_REQUEST_RATE
 from rllib_altruism.callbacks import CONGRUENCE, SUCCESS
 from rllib_altruism.studies.comparison import runner
-from rllib_altruism.studies.comparison.report import aggregate, mean_curve
+from rllib_altruism.studies.comparison.report import aggregate, best_floor_per_pair, mean_curve
 from rllib_altruism.studies.comparison.spec import TRAINING_SET, load_comparison_file
 from rllib_altruism.studies.evaluation import EVALUATION_MODES, mean_and_ci
+from rllib_altruism.studies.marked_blocks import MarkedBlockError, rewrite_marked_block
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_FILE = HERE / "learning_ablation.yaml"
@@ -98,14 +98,6 @@ def only_matching(plan: runner.Plan, patterns: list[str] | None) -> runner.Plan:
             raise SystemExit(f"--only {pattern!r} matches no trial of {plan.comparison.source}")
     to_run = [t for t in plan.to_run if any(fnmatch.fnmatchcase(t.name, p) for p in patterns)]
     return dataclasses.replace(plan, to_run=to_run)
-
-
-def best_floor_per_pair(per_pair: dict) -> dict[str, float]:
-    """Each pair's best floor congruence (the floors ran on the policies' episodes)."""
-    return {
-        pair: max(floor[pair] for floor in per_pair["floors"].values() if pair in floor)
-        for pair in per_pair["pairs"]
-    }
 
 
 def final_level(curve: list[dict], key: str) -> float:
@@ -258,7 +250,10 @@ def readme_table(document: dict) -> str:
 
 
 def write_readme_table(path: Path, document: dict) -> None:
-    rewrite_marked_block(path, README_BEGIN, README_END, readme_table(document))
+    try:
+        rewrite_marked_block(path, README_BEGIN, README_END, readme_table(document))
+    except MarkedBlockError as error:
+        raise SystemExit(str(error)) from None
 
 
 def plot(results: dict, path: Path) -> None:

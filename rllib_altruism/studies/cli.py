@@ -13,6 +13,7 @@ fault -- found before Ray starts, and reported as one line on stderr.
         [--episodes K] [--seed S] [--max-steps T] [--out results.json]
     rllib-altruism render CHECKPOINT --pair NAME --out movie.gif [--seed S] [--stochastic]
     rllib-altruism compare COMPARISON.yaml [--out-dir DIR] [--resume | --restart | --report]
+        [--readme README.md]
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from rllib_altruism.studies import commands
 from rllib_altruism.studies.comparison.spec import DEFAULT_RESULTS_DIR, FILE_DOC
@@ -216,6 +218,15 @@ def _add_compare(commands_action) -> None:
         action="store_true",
         help="write the table and plots from the finished trials in the results folder and "
         "train nothing (the table names the trials still missing)",
+    )
+    parser.add_argument(
+        "--readme",
+        metavar="FILE",
+        type=Path,
+        default=None,
+        help="also rewrite FILE's comparison table (the block between its markers "
+        "'<!-- comparison table: ... -->' and '<!-- end of comparison table -->') from the "
+        "results",
     )
     add_num_cpus_option(parser)
     parser.add_argument(

@@ -23,6 +23,7 @@ import yaml
 from rllib_altruism.altruism_ppo import AltruismPPOConfig
 from rllib_altruism.studies import evaluation
 from rllib_altruism.studies.comparison import runner
+from rllib_altruism.studies.comparison.report import README_BEGIN, README_END
 from rllib_altruism.studies.comparison.spec import ComparisonFileError, load_comparison_file
 from rllib_altruism.studies.evaluation import EvaluationError
 from rllib_altruism.studies.experiment import (
@@ -38,6 +39,7 @@ from rllib_altruism.studies.launch import (
     experiment_job,
     run_command,
 )
+from rllib_altruism.studies.marked_blocks import MarkedBlockError, check_marked_block
 from rllib_altruism.studies.meta import MetaSettings
 from rllib_altruism.studies.meta_file import load_meta_file, meta_experiment_from_config
 
@@ -297,12 +299,15 @@ def _check_out_path(path: str | None, option: str) -> None:
 
 def compare(args: argparse.Namespace) -> int:
     """``rllib-altruism compare``: plan the trials, run the missing ones, write the report."""
+    readme = getattr(args, "readme", None)
     try:
         spec = load_comparison_file(args.comparison_file)
         plan = runner.plan(
             spec, out_dir=args.out_dir, resume=args.resume or args.report, restart=args.restart
         )
-    except (ComparisonFileError, EvaluationError) as error:
+        if readme is not None:
+            check_marked_block(readme, README_BEGIN, README_END)  # before hours of training
+    except (ComparisonFileError, EvaluationError, MarkedBlockError) as error:
         print_error(str(error))
         return EXIT_USAGE
     print(plan.describe())
@@ -310,4 +315,4 @@ def compare(args: argparse.Namespace) -> int:
         return EXIT_OK
     if args.report:
         plan = dataclasses.replace(plan, to_run=[])
-    return runner.run(plan, num_cpus=args.num_cpus)
+    return runner.run(plan, num_cpus=args.num_cpus, readme=readme)

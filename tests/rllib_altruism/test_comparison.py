@@ -440,6 +440,94 @@ def test_the_report_sets_the_first_algorithm_against_each_other(tmp_path):
     assert "| IPPO | +0.000 [n/a] |" in table
 
 
+def _two_mode_record(label, seed, by_mode):
+    """A trial record evaluated in both modes on two training pairs: ``by_mode[mode]`` is
+    (congruence on p@12, on q@12); every other metric 0.5."""
+
+    def summary(p, q):
+        rows = {}
+        for task, value in (("p@12", p), ("q@12", q), ("all", (p + q) / 2)):
+            rows[task] = {m: {"mean": 0.5, "ci95": 0.0} for m in report.AGGREGATED_METRICS}
+            rows[task]["congruence"]["mean"] = value
+        return {"training": {"summary": rows}}
+
+    evaluations = {mode: summary(*values) for mode, values in by_mode.items()}
+    return {"label": label, "seed": seed, "train_seconds": 1.0, "curve": [],
+            "evaluations": evaluations["deterministic"], "evaluations_by_mode": evaluations}  # fmt: skip
+
+
+def test_margins_and_tests_are_reported_in_both_modes_against_the_best_floor_per_pair(tmp_path):
+    file = write(tmp_path, TINY.replace("  IPPO: {}", "  AltruismPPO: {}\n  IPPO: {}"))
+    comparison = spec.load_comparison_file(file)
+    values = {  # (deterministic, sampled), each (p@12, q@12); binary fractions, exact sums
+        "AltruismPPO": [((0.5, 0.75), (0.75, 1.0)), ((0.5, 0.5), (0.875, 0.75))],
+        "IPPO": [((0.5, 0.625), (0.5, 0.75)), ((0.5, 0.5), (0.625, 0.5))],
+    }
+    records = {
+        f"{label}_seed{seed}": _two_mode_record(label, seed, dict(zip(("deterministic", "sampled"), v)))
+        for label, trials in values.items()
+        for seed, v in enumerate(trials)
+    }
+    # the best floor differs by pair: hold still on p, the coin flip on q
+    def floor(p, q):
+        return {"training": {task: {"congruence": {"mean": value, "ci95": 0.0}}
+                             for task, value in (("p@12", p), ("q@12", q), ("all", (p + q) / 2))}}  # fmt: skip
+
+    floors = {"hold_still": floor(0.5, 0.25), "coin_flip": floor(0.375, 0.75)}
+    results = report.aggregate(comparison, records, floors)
+
+    best = results["best_floors"]["training"]
+    assert best["per_pair"] == {"p@12": 0.5, "q@12": 0.75} and best["mean"] == 0.625
+    sampled = results["algorithms"]["AltruismPPO"]["margins"]["sampled"]["training"]
+    assert sampled["per_seed"] == [0.875 - 0.625, 0.8125 - 0.625]
+    assert sampled["mean"] == pytest.approx(0.21875)
+    deterministic = results["algorithms"]["IPPO"]["margins"]["deterministic"]["training"]
+    assert deterministic["per_seed"] == [0.5625 - 0.625, 0.5 - 0.625]
+    by_mode = results["against_reference_by_mode"]
+    # the headline mode's (NaN where no test: compared as JSON text, where NaN equals NaN)
+    assert json.dumps(by_mode["deterministic"]) == json.dumps(results["against_reference"])
+    cell = by_mode["sampled"]["IPPO"]["training"]["congruence"]
+    expected = report.welch_difference([0.875, 0.8125], [0.625, 0.5625])
+    assert cell == expected | {"p_holm": expected["p_value"]}  # one test in its table
+
+    table = report.markdown_table(results | {"seconds_this_run": None})
+    assert "## Margin over the best floor" in table
+    assert "## AltruismPPO against each algorithm: mean congruence, sampled actions" in table
+    readme = report.readme_table(results)
+    assert "Best floor per pair, mean over the pairs: training 0.625." in readme
+    row = next(line for line in readme.splitlines() if line.startswith("| IPPO | 2 |"))
+    # training det., training sampled, margin det., margin sampled, success det., sampled
+    assert row.split(" | ")[2:4] == ["0.531 ± 0.397", "0.594 ± 0.397"]
+    assert "-0.094 ± 0.397" in row and "+0.219 ± 0.199" not in row
+    assert f"| IPPO | {report._difference_cell(results['against_reference']['IPPO']['training']['congruence'])} |" in readme
+
+
+def test_compare_readme_needs_the_markers_before_it_trains(tmp_path, capsys):
+    file = write(tmp_path)
+    readme = tmp_path / "README.md"
+    readme.write_text("# no block here\n")
+    exit_code, _, error = run(capsys, "compare", file, "--dry-run", "--readme", readme)
+    assert exit_code == EXIT_USAGE and error.count("\n") == 1
+    assert f"{readme}: lacks the markers" in error and report.README_BEGIN in error
+    readme.write_text(f"a\n{report.README_BEGIN}\nold\n{report.README_END}\nb\n")
+    exit_code, printed, error = run(capsys, "compare", file, "--dry-run", "--readme", readme)
+    assert exit_code == EXIT_OK, error
+
+
+def test_rewriting_a_marked_block_keeps_the_rest_of_the_file(tmp_path):
+    from rllib_altruism.studies.marked_blocks import MarkedBlockError, rewrite_marked_block
+
+    path = tmp_path / "README.md"
+    path.write_text("head\n<!-- b -->\nold\n<!-- e -->\ntail\n")
+    rewrite_marked_block(path, "<!-- b -->", "<!-- e -->", "\nnew table\n")
+    assert path.read_text() == "head\n<!-- b -->\nnew table\n<!-- e -->\ntail\n"
+    path.write_text("<!-- e -->\n<!-- b -->\n")  # out of order
+    with pytest.raises(MarkedBlockError, match="in that order"):
+        rewrite_marked_block(path, "<!-- b -->", "<!-- e -->", "x")
+    with pytest.raises(MarkedBlockError, match="cannot be read"):
+        rewrite_marked_block(tmp_path / "missing.md", "<!-- b -->", "<!-- e -->", "x")
+
+
 def test_add_holm_corrects_over_each_metric_table_cells():
     table = {
         label: {

@@ -44,13 +44,17 @@ def test_mutex_lets_no_module_go_beside_a_contender_of_higher_priority():
     assert went and held, "a greedy step leaves contenders: some must yield, some go"
     for i in went:
         in_contact = np.flatnonzero(world.distances[i] <= rules.CONTACT_RANGE)
-        rivals = [j for j in in_contact if j != i and not env.done_mask[j] and priority[j] > priority[i]]
+        rivals = [
+            j for j in in_contact if j != i and not env.done_mask[j] and priority[j] > priority[i]
+        ]
         assert not rivals, (i, rivals)
     for i in held:
         if env.done_mask[i]:
             continue
         in_contact = np.flatnonzero(world.distances[i] <= rules.CONTACT_RANGE)
-        assert any(j != i and not env.done_mask[j] and priority[j] > priority[i] for j in in_contact)
+        assert any(
+            j != i and not env.done_mask[j] and priority[j] > priority[i] for j in in_contact
+        )
 
 
 def test_the_tangent_is_at_right_angles_to_a_bonded_neighbour_and_leans_to_the_slot():

@@ -56,6 +56,17 @@ def test_the_learning_ablation_table_is_the_committed_ablation():
     )
 
 
+def test_the_comparison_table_is_the_committed_v2_comparison():
+    from rllib_altruism.studies.comparison import report
+
+    path = ROOT / "benchmarks" / "results" / "comparison_v2" / "comparison.json"
+    block = _block((ROOT / "README.md").read_text(), report.README_BEGIN, report.README_END)
+    assert block == report.readme_table(json.loads(path.read_text())).strip(), (
+        "README's comparison table differs from comparison_v2/comparison.json: run "
+        "`rllib-altruism compare tuned_examples/comparison.yaml --report --readme README.md`"
+    )
+
+
 # The README's figures outside the marked blocks: each test reads one committed results file
 # and checks that the README (or a tuned example's comment) states its figures as rounded
 # there. A rerun that changes the file and forgets the prose fails here, naming the phrase.
@@ -133,7 +144,12 @@ def test_the_main_job_figures_are_its_committed_progress():
         f"its last training iteration completed {_pct(float(pictured['env_runners/success']))}",
         "benchmarks/results/main_job/earlier_ppo_settings/run2_progress.csv",
     )
-    _has(readme, f"{_k(float(pictured['num_world_steps_sampled_lifetime']))} world steps, gradient meta step", source)
+    _has(
+        readme,
+        f"{_k(float(pictured['num_world_steps_sampled_lifetime']))} world steps, "
+        "gradient meta step",
+        source,
+    )
     example = _prose(ROOT / "tuned_examples" / "altruism_ppo" / "zigzag_to_line.yaml")
     _has(
         example,
@@ -657,7 +673,11 @@ def test_the_deterministic_rules_figures_are_the_committed_run():
     deterministic = [name for name, row in rules.items() if row["deterministic"]]
     words = ("eleven",) if len(deterministic) == 11 else ()
     assert words, f"the README counts eleven rules, the run has {len(deterministic)}"
-    _has(readme, f"the mutex with the turn ({best}), scores {_r(rules[best]['mean_congruence'], 3)}", source)
+    _has(
+        readme,
+        f"the mutex with the turn ({best}), scores {_r(rules[best]['mean_congruence'], 3)}",
+        source,
+    )
     _has(readme, f"greedy scores {_r(rules['greedy']['mean_congruence'], 3)}", source)
     coin = rules["coin_flip_0.5"]["mean_congruence"]
     _has(readme, f"the coin flip scores {_r(coin, 3)} (p = 0.5)", source)

@@ -19,8 +19,8 @@ from rllib_altruism import AltruismPPOConfig, CoPOConfig
 from rllib_altruism.callbacks import NUM_WORLD_STEPS_SAMPLED_LIFETIME
 from rllib_altruism.rl_module import ALPHA_BUFFER, LCF_BUFFER
 from rllib_altruism.studies.cli import main
-from rllib_altruism.studies.launch import TUNE_PICKLED_STATE_GLOBS, unreadable_tune_state
 from rllib_altruism.studies.faults import EXIT_OK, EXIT_USAGE
+from rllib_altruism.studies.launch import TUNE_PICKLED_STATE_GLOBS, unreadable_tune_state
 
 # Many: a tiny iteration takes a fraction of a second, and the kill must land mid-run.
 NUM_ITERATIONS = 40

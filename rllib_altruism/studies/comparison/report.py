@@ -87,21 +87,21 @@ def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) ->
         for set_name in PER_PAIR_SETS
     }
     reference, *others = list(spec.algorithms)
-    reference_sets = algorithms[reference]["sets"]
-    against_reference = {
-        label: {
-            set_name: {
-                metric: welch_difference(
-                    reference_sets[set_name][metric]["per_seed"], values[metric]["per_seed"]
-                )
-                for metric in (CONGRUENCE, CONFLICT_RATE)
-            }
-            for set_name, values in algorithms[label]["sets"].items()
-            if set_name in reference_sets
-        }
-        for label in others
+    against_reference = _against_reference(algorithms, reference, others, headline_mode(spec))
+    # Each mode's own tables, each Holm-corrected over its own cells (the headline mode's are
+    # `against_reference`'s).
+    against_reference_by_mode = {
+        mode: _against_reference(algorithms, reference, others, mode)
+        for mode in EVALUATION_MODES
+        if mode in algorithms[reference]["modes"]
     }
-    add_holm(against_reference, (CONGRUENCE, CONFLICT_RATE))
+    best_floors = {
+        set_name: {"per_pair": best, "mean": float(np.mean(list(best.values())))}
+        for set_name, pairs in per_pair.items()
+        if (best := best_floor_per_pair(pairs))
+    }
+    for algorithm in algorithms.values():
+        algorithm["margins"] = margins_over_best_floor(algorithm["modes"], best_floors)
     planned = [trial.name for trial in comparison.trials]
     return {
         "comparison": comparison.name,
@@ -115,9 +115,63 @@ def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) ->
         "per_pair": {name: pairs for name, pairs in per_pair.items() if pairs["pairs"]},
         "reference": reference,
         "against_reference": against_reference,
+        "against_reference_by_mode": against_reference_by_mode,
+        "best_floors": best_floors,
         "planner_reference": planner_reference(planner_results()),
         "trials": {name: _without_episodes(record) for name, record in records.items()},
     }
+
+
+def _against_reference(algorithms: dict, reference: str, others: list[str], mode: str) -> dict:
+    """The reference minus each other algorithm per evaluation set of ``mode``: congruence and
+    conflict rate with Welch's test, Holm-corrected over each metric's table."""
+    reference_sets = algorithms[reference]["modes"].get(mode, {})
+    against = {
+        label: {
+            set_name: {
+                metric: welch_difference(
+                    reference_sets[set_name][metric]["per_seed"], values[metric]["per_seed"]
+                )
+                for metric in (CONGRUENCE, CONFLICT_RATE)
+            }
+            for set_name, values in algorithms[label]["modes"].get(mode, {}).items()
+            if set_name in reference_sets
+        }
+        for label in others
+    }
+    add_holm(against, (CONGRUENCE, CONFLICT_RATE))
+    return against
+
+
+def best_floor_per_pair(per_pair: dict) -> dict[str, float]:
+    """Each pair's best floor congruence (the floors ran on the policies' episodes): what a
+    policy is judged against on that pair."""
+    return {
+        pair: max(floor[pair] for floor in per_pair["floors"].values() if pair in floor)
+        for pair in per_pair["pairs"]
+        if any(pair in floor for floor in per_pair["floors"].values())
+    }
+
+
+def margins_over_best_floor(modes: dict, best_floors: dict) -> dict:
+    """Per mode and per-pair set: each seed's mean congruence minus the mean over the set's
+    pairs of each pair's best floor (every pair has the same number of episodes, so a trial's
+    mean is the mean of its pair means), with the mean over seeds, its t and bootstrap
+    intervals."""
+    margins = {}
+    for mode, sets in modes.items():
+        for set_name, floor in best_floors.items():
+            if set_name not in sets:
+                continue
+            values = [c - floor["mean"] for c in sets[set_name][CONGRUENCE]["per_seed"]]
+            mean, half_width = mean_and_ci(values)
+            margins.setdefault(mode, {})[set_name] = {
+                "mean": mean,
+                "ci95": half_width,
+                "bootstrap95": list(bootstrap_ci(values)),
+                "per_seed": values,
+            }
+    return margins
 
 
 def _aggregate_sets(trials: list[dict], evaluations_of) -> dict:
@@ -307,9 +361,92 @@ def markdown_table(results: dict) -> str:
     lines = _markdown_header(results)
     lines += _metric_tables(results, set_names)
     lines += _mode_tables(results, set_names)
+    lines += _margin_tables(results)
     lines += _against_reference_tables(results, set_names)
     lines += _per_pair_tables(results)
     return "\n".join(lines) + "\n"
+
+
+# The README's comparison block: written by `rllib-altruism compare FILE --report --readme
+# README.md` between these markers.
+README_BEGIN = "<!-- comparison table: written by rllib-altruism compare --readme -->"
+README_END = "<!-- end of comparison table -->"
+
+
+def readme_table(results: dict) -> str:
+    """The README's block: per algorithm, mean congruence on the training and held-out pairs
+    in both modes, the margin over the best floor per pair and success; then the reference
+    minus each other algorithm on the training pairs, Holm-corrected per mode."""
+    planned = len(results.get("planned_trials") or [])
+    missing = results.get("missing_trials") or []
+    best = results.get("best_floors") or {}
+    modes = [
+        m for m in EVALUATION_MODES if m in results["algorithms"][results["reference"]]["modes"]
+    ]
+    short = {"deterministic": "det.", "sampled": "sampled"}
+    status = (
+        f"**Partial: {planned - len(missing)} of {planned} trials** (rows average over the seeds "
+        "each algorithm has so far; nothing here is a finding until all have run)"
+        if missing
+        else f"All {planned} trials"
+    )
+    lines = [
+        f"{status}, from `{Path(results['source']).name}`; mean over seeds ± 95% t interval "
+        "over seeds. Best floor per pair, mean over the pairs: "
+        + ", ".join(f"{name} {floor['mean']:.3f}" for name, floor in best.items())
+        + ".",
+        "",
+    ]
+    columns = [
+        (f"{set_name} {short[mode]}", "sets", mode, set_name, CONGRUENCE)
+        for set_name in (TRAINING_SET, HELD_OUT_SET)
+        for mode in modes
+    ]
+    columns += [(f"margin {short[m]}", "margins", m, TRAINING_SET, None) for m in modes]
+    columns += [(f"success {short[m]}", "sets", m, TRAINING_SET, "success") for m in modes]
+    lines += [
+        "| | seeds | " + " | ".join(c[0] for c in columns) + " |",
+        "|---|---" + "|---" * len(columns) + "|",
+    ]
+    for label, algorithm in results["algorithms"].items():
+        cells = []
+        for _, kind, mode, set_name, metric in columns:
+            if kind == "margins":
+                value = algorithm.get("margins", {}).get(mode, {}).get(set_name)
+            else:
+                value = algorithm["modes"].get(mode, {}).get(set_name, {}).get(metric)
+            cells.append(_short_cell(value, signed=kind == "margins"))
+        lines.append(f"| {label} | {len(algorithm['seeds'])} | " + " | ".join(cells) + " |")
+    by_mode = results.get("against_reference_by_mode") or {}
+    if by_mode:
+        lines += [
+            "",
+            f"{results['reference']} minus each, mean congruence on the training pairs: "
+            "difference [95% CI], Welch's p, Holm-corrected over each mode's table (set x "
+            "algorithm) in brackets, Hedges' g.",
+            "",
+            "| | " + " | ".join(modes) + " |",
+            "|---" * (len(modes) + 1) + "|",
+        ]
+        for label in by_mode.get(modes[0], {}):
+            cells = [
+                _difference_cell(
+                    by_mode.get(m, {}).get(label, {}).get(TRAINING_SET, {}).get(CONGRUENCE)
+                )
+                for m in modes
+            ]
+            lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _short_cell(value: dict | None, signed: bool = False) -> str:
+    """Mean ± t half-width (the README's cells: the bootstrap interval is in comparison.md)."""
+    if not value or value.get("mean") is None or value["mean"] != value["mean"]:
+        return "–"
+    sign = "+" if signed else ""
+    if value["ci95"] != value["ci95"]:
+        return f"{value['mean']:{sign}.3f}"
+    return f"{value['mean']:{sign}.3f} ± {value['ci95']:.3f}"
 
 
 def _markdown_header(results: dict) -> list[str]:
@@ -414,15 +551,49 @@ def _mode_tables(results: dict, set_names: list[str]) -> list[str]:
     return lines
 
 
+def _margin_tables(results: dict) -> list[str]:
+    """Each algorithm's margin over the best floor per pair, in both modes."""
+    best_floors = results.get("best_floors") or {}
+    if not best_floors:
+        return []
+    set_names = list(best_floors)
+    columns = [(n, mode) for n in set_names for mode in EVALUATION_MODES]
+    lines = [
+        "",
+        "## Margin over the best floor",
+        "",
+        "Mean congruence minus the mean over the set's pairs of each pair's best floor (of "
+        + ", ".join(results["floors"])
+        + "; "
+        + ", ".join(f"{n}: {best_floors[n]['mean']:.3f}" for n in set_names)
+        + "), per seed; mean over seeds ± 95% t interval [bootstrap].",
+        "",
+        "| | " + " | ".join(f"{n}, {mode}" for n, mode in columns) + " |",
+        "|---" * (len(columns) + 1) + "|",
+    ]
+    for label, algorithm in results["algorithms"].items():
+        margins = algorithm.get("margins", {})
+        cells = [_cell(margins.get(mode, {}).get(n), signed=True) for n, mode in columns]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _against_reference_tables(results: dict, set_names: list[str]) -> list[str]:
-    """The reference (the file's first algorithm) minus each other one, with Welch's test."""
+    """The reference (the file's first algorithm) minus each other one, with Welch's test, in
+    each evaluation mode (the headline mode's alone in reports written before both were)."""
     lines = []
-    if results.get("against_reference"):
-        reference = results["reference"]
+    headline = "sampled" if results["settings"]["stochastic"] else "deterministic"
+    by_mode = results.get("against_reference_by_mode") or {
+        headline: results.get("against_reference") or {}
+    }
+    reference = results["reference"]
+    for mode in sorted(by_mode, key=lambda m: m != headline):
+        if not by_mode[mode]:
+            continue
         for metric, title in [(CONGRUENCE, "mean congruence"), (CONFLICT_RATE, "conflict rate")]:
             lines += [
                 "",
-                f"## {reference} against each algorithm: {title}",
+                f"## {reference} against each algorithm: {title}, {mode} actions",
                 "",
                 f"{reference}'s mean minus the algorithm's, [95% CI of the difference], p of "
                 "Welch's t-test over seeds (two-sided) and, in brackets, the same p "
@@ -433,7 +604,7 @@ def _against_reference_tables(results: dict, set_names: list[str]) -> list[str]:
                 "| | " + " | ".join(set_names) + " |",
                 "|---" * (len(set_names) + 1) + "|",
             ]
-            for label, sets in results["against_reference"].items():
+            for label, sets in by_mode[mode].items():
                 cells = [_difference_cell(sets.get(n, {}).get(metric)) for n in set_names]
                 lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return lines
@@ -499,16 +670,17 @@ def _planner_cells(run: dict | None) -> list[str]:
     ]
 
 
-def _cell(value: dict | None) -> str:
+def _cell(value: dict | None, signed: bool = False) -> str:
     if not value or value.get("mean") is None or value["mean"] != value["mean"]:
         return "–"
     digits = 1 if abs(value["mean"]) >= 10 else 3
+    sign = "+" if signed else ""
     if value["ci95"] != value["ci95"]:  # NaN: one seed, no interval
-        return f"{value['mean']:.{digits}f} ± n/a"
-    cell = f"{value['mean']:.{digits}f} ± {value['ci95']:.{digits}f}"
+        return f"{value['mean']:{sign}.{digits}f} ± n/a"
+    cell = f"{value['mean']:{sign}.{digits}f} ± {value['ci95']:.{digits}f}"
     low, high = value.get("bootstrap95") or (float("nan"), float("nan"))
     if low == low and high == high:  # the algorithms' cells: the bootstrap interval beside
-        cell += f" [{low:.{digits}f}, {high:.{digits}f}]"
+        cell += f" [{low:{sign}.{digits}f}, {high:{sign}.{digits}f}]"
     return cell
 
 

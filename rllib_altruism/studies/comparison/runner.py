@@ -34,7 +34,13 @@ from rllib_altruism.callbacks import (
     SUCCESS,
 )
 from rllib_altruism.neighbour_ppo import SHARED_POLICY_ID
-from rllib_altruism.studies.comparison.report import aggregate, write_results
+from rllib_altruism.studies.comparison.report import (
+    README_BEGIN,
+    README_END,
+    aggregate,
+    readme_table,
+    write_results,
+)
 from rllib_altruism.studies.comparison.spec import (
     DEFAULT_RESULTS_DIR,
     TRIAL_FORMAT,
@@ -55,6 +61,7 @@ from rllib_altruism.studies.evaluation import (
 )
 from rllib_altruism.studies.faults import EXIT_INTERRUPTED, EXIT_OK, EXIT_RUN_FAILED, first_line
 from rllib_altruism.studies.launch import fit_experiment, not_resumable_fault, ray_session
+from rllib_altruism.studies.marked_blocks import rewrite_marked_block
 
 # In a trial's Tune folder: the fingerprint of the trial it trains (see `run_trial`).
 TRIAL_FINGERPRINT_FILE = "comparison_trial_fingerprint.txt"
@@ -166,9 +173,10 @@ def plan(
 # ---------------------------------------------------------------------------------------------
 
 
-def run(plan: Plan, *, num_cpus: int | None = None) -> int:
-    """Trains and evaluates the plan's trials, then writes the results; returns the exit code
-    (0; 1 if a trial failed; `EXIT_INTERRUPTED` if one was interrupted, which ends the run)."""
+def run(plan: Plan, *, num_cpus: int | None = None, readme: Path | None = None) -> int:
+    """Trains and evaluates the plan's trials, then writes the results (and ``readme``'s
+    comparison block, if given); returns the exit code (0; 1 if a trial failed;
+    `EXIT_INTERRUPTED` if one was interrupted, which ends the run)."""
     comparison, out_dir = plan.comparison, plan.out_dir
     out_dir.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
@@ -185,6 +193,9 @@ def run(plan: Plan, *, num_cpus: int | None = None) -> int:
     results["seconds_this_run"] = time.perf_counter() - started
     write_results(results, out_dir)
     print(f"wrote {out_dir}/comparison.json, comparison.md and plots")
+    if readme is not None:
+        rewrite_marked_block(readme, README_BEGIN, README_END, readme_table(results))
+        print(f"rewrote the comparison table of {readme}")
     return exit_code
 
 
