@@ -22,8 +22,12 @@ decision (whether to ask):
   exclusion by priority, how distributed algorithms break ties among anonymous processes);
   ``mutex_backoff``: mutex, and a module that asked last step and did not move yields one
   step; ``clock P``: a module asks in half of every P steps, its phase set by its priority
-  (time division, with a step counter the policy keeps); ``no_cut``: the go decision also
-  holds a module that is a cut vertex of what it senses (its roll would split it).
+  (time division, with a step counter the policy keeps); ``hashed``: a module asks when a
+  hash of its priority and the step number, read as a number in [0, 1), lies below 0.5 (a
+  pseudo-random schedule: a deterministic function of what the module knows, which draws no
+  random number at run time, yet decorrelates neighbours and steps as a coin does);
+  ``no_cut``: the go decision also holds a module that is a cut vertex of what it senses (its
+  roll would split it).
 
 Each rule's mean congruence and success per pair, over ``--episodes`` episodes (the
 priorities, and so the rules' episodes, differ by seed), and the mean over pairs; printed as a
@@ -34,8 +38,10 @@ the same episodes are the reference: the best of them is the floor a policy must
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import platform
+import struct
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -102,8 +108,9 @@ OFFSET, BONDED, DONE, PRESENT = slice(0, 2), 2, 4, 5
 
 class DeterministicRule:
     """One rule (module docstring): ``velocity`` in (slot, tangent, turn60), ``go`` in
-    (always, mutex, mutex_backoff, clock); ``clock_period`` for the clock; ``no_cut`` also
-    holds cut vertices. Keeps a step counter (for the clock), so build one per episode."""
+    (always, mutex, mutex_backoff, clock, hashed); ``clock_period`` for the clock; ``no_cut`` also
+    holds cut vertices. Keeps a step counter (for the clock and the hash), so build one per
+    episode."""
 
     def __init__(self, layout: Layout, velocity: str, go: str, *, clock_period=0, no_cut=False):
         self.layout, self.velocity, self.go = layout, velocity, go
@@ -143,6 +150,8 @@ class DeterministicRule:
     def asks(self, obs: np.ndarray) -> bool:
         if self.no_cut and self.layout.cut_vertex(obs):
             return False
+        if self.go == "hashed":
+            return hashed_uniform(self.layout.priority(obs), self.step) < HASHED_GO_SHARE
         if self.go == "clock":
             phase = (self.layout.priority(obs) + 1.0) / 2.0
             return (self.step / self.clock_period + phase) % 1.0 < 0.5
@@ -163,6 +172,16 @@ class DeterministicRule:
         return True
 
 
+HASHED_GO_SHARE = 0.5  # the coin flip's p = 0.5, as a schedule
+
+
+def hashed_uniform(priority: float, step: int) -> float:
+    """A number in [0, 1) fixed by (priority, step): the first 8 bytes of their BLAKE2b
+    digest over 2**64. The same module at the same step always gets the same number."""
+    digest = hashlib.blake2b(struct.pack("<fq", priority, step), digest_size=8).digest()
+    return int.from_bytes(digest, "little") / 2.0**64
+
+
 # name: (velocity, go, options)
 RULES = {
     "greedy": ("slot", "always", {}),
@@ -176,6 +195,7 @@ RULES = {
     "clock_2": ("slot", "clock", {"clock_period": 2}),
     "clock_10": ("slot", "clock", {"clock_period": 10}),
     "clock_20": ("slot", "clock", {"clock_period": 20}),
+    "hashed": ("slot", "hashed", {}),
 }
 
 

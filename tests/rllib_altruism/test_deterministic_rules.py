@@ -88,3 +88,14 @@ def test_a_rule_plays_the_same_episode_twice():
     first = rules.play("line_to_U", make, episodes=1, seed=7)
     second = rules.play("line_to_U", make, episodes=1, seed=7)
     assert first == second
+
+
+def test_the_hashed_schedule_is_a_fixed_function_that_asks_about_half_the_time():
+    numbers = [rules.hashed_uniform(0.25, step) for step in range(2000)]
+    assert numbers == [rules.hashed_uniform(0.25, step) for step in range(2000)]
+    assert all(0.0 <= u < 1.0 for u in numbers)
+    assert abs(np.mean(np.array(numbers) < rules.HASHED_GO_SHARE) - 0.5) < 0.05
+    # two modules (two priorities) decide independently: their choices agree about half the time
+    other = [rules.hashed_uniform(-0.75, step) for step in range(2000)]
+    agree = np.mean((np.array(numbers) < 0.5) == (np.array(other) < 0.5))
+    assert abs(agree - 0.5) < 0.05

@@ -668,18 +668,23 @@ def test_the_ppo_search_figures_are_the_committed_search():
 def test_the_deterministic_rules_figures_are_the_committed_run():
     run, source = _json("deterministic_rules.json"), "benchmarks/results/deterministic_rules.json"
     rules = run["rules"]
-    best = run["best_deterministic_rule"]
-    readme = _prose()
     deterministic = [name for name, row in rules.items() if row["deterministic"]]
-    words = ("eleven",) if len(deterministic) == 11 else ()
-    assert words, f"the README counts eleven rules, the run has {len(deterministic)}"
+    assert len(deterministic) == 12, "the README counts twelve rules"
+    reasoned = max(
+        (name for name in deterministic if name != "hashed"),
+        key=lambda name: rules[name]["mean_congruence"],
+    )
+    readme = _prose()
+    _has(readme, "plays twelve hand-written deterministic rules", source)
     _has(
         readme,
-        f"the mutex with the turn ({best}), scores {_r(rules[best]['mean_congruence'], 3)}",
+        f"the mutex with the turn ({reasoned}), at {_r(rules[reasoned]['mean_congruence'], 3)}",
         source,
     )
     _has(readme, f"greedy scores {_r(rules['greedy']['mean_congruence'], 3)}", source)
+    _has(readme, f"hashed schedule scores {_r(rules['hashed']['mean_congruence'], 3)}", source)
     coin = rules["coin_flip_0.5"]["mean_congruence"]
     _has(readme, f"the coin flip scores {_r(coin, 3)} (p = 0.5)", source)
     _has(readme, f"or {_r(run['coin_flip_best_per_pair_mean'], 3)} with the best p per", source)
-    assert rules[best]["mean_congruence"] < run["coin_flip_best_per_pair_mean"]
+    # "no deterministic rule that reads the state has been shown to beat chance"
+    assert rules[reasoned]["mean_congruence"] < coin < run["coin_flip_best_per_pair_mean"]
