@@ -23,6 +23,12 @@
 #                    training seldom meets; a shrinking noise makes late training meet them,
 #                    and the observations' waits change while the world stands still, so a
 #                    policy can learn to leave them. Added after the other arms had run.
+#   annealed_schedule annealed_turns, and the env's schedule entry (schedule_observation: a
+#                    number hashed from the module's priority and the step): as the noise
+#                    shrinks, the policy's holds must come from something it observes; the
+#                    turn-taking block alone gives no decorrelated one, the schedule does
+#                    (benchmarks/deterministic_rules.py: a rule that asks when it is low
+#                    scores as the coin flip). Added after the deterministic rules ran.
 # AltruismPPO as the paper states it: personalised alphas, meta-learned (the meta step), not
 # observed.
 name: learning_ablation
@@ -66,6 +72,16 @@ algorithms:
       meta_step: true
       model_config: {free_log_std: true, log_std_schedule: [[0, 0.0], [150000, -3.0]]}
     env_config: {turn_taking_observations: true}
+  IPPO.annealed_schedule:
+    run: IPPO
+    config: {model_config: {free_log_std: true, log_std_schedule: [[0, 0.0], [150000, -3.0]]}}
+    env_config: {turn_taking_observations: true, schedule_observation: true}
+  AltruismPPO.annealed_schedule:
+    run: AltruismPPO
+    config:
+      meta_step: true
+      model_config: {free_log_std: true, log_std_schedule: [[0, 0.0], [150000, -3.0]]}
+    env_config: {turn_taking_observations: true, schedule_observation: true}
 seeds: [0, 1, 2]
 env_steps: 200000
 training_pairs: [line_to_U, zigzag_to_line, square_to_blob, stairs_to_line, line_to_ring,

@@ -175,7 +175,15 @@ from . import library
 from .configuration import Configuration, bonds_of, is_real_number, load_pairs_file
 from .infos import CONFLICT_KINDS
 from .metrics import CONGRUENCE_TOLERANCE, congruence
-from .observations import FRAMES, TurnTaking, observation_size, observe, out_of_frames, slot_frames
+from .observations import (
+    FRAMES,
+    TurnTaking,
+    observation_size,
+    observe,
+    out_of_frames,
+    schedule_numbers,
+    slot_frames,
+)
 from .rewards import RewardCoefficients, mean_field_rewards, module_rewards, target_bond_share
 from .world import World
 
@@ -236,6 +244,7 @@ class FreeformReconfigEnv(ParallelEnv):
         slot_tolerance: float = CONGRUENCE_TOLERANCE,
         reassign_slots: bool = True,
         turn_taking_observations: bool = False,
+        schedule_observation: bool = False,
         observation_frame: str = "world",
         render_mode: str | None = None,
     ):
@@ -256,6 +265,12 @@ class FreeformReconfigEnv(ParallelEnv):
             reassign_slots=reassign_slots,
         )
         _require_bool("turn_taking_observations", turn_taking_observations)
+        _require_bool("schedule_observation", schedule_observation)
+        if schedule_observation and not turn_taking_observations:
+            raise ValueError(
+                "schedule_observation needs turn_taking_observations=True: the schedule is "
+                "keyed by the module's priority, which the turn-taking block draws"
+            )
         if not isinstance(observation_frame, str) or observation_frame not in FRAMES:
             raise ValueError(
                 f"observation_frame must be one of {FRAMES}, got {observation_frame!r}"
@@ -283,6 +298,7 @@ class FreeformReconfigEnv(ParallelEnv):
         self.slot_tolerance = float(slot_tolerance)
         self.reassign_slots = bool(reassign_slots)
         self.turn_taking_observations = bool(turn_taking_observations)
+        self.schedule_observation = bool(schedule_observation)
         self.observation_frame = observation_frame
         self.render_mode = render_mode
         self._pairs, self._pair_names = _resolve_pairs(num_modules, pair, pairs_file)
@@ -293,7 +309,11 @@ class FreeformReconfigEnv(ParallelEnv):
         self._observation_space = spaces.Box(
             -1.0,
             1.0,
-            (observation_size(max_neighbours, self.turn_taking_observations),),
+            (
+                observation_size(
+                    max_neighbours, self.turn_taking_observations, self.schedule_observation
+                ),
+            ),
             dtype=np.float32,
         )
         self._action_space = spaces.Box(-1.0, 1.0, (ACTION_SIZE,), dtype=np.float32)
@@ -590,6 +610,9 @@ class FreeformReconfigEnv(ParallelEnv):
             turn_taking=self._turns if self.turn_taking_observations else None,
             frame=self.observation_frame,
         )
+        if self.schedule_observation:
+            schedule = schedule_numbers(self._turns.priority, np.asarray(self.steps))
+            obs = np.concatenate([obs, schedule[:, None]], axis=-1)
         return dict(zip(self.possible_agents, obs, strict=True))
 
     def episode_metrics(self) -> dict[str, float]:

@@ -38,6 +38,11 @@ index (K = max_neighbours)  meaning
                             go last step (0/1), its priority (0 for a padded slot)
 ==========================  ===============================================================
 
+With ``schedule_observation`` (an env option, off by default; it needs the turn-taking block,
+whose priority keys it) one more entry ends the vector: `schedule_numbers`, a number in
+[-1, 1) hashed from the module's priority and the step count, a pseudo-random schedule that
+lets a deterministic policy decorrelate its choices from its neighbours' and over time.
+
 With ``observation_frame="slot"`` (an env option; the default ``"world"`` is v1's) every
 vector a module observes (its neighbours' offsets) is given in its own *slot frame*: x points
 from the module to its slot, y a quarter turn counter-clockwise from it (a module on its slot,
@@ -76,6 +81,12 @@ NEIGHBOUR_FEATURES = 6
 # per neighbour its request and priority.
 TURN_OWN_FEATURES = 4
 TURN_NEIGHBOUR_FEATURES = 2
+# The schedule entry (``schedule_observation``): one number, last in the vector.
+SCHEDULE_FEATURES = 1
+# SplitMix64's constants (Steele, Lea and Flood 2014): a bijective mix of 64 bits whose output
+# bits each depend on every input bit, so neighbouring inputs give unrelated outputs.
+_SPLITMIX_INCREMENT = np.uint64(0x9E3779B97F4A7C15)
+_SPLITMIX_MULTIPLIERS = (np.uint64(0xBF58476D1CE4E5B9), np.uint64(0x94D049BB133111EB))
 # Steps of waiting that the squashed wait resolves: a few rolls' time (a roll across one
 # neighbour takes about 1 / MAX_STEP_DISTANCE = 5 steps).
 WAIT_SCALE = 10.0
@@ -115,10 +126,12 @@ def out_of_frames(vectors: np.ndarray, cos: np.ndarray, sin: np.ndarray) -> np.n
     return np.stack([cos * x - sin * y, sin * x + cos * y], axis=-1)
 
 
-def observation_size(max_neighbours: int, turn_taking: bool = False) -> int:
+def observation_size(max_neighbours: int, turn_taking: bool = False, schedule: bool = False) -> int:
     size = OWN_FEATURES + NEIGHBOUR_FEATURES * max_neighbours
     if turn_taking:
         size += TURN_OWN_FEATURES + TURN_NEIGHBOUR_FEATURES * max_neighbours
+    if schedule:
+        size += SCHEDULE_FEATURES
     return size
 
 
@@ -129,6 +142,29 @@ class TurnTaking:
     requested: np.ndarray  # bool: asked to go in the last step
     waited: np.ndarray  # int: steps since the module last rolled
     priority: np.ndarray  # float in [-1, 1], drawn per module and episode
+
+
+def schedule_numbers(priority: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """(..., N) numbers in [-1, 1), one per module: a hash of its priority (its float32 bits)
+    and the episode's step count ``steps`` (...,), by SplitMix64.
+
+    A pseudo-random schedule: the same module at the same step always reads the same number,
+    so a policy that acts on it is a deterministic function of its observation, yet the
+    numbers of two modules, and of one module at two steps, are unrelated, as coin flips are.
+    What a deployed robot computes from its own id and clock; what the turn-taking block
+    alone does not give a deterministic policy (benchmarks/deterministic_rules.py: a rule that
+    asks when this number is low scores as the coin flip, the rules that reason about the
+    state below it).
+    """
+    bits = np.ascontiguousarray(priority, dtype=np.float32).view(np.uint32).astype(np.uint64)
+    step = np.asarray(steps, dtype=np.int64).astype(np.uint64)[..., None] & np.uint64(0xFFFFFFFF)
+    with np.errstate(over="ignore"):  # the mix is arithmetic modulo 2**64
+        x = ((bits << np.uint64(32)) | step) + _SPLITMIX_INCREMENT
+        x = (x ^ (x >> np.uint64(30))) * _SPLITMIX_MULTIPLIERS[0]
+        x = (x ^ (x >> np.uint64(27))) * _SPLITMIX_MULTIPLIERS[1]
+        x = x ^ (x >> np.uint64(31))
+    # the top 53 bits, exactly representable, as a number in [0, 1), then [-1, 1)
+    return ((x >> np.uint64(11)).astype(np.float64) * 2.0**-52 - 1.0).astype(np.float32)
 
 
 def observe(

@@ -100,7 +100,7 @@ from .env import (
     sharing_is_optimal,
 )
 from .metrics import congruence_many
-from .observations import TurnTaking, observe, out_of_frames, slot_frames
+from .observations import TurnTaking, observe, out_of_frames, schedule_numbers, slot_frames
 from .rewards import mean_field_rewards, module_rewards, target_bond_share
 
 # More worlds than this in one process buy no speed (the arrays outgrow the caches) and
@@ -513,6 +513,9 @@ class FreeformReconfigVectorEnv(VectorEnv):
             frame=reference.observation_frame,
             compiled=self.compiled,
         )
+        if reference.schedule_observation:
+            schedule = schedule_numbers(self._turns.priority, self._steps)
+            observations = np.concatenate([observations, schedule[..., None]], axis=-1)
         return observations.reshape(self.num_envs, -1)
 
     def _neighbours(self) -> np.ndarray:

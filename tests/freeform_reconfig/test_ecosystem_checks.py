@@ -26,6 +26,7 @@ def test_parallel_api_and_seeding_with_the_observation_options():
         freeform_reconfig.parallel_env,
         pair=PAIRS_UNDER_TEST,
         turn_taking_observations=True,
+        schedule_observation=True,
         observation_frame="slot",
     )
     parallel_api_test(make(max_steps=60), num_cycles=100)

@@ -1,5 +1,6 @@
 """The turn-taking block of the observation (``turn_taking_observations=True``): each entry
-against what happened, and the cut-vertex bit against a plain graph computation."""
+against what happened, and the cut-vertex bit against a plain graph computation; and the
+schedule entry (``schedule_observation=True``) against its hash."""
 
 from __future__ import annotations
 
@@ -11,9 +12,11 @@ import freeform_reconfig
 from freeform_reconfig.observations import (
     NEIGHBOUR_FEATURES,
     OWN_FEATURES,
+    SCHEDULE_FEATURES,
     TURN_NEIGHBOUR_FEATURES,
     WAIT_SCALE,
     observation_size,
+    schedule_numbers,
 )
 
 K = 6  # max_neighbours, the default
@@ -117,3 +120,50 @@ def test_a_line_s_ends_are_not_cut_and_its_inside_is():
 def test_the_option_must_be_a_bool():
     with pytest.raises(ValueError, match="turn_taking_observations"):
         freeform_reconfig.parallel_env(turn_taking_observations="yes")
+
+
+# ---- the schedule entry (schedule_observation) ----
+
+
+def test_the_schedule_entry_ends_the_vector_and_is_the_hash_of_priority_and_step():
+    env = make(pair="line_to_U", schedule_observation=True)
+    plain = make(pair="line_to_U")
+    assert env.observation_space("module_0").shape == (observation_size(K, True, True),)
+    assert observation_size(K, True, True) == observation_size(K, True) + SCHEDULE_FEATURES
+    observations, _ = env.reset(seed=4)
+    reference, _ = plain.reset(seed=4)
+    rng = np.random.default_rng(1)
+    for step in range(30):
+        priority = env.unwrapped._turns.priority
+        expected = schedule_numbers(priority, np.asarray(step))
+        rows = as_rows(env, observations)
+        assert np.array_equal(rows[:, -1], expected)
+        # everything before it is the turn-taking observation as it was
+        assert np.array_equal(rows[:, :-1], as_rows(plain, reference))
+        actions = {a: rng.uniform(-1, 1, 3).astype(np.float32) for a in env.possible_agents}
+        observations = env.step(actions)[0]
+        reference = plain.step(actions)[0]
+
+
+def test_schedule_numbers_are_fixed_unrelated_and_spread_over_the_interval():
+    priority = np.random.default_rng(0).uniform(-1, 1, 12).astype(np.float32)
+    numbers = np.stack([schedule_numbers(priority, np.asarray(t)) for t in range(500)])
+    assert np.array_equal(
+        numbers, np.stack([schedule_numbers(priority, np.asarray(t)) for t in range(500)])
+    )
+    assert numbers.dtype == np.float32 and numbers.min() >= -1.0 and numbers.max() < 1.0
+    assert abs(float(np.mean(numbers < 0)) - 0.5) < 0.03  # below 0 half the time, as a coin
+    # unrelated across modules and across steps: correlations near 0
+    across_modules = np.corrcoef(numbers.T)[np.triu_indices(12, 1)]
+    assert np.max(np.abs(across_modules)) < 0.2
+    assert abs(np.corrcoef(numbers[:-1].ravel(), numbers[1:].ravel())[0, 1]) < 0.1
+    # batched (worlds, modules) with one step count per world, as the vector env asks
+    batch = schedule_numbers(np.stack([priority, priority]), np.array([3, 7]))
+    assert np.array_equal(batch[0], numbers[3]) and np.array_equal(batch[1], numbers[7])
+
+
+def test_the_schedule_needs_the_turn_taking_block_and_a_bool():
+    with pytest.raises(ValueError, match="schedule_observation needs turn_taking_observations"):
+        freeform_reconfig.parallel_env(schedule_observation=True)
+    with pytest.raises(ValueError, match="schedule_observation"):
+        make(schedule_observation="yes")

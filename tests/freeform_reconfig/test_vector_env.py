@@ -133,8 +133,25 @@ def _compare_with_parallel_envs(num_worlds, steps, seed, **kwargs):
             120,
             {"pair": ["zigzag_to_line", "random"], "max_steps": 50, "observation_frame": "slot"},
         ),
+        (
+            3,
+            120,
+            {
+                "pair": ["line_to_L", "random"],
+                "max_steps": 50,
+                "turn_taking_observations": True,
+                "schedule_observation": True,
+            },
+        ),
     ],
-    ids=["library-mix", "random-pairs", "congruence-termination", "turn-taking", "slot-frame"],
+    ids=[
+        "library-mix",
+        "random-pairs",
+        "congruence-termination",
+        "turn-taking",
+        "slot-frame",
+        "schedule",
+    ],
 )
 def test_vector_env_world_b_is_parallel_env_seeded_s_plus_b(num_worlds, steps, kwargs):
     episodes = _compare_with_parallel_envs(num_worlds, steps, seed=3, **kwargs)

@@ -452,8 +452,14 @@ def _two_mode_record(label, seed, by_mode):
         return {"training": {"summary": rows}}
 
     evaluations = {mode: summary(*values) for mode, values in by_mode.items()}
-    return {"label": label, "seed": seed, "train_seconds": 1.0, "curve": [],
-            "evaluations": evaluations["deterministic"], "evaluations_by_mode": evaluations}  # fmt: skip
+    return {
+        "label": label,
+        "seed": seed,
+        "train_seconds": 1.0,
+        "curve": [],
+        "evaluations": evaluations["deterministic"],
+        "evaluations_by_mode": evaluations,
+    }
 
 
 def test_margins_and_tests_are_reported_in_both_modes_against_the_best_floor_per_pair(tmp_path):
@@ -464,14 +470,17 @@ def test_margins_and_tests_are_reported_in_both_modes_against_the_best_floor_per
         "IPPO": [((0.5, 0.625), (0.5, 0.75)), ((0.5, 0.5), (0.625, 0.5))],
     }
     records = {
-        f"{label}_seed{seed}": _two_mode_record(label, seed, dict(zip(("deterministic", "sampled"), v)))
+        f"{label}_seed{seed}": _two_mode_record(
+            label, seed, dict(zip(("deterministic", "sampled"), v, strict=True))
+        )
         for label, trials in values.items()
         for seed, v in enumerate(trials)
     }
+
     # the best floor differs by pair: hold still on p, the coin flip on q
     def floor(p, q):
-        return {"training": {task: {"congruence": {"mean": value, "ci95": 0.0}}
-                             for task, value in (("p@12", p), ("q@12", q), ("all", (p + q) / 2))}}  # fmt: skip
+        tasks = (("p@12", p), ("q@12", q), ("all", (p + q) / 2))
+        return {"training": {task: {"congruence": {"mean": v, "ci95": 0.0}} for task, v in tasks}}
 
     floors = {"hold_still": floor(0.5, 0.25), "coin_flip": floor(0.375, 0.75)}
     results = report.aggregate(comparison, records, floors)
@@ -499,7 +508,8 @@ def test_margins_and_tests_are_reported_in_both_modes_against_the_best_floor_per
     # training det., training sampled, margin det., margin sampled, success det., sampled
     assert row.split(" | ")[2:4] == ["0.531 ± 0.397", "0.594 ± 0.397"]
     assert "-0.094 ± 0.397" in row and "+0.219 ± 0.199" not in row
-    assert f"| IPPO | {report._difference_cell(results['against_reference']['IPPO']['training']['congruence'])} |" in readme
+    headline_cell = results["against_reference"]["IPPO"]["training"]["congruence"]
+    assert f"| IPPO | {report._difference_cell(headline_cell)} |" in readme
 
 
 def test_compare_readme_needs_the_markers_before_it_trains(tmp_path, capsys):
@@ -554,7 +564,7 @@ def test_every_trial_is_evaluated_in_both_modes_on_its_own_env_settings(
         "  IPPO.turns:\n"
         "    run: IPPO\n"
         "    config: {model_config: {action_distribution: gated}}\n"
-        "    env_config: {turn_taking_observations: true}",
+        "    env_config: {turn_taking_observations: true, schedule_observation: true}",
     ).replace("module_counts: [12, 16]", "module_counts: [12]")
     file, out = write(tmp_path, text), tmp_path / "results"
     exit_code, _, _ = run(capsys, "compare", file, "--out-dir", out)
@@ -572,11 +582,13 @@ def test_every_trial_is_evaluated_in_both_modes_on_its_own_env_settings(
     assert len(modes["sampled"]["training"]["congruence"]["per_seed"]) == 3
     table = (out / "comparison.md").read_text()
     assert "## Both evaluation modes" in table and "| IPPO.turns | training |" in table
-    # the turns arm trained and was evaluated on the 59-entry observation: a policy run on an
-    # env of the other layout is refused, so its evaluation would have failed
+    # the turns arm trained and was evaluated on the 60-entry observation (the turn-taking
+    # block and the schedule): a policy run on an env of the other layout is refused, so its
+    # evaluation would have failed
     (trial,) = (out / "tune" / "IPPO.turns_seed0").glob("IPPO_*")
     params = json.loads((trial / "params.json").read_text())
     assert params["env_config"]["turn_taking_observations"] is True
+    assert params["env_config"]["schedule_observation"] is True
 
 
 def test_evaluation_sets_scale_shapes_and_step_limits_with_the_module_count(tmp_path):
