@@ -22,10 +22,11 @@ decision (whether to ask):
   exclusion by priority, how distributed algorithms break ties among anonymous processes);
   ``mutex_backoff``: mutex, and a module that asked last step and did not move yields one
   step; ``clock P``: a module asks in half of every P steps, its phase set by its priority
-  (time division, with a step counter the policy keeps); ``hashed``: a module asks when a
-  hash of its priority and the step number, read as a number in [0, 1), lies below 0.5 (a
-  pseudo-random schedule: a deterministic function of what the module knows, which draws no
-  random number at run time, yet decorrelates neighbours and steps as a coin does);
+  (time division, with a step counter the policy keeps); ``hashed``: a module asks when the
+  env's schedule number (`freeform_reconfig.observations.schedule_numbers`, a hash of its
+  priority and the step number in [-1, 1)) lies below 0 (a pseudo-random schedule: a
+  deterministic function of what the module knows, which draws no random number at run time,
+  yet decorrelates neighbours and steps as a coin does);
   ``no_cut``: the go decision also holds a module that is a cut vertex of what it senses (its
   roll would split it).
 
@@ -38,10 +39,8 @@ the same episodes are the reference: the best of them is the floor a policy must
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import platform
-import struct
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,6 +56,7 @@ from freeform_reconfig.observations import (
     SLOT_DISTANCE,
     TURN_NEIGHBOUR_FEATURES,
     TURN_OWN_FEATURES,
+    schedule_numbers,
 )
 from freeform_reconfig.policies import COIN_FLIP_GRID, GO, HOLD, CoinFlipGreedyPolicy
 from rllib_altruism.studies.comparison.spec import load_comparison_file
@@ -150,8 +150,9 @@ class DeterministicRule:
     def asks(self, obs: np.ndarray) -> bool:
         if self.no_cut and self.layout.cut_vertex(obs):
             return False
-        if self.go == "hashed":
-            return hashed_uniform(self.layout.priority(obs), self.step) < HASHED_GO_SHARE
+        if self.go == "hashed":  # below 0 half the time, as the coin flip with p = 0.5
+            number = schedule_numbers(np.float32([self.layout.priority(obs)]), self.step)
+            return bool(number[0] < 0.0)
         if self.go == "clock":
             phase = (self.layout.priority(obs) + 1.0) / 2.0
             return (self.step / self.clock_period + phase) % 1.0 < 0.5
@@ -170,16 +171,6 @@ class DeterministicRule:
             )
             return not rivals.any()
         return True
-
-
-HASHED_GO_SHARE = 0.5  # the coin flip's p = 0.5, as a schedule
-
-
-def hashed_uniform(priority: float, step: int) -> float:
-    """A number in [0, 1) fixed by (priority, step): the first 8 bytes of their BLAKE2b
-    digest over 2**64. The same module at the same step always gets the same number."""
-    digest = hashlib.blake2b(struct.pack("<fq", priority, step), digest_size=8).digest()
-    return int.from_bytes(digest, "little") / 2.0**64
 
 
 # name: (velocity, go, options)

@@ -90,12 +90,18 @@ def test_a_rule_plays_the_same_episode_twice():
     assert first == second
 
 
-def test_the_hashed_schedule_is_a_fixed_function_that_asks_about_half_the_time():
-    numbers = [rules.hashed_uniform(0.25, step) for step in range(2000)]
-    assert numbers == [rules.hashed_uniform(0.25, step) for step in range(2000)]
-    assert all(0.0 <= u < 1.0 for u in numbers)
-    assert abs(np.mean(np.array(numbers) < rules.HASHED_GO_SHARE) - 0.5) < 0.05
-    # two modules (two priorities) decide independently: their choices agree about half the time
-    other = [rules.hashed_uniform(-0.75, step) for step in range(2000)]
-    agree = np.mean((np.array(numbers) < 0.5) == (np.array(other) < 0.5))
-    assert abs(agree - 0.5) < 0.05
+def test_the_hashed_rule_asks_when_the_envs_schedule_number_is_below_zero():
+    env = freeform_reconfig.parallel_env(
+        pair="line_to_U", max_steps=50, turn_taking_observations=True, schedule_observation=True
+    )
+    observations, _ = env.reset(seed=2)
+    rule = rules.rule_policy("hashed", env)
+    asked = []
+    for _ in range(20):
+        actions = rule(observations)
+        for agent, obs in observations.items():
+            if obs[2] > 0:  # off its slot: the rule decides by the schedule the env shows
+                assert (actions[agent][2] == GO) == (obs[-1] < 0.0)
+                asked.append(actions[agent][2] == GO)
+        observations = env.step(actions)[0]
+    assert 0.3 < np.mean(asked) < 0.7
