@@ -1,7 +1,7 @@
 """The planner beside the lower bound on time: what a centralised reference reaches per pair.
 
     python benchmarks/planner.py [--pairs line_to_L ...] [--sizes 12 24 48] [--seeds 20]
-        [--max-steps N] [--out benchmarks/results/planner.json]
+        [--only-seeds 3 5 ...] [--max-steps N] [--out benchmarks/results/planner.json]
 
 For every library pair (one episode: the world and the planner are deterministic) and for
 ``--seeds`` random pairs of each size in ``--sizes``: success (the target shape with its
@@ -241,6 +241,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--pairs", nargs="*", default=list(freeform_reconfig.PAIRS))
     parser.add_argument("--sizes", nargs="*", type=int, default=list(SIZES))
     parser.add_argument("--seeds", type=int, default=SEEDS)
+    parser.add_argument(
+        "--only-seeds",
+        nargs="*",
+        type=int,
+        help="run these random seeds only (to study failures one by one; marks the run partial)",
+    )
     parser.add_argument("--max-steps", type=int, default=MAX_STEPS)
     parser.add_argument("--partial", action="store_true", help="mark the result as partial")
     parser.add_argument(
@@ -253,6 +259,7 @@ def main(argv=None) -> dict:
         list(args.pairs) == list(freeform_reconfig.PAIRS)
         and list(args.sizes) == list(SIZES)
         and args.seeds == SEEDS
+        and args.only_seeds is None
     )
     result = {
         "benchmark": "planner",
@@ -281,7 +288,8 @@ def main(argv=None) -> dict:
         env = freeform_reconfig.parallel_env(
             num_modules=size, pair="random", max_steps=args.max_steps
         )
-        runs = [run_episode(env, seed=seed) for seed in range(args.seeds)]
+        seeds = range(args.seeds) if args.only_seeds is None else args.only_seeds
+        runs = [run_episode(env, seed=seed) for seed in seeds]
         summary = summarise(runs)
         result["random"][str(size)] = {"summary": summary, "episodes": runs}
         ratio = summary["mean_ratio"]

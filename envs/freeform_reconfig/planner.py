@@ -123,6 +123,9 @@ GOAL_REACH = BOND_DISTANCE - 1e-6
 # Radius kept clear around free slots other than the mover's own: the env settles a module
 # within slot_tolerance (0.25) of its assigned slot, and a passing mover must not be settled.
 SETTLE_ZONE = 0.3
+# A free slot with nothing within BOND_DISTANCE + this of it (but the mover) settles no one: a
+# crawl may pass over it. The margin covers a mover started later passing by at SEPARATION.
+LONELY_SLOT_MARGIN = 0.05
 # A free slot needs this clearance from every still module to be a goal (the env settles at
 # no less than 0.95; a margin so that a module settled there is not pressed against another).
 SLOT_CLEARANCE = 0.97
@@ -326,7 +329,9 @@ def enclosed(obstacles: np.ndarray, points: np.ndarray) -> np.ndarray:
         rows = np.clip(cells[:, :1] + di[None], 0, shape[0] - 1)
         cols = np.clip(cells[:, 1:] + dj[None], 0, shape[1] - 1)
         blocked[rows.ravel(), cols.ravel()] = True
-    labels, _ = ndimage_label(~blocked)
+    # 8-connected: a passage just wide enough for a module, running diagonally across the
+    # raster, is a chain of cells touching at corners (4-connectivity cut it: seed 0 of 12)
+    labels, _ = ndimage_label(~blocked, structure=_EIGHT_NEIGHBOURS)
     border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     border = border[border > 0]
     # per label: its part reaches the border (a table look-up per cell, not a search)
@@ -370,6 +375,7 @@ def _stencil(radius: float) -> tuple[np.ndarray, np.ndarray]:
 
 # the raster cells of one obstacle in ``enclosed`` (the same for every obstacle)
 _POCKET_DISC = _disc(POCKET_RADIUS)
+_EIGHT_NEIGHBOURS = np.ones((3, 3), dtype=bool)
 
 
 def is_open(slot: np.ndarray, occupied: np.ndarray) -> bool:
@@ -743,13 +749,38 @@ class PlannerPolicy:
         move.context = old.context
         return move
 
-    def _open_slots(self, free_positions) -> list[int]:
-        """Free slots the env could settle a module on now: no still module overlaps them.
-        (A passing mover keeps off their settling zones; a slot a still module covers
-        settles no one.)"""
+    def _open_slots(self, free_positions, mover: int | None = None) -> list[int]:
+        """Free slots the env could settle ``mover`` (None: any module) on: no still module
+        overlaps them, and something it would bond to lies near (a passing mover keeps off
+        their settling zones; a slot a still module covers settles no one)."""
         still = self.env.world.positions[~self.active]
         gaps = np.linalg.norm(free_positions[:, None] - still[None], axis=-1)
-        return list(np.flatnonzero(gaps.min(axis=1) >= MIN_CENTRE_DISTANCE))
+        uncovered = gaps.min(axis=1) >= MIN_CENTRE_DISTANCE
+        return list(np.flatnonzero(uncovered & self._settleable(free_positions, mover)))
+
+    def _settleable(self, points, mover: int | None) -> np.ndarray:
+        """Per point (a free slot): the env could settle ``mover`` there, as far as bonds go.
+
+        The env settles a module only where it keeps a bond (``World.settle``): on a slot
+        that no other module can be within bond distance of while the mover passes, it
+        settles no one, so a crawl may pass over it (a leaf on top of a column rolls over a
+        slot apart from the structure that it alone lies beside). Within reach: every
+        module but the mover where it stands, and every other mover's path and slot; with a
+        margin for a mover started later that passes by (it keeps ``SEPARATION`` from this
+        one)."""
+        points = np.asarray(points, dtype=float).reshape(-1, 2)
+        if mover is None or not len(points):
+            return np.ones(len(points), dtype=bool)
+        positions = self.env.world.positions
+        keep = np.ones(len(positions), dtype=bool)
+        keep[mover] = False
+        near = [positions[keep]]
+        for other in self.movers.values():
+            if other.module != mover:
+                near += [other.samples, other.slot_position[None]]
+        near = np.vstack(near)
+        gaps = np.linalg.norm(points[:, None] - near[None], axis=-1).min(axis=1)
+        return gaps <= BOND_DISTANCE + LONELY_SLOT_MARGIN
 
     def _pending_settlers(self, free_positions) -> dict[int, np.ndarray]:
         """Still modules off their slots yet within settling distance of the free slot the
@@ -818,7 +849,9 @@ class PlannerPolicy:
             # see the fill order): the env may still settle it there, but not at our asking
             if done.any() and np.linalg.norm(done_positions - slot, axis=1).min() > BOND_DISTANCE:
                 continue
-            zones = [j for j in self._open_slots(free_positions) if j != k and unclaimed[j]]
+            zones = [
+                j for j in self._open_slots(free_positions, module) if j != k and unclaimed[j]
+            ]
             move = self._search(module, free_positions[[k]], [k], free, free_positions, zones)
             if move is not None and self._compatible(move):
                 self.movers[module] = move
@@ -855,6 +888,18 @@ class PlannerPolicy:
         waits = np.zeros(len(obstacles), dtype=bool)
         waits[: len(standing)] = ~env.done_mask[standing]
         open_slots = np.flatnonzero(unclaimed)
+        # a free slot that a module still to move covers lies in that module's own place:
+        # walled in by modules still to move, it opens when they go (seed 0 of 12: a slot
+        # under two modules of a chain, the done part on one side). Only the walls that stay
+        # (done modules, the movers' slots, the goal) can shut it in.
+        to_waiting = np.linalg.norm(
+            free_positions[open_slots][:, None] - obstacles[waits][None], axis=-1
+        )
+        covered = (to_waiting < SLOT_CLEARANCE).any(axis=1)
+        lasting = obstacles[~waits]
+        covered_points = free_positions[open_slots[covered]]
+        covered_before = enclosed(lasting, covered_points)
+        open_slots = open_slots[~covered]
         points = np.vstack([obstacles[waits], free_positions[open_slots]])
         shut_before = enclosed(obstacles, points)  # the same for every goal
         alone_before: dict[int, bool] = {}  # per module, tested without its own disk
@@ -870,6 +915,11 @@ class PlannerPolicy:
             newly[waits.sum() + np.flatnonzero(open_slots == g)] = False  # g itself
             if newly.any():
                 continue
+            if len(covered_points):
+                others = ~np.all(covered_points == slot, axis=1)  # g itself
+                lasting_g = np.vstack([lasting, slot[None]])
+                if (enclosed(lasting_g, covered_points) & ~covered_before & others).any():
+                    continue
             wedged = False
             for k in np.flatnonzero(waits & (to_slot < POCKET_NEAR)):
                 if k not in alone_before:
@@ -948,7 +998,9 @@ class PlannerPolicy:
         return pivot_ids, pivot_positions, future, len(ids)
 
     def _plan(self, module, goals, free, free_positions, unclaimed) -> _Move | None:
-        others = [k for k in self._open_slots(free_positions) if k not in goals and unclaimed[k]]
+        others = [
+            k for k in self._open_slots(free_positions, module) if k not in goals and unclaimed[k]
+        ]
         return self._search(module, free_positions[goals], goals, free, free_positions, others)
 
     def _search(self, module, goal_positions, goals, free, free_positions, zone_slots):
@@ -1302,6 +1354,7 @@ class PlannerPolicy:
             # a path over another goal's settling zone would be settled there: that goal's
             # own (shorter) crawl is among the candidates instead
             others = free_positions[[g for g in goals if g != slot]]
+            others = others[self._settleable(others, module)]
             if len(others) and (
                 np.linalg.norm(samples[:, None] - others[None], axis=-1).min() < SETTLE_ZONE
             ):

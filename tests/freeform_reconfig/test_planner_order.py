@@ -61,9 +61,9 @@ def _record_starts(policy):
 
 def test_a_slot_apart_from_the_done_part_is_taken_only_when_nothing_else_is_in_flight():
     apart = 0
-    # seed 0 was a deadlock before the done part grew as one piece; seed 19 needs one slot
-    # apart from it
-    for seed in (0, 19):
+    # seed 0 was a deadlock before the done part grew as one piece; seed 7 needs one slot
+    # apart from it (seed 19 did until the pocket test saw passages running diagonally)
+    for seed in (0, 7):
         env = freeform_reconfig.parallel_env(num_modules=12, pair="random", max_steps=600)
         policy = PlannerPolicy(env)
         starts = _record_starts(policy)
