@@ -29,7 +29,7 @@ from scipy.sparse.csgraph import connected_components
 
 import freeform_reconfig
 from freeform_reconfig.bounds import infeasibility, time_lower_bound
-from freeform_reconfig.planner import CONFLICT, STALL_CLASSES, PlannerPolicy
+from freeform_reconfig.planner import CONFLICT, REHEARSED_SETTINGS, STALL_CLASSES, PlannerPolicy
 
 STEP_LIMIT = "step limit"
 
@@ -101,6 +101,12 @@ def run_episode(env, seed: int) -> dict:
         "euclidean_bound": bound.euclidean_steps,
         "ratio": time_taken / bound.steps if success and bound.steps else None,
         "planning_seconds": policy.planning_seconds,
+        # settings the planner played the episode through in a copy of the env before
+        # acting (it replays the first that completes the pair), and the one it played
+        "rehearsals": len(policy.rehearsal_outcomes),
+        "settings": REHEARSED_SETTINGS.index(policy.settings)
+        if policy.settings in REHEARSED_SETTINGS
+        else None,
         "mean_movers": float(np.mean(in_flight)) if in_flight else 0.0,
         "max_movers": int(max(in_flight, default=0)),
         "moves": policy.moves_started,
@@ -198,6 +204,12 @@ def summarise(runs: list[dict]) -> dict:
         "mean_ratio": float(np.mean(ratios)) if ratios else None,
         "max_ratio": float(np.max(ratios)) if ratios else None,
         "mean_planning_seconds": float(np.mean([r["planning_seconds"] for r in runs])),
+        "mean_rehearsals": float(np.mean([r.get("rehearsals", 0) for r in runs])),
+        # episodes a setting other than the default completed (after the default failed in
+        # its rehearsal)
+        "completed_by_later_settings": int(
+            sum(1 for r in runs if r["success"] and (r.get("settings") or 0) > 0)
+        ),
         "max_planning_seconds": float(np.max([r["planning_seconds"] for r in runs])),
         "stalls": stalls,
         "failures": failures,
@@ -337,9 +349,9 @@ def report(result: dict) -> str:
             "",
             "| random pairs | episodes | success | congruence | collisions | loops | breaks "
             "| held by the shield | on slots at the end | time (mean / max) | mean time / bound "
-            "| planning s (mean / max) | failures by class (episodes) "
-            "| failures with the done part in pieces |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| planning s (mean / max) | settings rehearsed (mean) | successes by a later "
+            "setting | failures by class (episodes) | failures with the done part in pieces |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for size, entry in result["random"].items():
             m = entry["summary"]
@@ -350,7 +362,9 @@ def report(result: dict) -> str:
                 f"| {size} modules | {m['episodes']} | {m['success']:.2f} | {m['congruence']:.3f} "
                 f"| {m['collisions']} | {m['loops']} | {m['breaks']} | {m['shielded']} "
                 f"| {m['mean_done_share']:.2f} | {times} | {ratio} | "
-                f"{m['mean_planning_seconds']:.2f} / {m['max_planning_seconds']:.2f} | {failures} "
+                f"{m['mean_planning_seconds']:.2f} / {m['max_planning_seconds']:.2f} | "
+                f"{m.get('mean_rehearsals', 0):.2f} | {m.get('completed_by_later_settings', '-')} "
+                f"| {failures} "
                 f"| {m.get('failures_in_pieces', '-')} |"
             )
         lines += [

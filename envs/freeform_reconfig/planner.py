@@ -87,14 +87,27 @@ the modules already in place, in an order that encloses no free slot):
   and scaffolds try the ``MAX_CANDIDATES`` free modules nearest the joint or the lonely slot,
   as goal searches do (each try is a search of the whole surface).
 
+* **Rehearsals.** The rules above pick one of several workable moves at every decision, and
+  the episode is chaotic in those picks: a different parking move, and the env settles
+  another module elsewhere (done modules never move again), so one set of choices deadlocks
+  where another completes. Before it acts, the planner therefore plays the whole episode in
+  copies of the env (``copy_of_env``: the world is deterministic), planning live with each of
+  ``REHEARSED_SETTINGS`` in turn (how many movers a decision plans, how often a module may be
+  parked, how finely parking points are spread) until one completes the pair, and then
+  replays that rehearsal's actions in the real env, checking step by step that the env
+  stands where the rehearsal stood (failing all, it replays the one that put the most
+  modules on their slots). ``PlannerPolicy(env, rehearsals=0)`` plans live, in one pass.
+
 A pair the planner cannot finish leaves ``stall_reason`` set (for the benchmark's table,
 which classes it by ``STALL_CLASSES``: enclosed slot, unreachable part, deadlock, conflict);
 ``stalled`` says that nothing moves and nothing can start. Planning time (everything the
-policy computes, the shield included) is accumulated in ``planning_seconds`` per episode.
+policy computes, the shield and the rehearsals, their env steps included) is accumulated in
+``planning_seconds`` per episode.
 """
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 
@@ -221,6 +234,52 @@ STALL_CLASSES = {
     STALL_NO_CRAWL: UNREACHABLE,
     STALL_CONFLICT: CONFLICT,
 }
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """The planner's knobs that decide which of several workable moves it makes: how many
+    movers a decision plans in full, how often a module may be parked, how finely parking
+    points are spread round a module. No setting wins every pair (the episodes are chaotic
+    in them: one other parking move and the env settles another module elsewhere), so the
+    planner rehearses several (``REHEARSED_SETTINGS``)."""
+
+    max_candidates: int = MAX_CANDIDATES
+    max_parking_per_module: int = MAX_PARKING_PER_MODULE
+    parking_angles: int = PARKING_ANGLES
+
+
+# The settings a rehearsing planner tries, in this order, until one completes the pair in
+# its copy of the env: the default first (it alone completes most pairs), then the ones that
+# completed other pairs of the 12-module benchmark set.
+REHEARSED_SETTINGS = (
+    PlannerSettings(),
+    PlannerSettings(max_parking_per_module=4),
+    PlannerSettings(max_candidates=10, parking_angles=24),
+    PlannerSettings(max_candidates=3, max_parking_per_module=3),
+)
+# What the planner counts per episode (the benchmark's columns): a replay takes them from
+# the rehearsal it plays.
+EPISODE_COUNTERS = (
+    "aborted",
+    "shielded",
+    "pivot_mismatches",
+    "moves_started",
+    "parking_moves",
+    "joint_moves",
+    "bridge_moves",
+)
+
+
+@dataclass
+class _ScriptStep:
+    """One step of a rehearsal: where the modules stood, the actions taken, and the
+    planner's movers and stall reason after its call (for the replay to show)."""
+
+    positions: np.ndarray
+    actions: dict
+    movers: dict
+    stall_reason: str | None
 
 
 @dataclass
@@ -406,8 +465,20 @@ class PlannerPolicy:
     env's observations (their content is not used, only their keys).
     """
 
-    def __init__(self, env):
+    def __init__(
+        self,
+        env,
+        rehearsals: int = len(REHEARSED_SETTINGS),
+        settings: PlannerSettings | None = None,
+    ):
+        """``rehearsals``: how many of ``REHEARSED_SETTINGS`` it may try, each in a copy of
+        the env, before it acts (0: it plans live with ``settings``, the default's if None).
+        """
+        if not 0 <= rehearsals <= len(REHEARSED_SETTINGS):
+            raise ValueError(f"rehearsals must be in 0..{len(REHEARSED_SETTINGS)}, got {rehearsals}")
         self.env = env
+        self.rehearsals = rehearsals
+        self.settings = settings or PlannerSettings()
         self._world = None
         self.movers: dict[int, _Move] = {}  # (before the first call: nothing in flight)
         self.stall_reason: str | None = None
@@ -415,10 +486,20 @@ class PlannerPolicy:
     # --- episode state -------------------------------------------------------------------
 
     def _new_episode(self) -> None:
+        self.planning_seconds = 0.0
+        # the rehearsals of this episode: per settings tried, (succeeded, share on slots,
+        # steps), and the replay's script (None: planning live)
+        self.rehearsal_outcomes: list[tuple[bool, float, int]] = []
+        self._script: list[_ScriptStep] | None = None
+        self._script_start = 0
+        self.replay_divergences = 0
+        self._reset_planning()
+
+    def _reset_planning(self) -> None:
+        """The live planner's state, as at the start of an episode."""
         env = self.env
         self._world = env.world
         self.movers: dict[int, _Move] = {}
-        self.planning_seconds = 0.0
         self.stall_reason: str | None = None
         self.aborted = 0
         self.shielded = 0
@@ -442,6 +523,8 @@ class PlannerPolicy:
         self._pending: dict[int, np.ndarray] = {}
         self._blocked: set[int] = set()
         self._own_slots: dict[int, list[int]] = {}
+        self._every_own_slot: dict[int, list[int]] = {}
+        self._anchored = np.zeros(0, dtype=bool)
         self._next_look = 0
         self._version = 0
         self._looked_version = -1
@@ -450,6 +533,74 @@ class PlannerPolicy:
         began = time.perf_counter()
         if self.env.world is not self._world:
             self._new_episode()
+            if self.rehearsals:
+                self._rehearse()
+        if self._script is not None:
+            actions = self._replay(observations)
+        else:
+            actions = self._plan_step(observations)
+        self.planning_seconds += time.perf_counter() - began
+        return actions
+
+    # --- rehearsals ----------------------------------------------------------------------
+
+    def _rehearse(self) -> None:
+        """Play the episode in copies of the env, planning live with each of the first
+        ``rehearsals`` settings, until one completes the pair; keep the script of that one
+        (failing all, of the one that put the most modules on their slots, then the
+        fastest) for the real env to replay. The world and the planner are deterministic,
+        so the replay is the rehearsal; the replay checks that it is, step by step."""
+        best = None
+        for settings in REHEARSED_SETTINGS[: self.rehearsals]:
+            copy_env = copy_of_env(self.env)
+            planner = PlannerPolicy(copy_env, rehearsals=0, settings=settings)
+            script = []
+            observations = dict.fromkeys(copy_env.agents)
+            terminated = False
+            while copy_env.agents:
+                positions = copy_env.world.positions.copy()
+                actions = planner(observations)
+                script.append(
+                    _ScriptStep(positions, actions, dict(planner.movers), planner.stall_reason)
+                )
+                observations, _, terminations, _, _ = copy_env.step(actions)
+                terminated = any(terminations.values())
+                if planner.stalled:
+                    break
+            success = terminated and bool(copy_env.episode_metrics()["success"])
+            on_slots = float(np.mean(copy_env.done_mask))
+            self.rehearsal_outcomes.append((success, on_slots, len(script)))
+            score = (success, on_slots, -len(script))
+            if best is None or score > best[0]:
+                best = (score, settings, script, planner)
+            if success:
+                break
+        _, self.settings, self._script, planner = best
+        self._script_start = self.env.steps
+        for name in EPISODE_COUNTERS:
+            setattr(self, name, getattr(planner, name))
+        self.abort_reasons = dict(planner.abort_reasons)
+
+    def _replay(self, observations: dict) -> dict:
+        """The rehearsal's actions for this step, while the env stands where the rehearsal
+        stood; off it (it cannot happen in the deterministic world: a guard), the planner
+        plans live from here on with the rehearsal's settings."""
+        k = self.env.steps - self._script_start
+        if k >= len(self._script):  # the rehearsal stalled here: nothing moves any more
+            self.movers = {}
+            return {agent: np.array([0.0, 0.0, HOLD], dtype=np.float32) for agent in observations}
+        step = self._script[k]
+        if not np.array_equal(step.positions, self.env.world.positions):
+            self.replay_divergences += 1
+            self._script = None
+            self._reset_planning()
+            return self._plan_step(observations)
+        self.movers, self.stall_reason = step.movers, step.stall_reason
+        return {agent: step.actions[agent] for agent in observations}
+
+    # --- planning live -------------------------------------------------------------------
+
+    def _plan_step(self, observations: dict) -> dict:
         self._sync()
         now = self.env.steps
         changed = self._version != self._looked_version
@@ -459,9 +610,7 @@ class PlannerPolicy:
             self._looked_version = self._version
             self._start_movers(replan=changed)
             self._next_look = now + RECHECK_STEPS
-        actions = self._actions(observations)
-        self.planning_seconds += time.perf_counter() - began
-        return actions
+        return self._actions(observations)
 
     @property
     def stalled(self) -> bool:
@@ -563,6 +712,9 @@ class PlannerPolicy:
         slots = env._target_slots
         to_slots = np.linalg.norm(free_positions[:, None] - slots[None], axis=-1)
         depth = (to_slots <= BOND_DISTANCE).sum(axis=1)
+        # (a joint moves alone and only where it keeps every part bonded: it may take any slot
+        # it covers alone, the deepest being often out of its reach, seed 17 of 12)
+        self._every_own_slot = {owner: list(own) for owner, own in self._own_slots.items()}
         for owner, own in self._own_slots.items():
             deepest = max(depth[g] for g in own)
             self._own_slots[owner] = [g for g in own if depth[g] == deepest]
@@ -590,6 +742,7 @@ class PlannerPolicy:
             np.linalg.norm(free_positions[:, None] - anchors[None], axis=-1).min(axis=1)
             <= BOND_DISTANCE
         )
+        self._anchored = anchored
         grown = [g for g in safe if anchored[g]]
         if grown and len(grown) < len(safe):
             tiers = [grown] + tiers
@@ -629,6 +782,7 @@ class PlannerPolicy:
                 )
         if not plans and not self.movers and len(rounds) == 1:
             plans = self._parking_plans(candidates, free, free_positions, unclaimed)
+        plans = self._unstranding(plans, candidates, free, free_positions, unclaimed)
         self._cache = list(plans)
         if not plans and not self.movers:
             self.stall_reason = self._why_stalled(
@@ -638,6 +792,40 @@ class PlannerPolicy:
         self._begin(plans)
         if not self.movers:
             self.stall_reason = STALL_CONFLICT
+
+    def _unstranding(self, plans, candidates, free, free_positions, unclaimed) -> list[_Move]:
+        """The goal plans that leave some module still to move free to go once they and the
+        movers in flight have arrived (no articulation point of the structure then).
+
+        A move that leaves every module still to move a joint (the chain between two done
+        pieces, seed 13 of 12) is a deadlock one move ahead: done modules never move again.
+        Such a move waits while others are in flight; with nothing in flight, a bridge or a
+        parking move (which can still close a cycle round the joints) comes first, and only
+        failing those does it go (no worse than standing still)."""
+        if not plans or any(p.goal_slot < 0 for p in plans):
+            return plans
+        keep = [p for p in plans if not self._strands_the_rest(p)]
+        if keep or self.movers:
+            return keep
+        instead = self._parking_plans(candidates, free, free_positions, unclaimed)
+        return instead or plans
+
+    def _strands_the_rest(self, move: _Move) -> bool:
+        """Once ``move`` and the movers in flight have arrived, every module still to move
+        (none of them about to be settled by the env) is an articulation point."""
+        env = self.env
+        positions = env.world.positions.copy()
+        for other in list(self.movers.values()) + [move]:
+            positions[other.module] = other.slot_position
+        waiting = ~env.done_mask
+        waiting[list(self.movers)] = False
+        waiting[move.module] = False
+        if not waiting.any() or any(waiting[m] for m in self._pending):
+            return False
+        gaps = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
+        bonds = gaps <= BOND_DISTANCE
+        np.fill_diagonal(bonds, False)
+        return bool(articulation_points(bonds)[waiting].all())
 
     def _goal_plans(
         self, tiers, own_slots, candidates, free, free_positions, unclaimed, reusable, may_shut
@@ -676,7 +864,7 @@ class PlannerPolicy:
                         for m in movers
                     ]
                 )
-                for k in np.argsort(nearest)[:MAX_CANDIDATES]:
+                for k in np.argsort(nearest)[: self.settings.max_candidates]:
                     plan = self._reuse(movers[k], reusable)
                     allowed = {int(free[g]) for g in goal_set + own_slots.get(movers[k], [])}
                     if plan is not None and plan.goal_slot not in allowed:
@@ -1098,14 +1286,25 @@ class PlannerPolicy:
         # one search each, to every clear slot and the slots it covers alone (the widest
         # goals: a joint's moves are rare, and each costs a full search)
         goals = list(tiers[-1]) if tiers else []
-        reach = {m: goals + own_slots.get(m, []) for m in pinned}
+        # any slot a joint covers alone (in the rounds beside the done part, beside it)
+        beside_only = own_slots is not self._own_slots
+        reach = {
+            m: goals
+            + own_slots.get(m, [])
+            + [
+                g
+                for g in self._every_own_slot.get(m, [])
+                if g not in own_slots.get(m, []) and (self._anchored[g] or not beside_only)
+            ]
+            for m in pinned
+        }
         pinned = [m for m in pinned if reach[m]]
         if not pinned:
             return []
         nearest = [
             np.linalg.norm(free_positions[reach[m]] - positions[m], axis=1).min() for m in pinned
         ]
-        for k in np.argsort(nearest)[:MAX_CANDIDATES]:
+        for k in np.argsort(nearest)[: self.settings.max_candidates]:
             move = self._plan(pinned[k], reach[pinned[k]], free, free_positions, unclaimed)
             if move is None:
                 continue
@@ -1182,17 +1381,17 @@ class PlannerPolicy:
             return []
         # the surface points round every still module and their distances, once: a
         # joint's and a mover's own are dropped for each pair below
-        rings = _ring_points(positions[still])
-        owner = np.repeat(np.arange(len(still)), PARKING_ANGLES)
+        rings = _ring_points(positions[still], self.settings.parking_angles)
+        owner = np.repeat(np.arange(len(still)), self.settings.parking_angles)
         to_still = np.linalg.norm(rings[:, None] - positions[still][None], axis=-1)
         zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
         for joint in covering:
             # the nearest free modules to the joint first, as many as a goal search plans
             near = sorted(
-                (m for m in candidates if self._parked[m] < MAX_PARKING_PER_MODULE),
+                (m for m in candidates if self._parked[m] < self.settings.max_parking_per_module),
                 key=lambda m: np.linalg.norm(positions[m] - positions[joint]),
             )
-            for module in near[:MAX_CANDIDATES]:
+            for module in near[: self.settings.max_candidates]:
                 # the parts once both the joint and the mover are gone: a leaf that hangs on
                 # the joint only needs to hang on anything else
                 kept = (still != joint) & (still != module)
@@ -1248,19 +1447,22 @@ class PlannerPolicy:
         if scaffold and not lonely.any():
             return []
         plans = []
-        movable = [m for m in candidates if self._parked[m] < MAX_PARKING_PER_MODULE]
+        movable = [m for m in candidates if self._parked[m] < self.settings.max_parking_per_module]
         if scaffold:
             # a scaffold may be any module: the nearest to a lonely slot first, as many as a
             # goal search plans (each is a search of the whole surface)
             to_lonely = [
                 np.linalg.norm(free_positions[lonely] - positions[m], axis=1).min() for m in movable
             ]
-            movable = [movable[k] for k in np.argsort(to_lonely, kind="stable")[:MAX_CANDIDATES]]
+            movable = [
+                movable[k]
+                for k in np.argsort(to_lonely, kind="stable")[: self.settings.max_candidates]
+            ]
         # the parking points round every still module and their distances, once: a
         # module's own points and its own column are dropped for it below
         still_ids = np.flatnonzero(~self.active)
-        rings = _ring_points(positions[still_ids])
-        owner = np.repeat(np.arange(len(still_ids)), PARKING_ANGLES)
+        rings = _ring_points(positions[still_ids], self.settings.parking_angles)
+        owner = np.repeat(np.arange(len(still_ids)), self.settings.parking_angles)
         to_still_all = np.linalg.norm(rings[:, None] - positions[still_ids][None], axis=-1)
         to_slots = np.linalg.norm(rings[:, None] - free_positions[None], axis=-1)
         off_slots = to_slots.min(axis=1) >= SLOT_CLEARANCE
@@ -1589,6 +1791,22 @@ class PlannerPolicy:
         return {agent: commands[index[agent]] for agent in observations}
 
 
+def copy_of_env(env):
+    """A copy of a ``parallel_env`` that steps as it does from where it stands: every
+    attribute copied but the world, which is built again at the same positions (a pymunk
+    space cannot be copied; a world built at these positions steps as this one, which the
+    shield's copy relies on too)."""
+    world = env.world
+    env.world = None
+    try:
+        copied = copy.deepcopy(env)
+    finally:
+        env.world = world
+    copied.world = World(world.positions, world.target_adjacency)
+    copied.render_mode = None
+    return copied
+
+
 def _env_velocities(commands: np.ndarray) -> np.ndarray:
     """The velocities the env makes of these actions (clipped per axis, norm capped at 1)."""
     velocities = np.clip(commands[:, :2].astype(np.float64), -1.0, 1.0)
@@ -1637,10 +1855,10 @@ def _first_unpicked_step(move: _Move, pivot_ids, still_positions, picks):
     return int(pivots[bad[0]]), here[bad[0]].copy()
 
 
-def _ring_points(centres: np.ndarray) -> np.ndarray:
-    """``PARKING_ANGLES`` points at the hop distance round each centre, centre by centre:
-    where a module may sit on the surface beside it, (len(centres) * PARKING_ANGLES, 2)."""
-    angles = 2 * np.pi * np.arange(PARKING_ANGLES) / PARKING_ANGLES
+def _ring_points(centres: np.ndarray, count: int = PARKING_ANGLES) -> np.ndarray:
+    """``count`` points at the hop distance round each centre, centre by centre: where a
+    module may sit on the surface beside it, (len(centres) * count, 2)."""
+    angles = 2 * np.pi * np.arange(count) / count
     ring = HOP_DISTANCE * np.stack([np.cos(angles), np.sin(angles)], axis=1)
     return (centres[:, None] + ring[None]).reshape(-1, 2)
 

@@ -237,7 +237,7 @@ def test_shield_holds_a_roll_that_would_collide():
     scene = np.zeros((3, 2))
     scene[mover], scene[third] = (1.0, 0.0), (0.5, np.sqrt(3) / 2)
     env.world = World(scene, np.zeros((3, 3), dtype=bool))  # a scene of our own
-    policy = PlannerPolicy(env)
+    policy = PlannerPolicy(env, rehearsals=0)  # its shield, played by hand
     policy._new_episode()
     for velocity, held in (((0.0, 1.0), True), ((0.0, -1.0), False)):
         commands = np.zeros((3, 3), np.float32)
@@ -297,3 +297,65 @@ def test_enclosed_matches_a_plain_raster():
             enclosed(obstacles, points), _enclosed_reference(obstacles, points)
         )
     assert enclosed(*cases[0])[-3] and not enclosed(*cases[0])[-2]  # the ring's middle, outside
+
+
+# --- rehearsals ----------------------------------------------------------------------------
+
+
+def test_a_copy_of_the_env_steps_as_the_env_does():
+    from freeform_reconfig.planner import copy_of_env
+
+    env = freeform_reconfig.parallel_env(num_modules=12, pair="random", max_steps=200)
+    env.reset(seed=4)
+    rng = np.random.default_rng(1)
+    for _ in range(20):  # a copy made mid-episode too
+        env.step({a: rng.uniform(-1, 1, 3) for a in env.agents})
+    copied = copy_of_env(env)
+    for _ in range(60):
+        actions = {a: rng.uniform(-1, 1, 3) for a in env.agents}
+        env.step(actions)
+        copied.step(actions)
+        np.testing.assert_array_equal(copied.world.positions, env.world.positions)
+        np.testing.assert_array_equal(copied.done_mask, env.done_mask)
+        np.testing.assert_array_equal(copied.last_conflicts, env.last_conflicts)
+    assert copied.world is not env.world
+
+
+@pytest.mark.parametrize("seed", [12, 16])
+def test_a_replayed_rehearsal_is_the_live_planner_with_its_settings(seed):
+    # seeds where the default settings fail and a later one completes the pair: the replay
+    # plays, step by step, what the live planner with the chosen settings plays
+    episodes = {}
+    for name in ("rehearsed", "live"):
+        env = freeform_reconfig.parallel_env(num_modules=12, pair="random", max_steps=MAX_STEPS)
+        if name == "rehearsed":
+            policy = PlannerPolicy(env)
+        else:
+            policy = PlannerPolicy(env, rehearsals=0, settings=episodes["rehearsed"][1])
+        observations, _ = env.reset(seed=seed)
+        positions = []
+        while env.agents and not policy.stalled:
+            observations, *_ = env.step(policy(observations))
+            positions.append(env.world.positions.copy())
+        episodes[name] = (np.array(positions), policy.settings, env.episode_metrics(), policy)
+    rehearsed, live = episodes["rehearsed"], episodes["live"]
+    np.testing.assert_array_equal(rehearsed[0], live[0])
+    assert rehearsed[2]["success"] == live[2]["success"] == 1.0
+    assert rehearsed[3].replay_divergences == 0
+    outcomes = rehearsed[3].rehearsal_outcomes
+    assert len(outcomes) > 1 and not outcomes[0][0] and outcomes[-1][0]
+    for name in ("aborted", "shielded", "moves_started", "parking_moves"):
+        assert getattr(rehearsed[3], name) == getattr(live[3], name)
+    # and the default settings alone do not complete it
+    env = freeform_reconfig.parallel_env(num_modules=12, pair="random", max_steps=MAX_STEPS)
+    policy = PlannerPolicy(env, rehearsals=0)
+    observations, _ = env.reset(seed=seed)
+    while env.agents and not policy.stalled:
+        observations, *_ = env.step(policy(observations))
+    assert not env.episode_metrics()["success"]
+
+
+def test_rehearsals_are_bounded():
+    env = freeform_reconfig.parallel_env(pair="line_to_L")
+    with pytest.raises(ValueError):
+        PlannerPolicy(env, rehearsals=-1)

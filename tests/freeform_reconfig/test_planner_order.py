@@ -65,7 +65,7 @@ def test_a_slot_apart_from_the_done_part_is_taken_only_when_nothing_else_is_in_f
     # apart from it (seed 19 did until the pocket test saw passages running diagonally)
     for seed in (0, 7):
         env = freeform_reconfig.parallel_env(num_modules=12, pair="random", max_steps=600)
-        policy = PlannerPolicy(env)
+        policy = PlannerPolicy(env, rehearsals=0)  # its decisions, recorded as it plans live
         starts = _record_starts(policy)
         metrics = run_checked(env, policy, seed=seed)
         assert metrics["collision_count"] == 0 and metrics["break_count"] == 0
@@ -121,7 +121,7 @@ def test_the_search_shortcut_answers_as_the_whole_graph():
 
 def test_the_shields_copy_stands_where_the_world_does():
     env = freeform_reconfig.parallel_env(pair="blob_to_line", max_steps=200)
-    policy = PlannerPolicy(env)
+    policy = PlannerPolicy(env, rehearsals=0)  # live: its shield keeps a copy
     observations, _ = env.reset(seed=0)
     for _ in range(30):
         observations, *_ = env.step(policy(observations))
@@ -134,7 +134,7 @@ def test_the_shields_copy_stands_where_the_world_does():
 def test_a_step_called_clear_has_no_collision_and_no_break_in_the_world():
     # random rolls collide and split often: both answers are exercised
     env = freeform_reconfig.parallel_env(num_modules=12, pair="random", max_steps=200)
-    policy = PlannerPolicy(env)
+    policy = PlannerPolicy(env, rehearsals=0)  # its shield, played by hand
     env.reset(seed=5)
     policy._new_episode()
     rng = np.random.default_rng(0)
