@@ -257,7 +257,14 @@ REHEARSED_SETTINGS = (
     PlannerSettings(max_parking_per_module=4),
     PlannerSettings(max_candidates=10, parking_angles=24),
     PlannerSettings(max_candidates=3, max_parking_per_module=3),
+    PlannerSettings(max_parking_per_module=6),
+    PlannerSettings(max_candidates=10, max_parking_per_module=6),
 )
+# A rehearsal in which no module came onto its slot for this many steps is cut there: it
+# parks and bridges without end (some ran to the step limit); if it is the one replayed (none
+# completed the pair, and it put the most modules on their slots), the planner plans live
+# from where it was cut.
+REHEARSAL_PATIENCE = 400
 # What the planner counts per episode (the benchmark's columns): a replay takes them from
 # the rehearsal it plays.
 EPISODE_COUNTERS = (
@@ -492,6 +499,7 @@ class PlannerPolicy:
         self.rehearsal_outcomes: list[tuple[bool, float, int]] = []
         self._script: list[_ScriptStep] | None = None
         self._script_start = 0
+        self._script_cut = False
         self.replay_divergences = 0
         self._reset_planning()
 
@@ -556,7 +564,8 @@ class PlannerPolicy:
             planner = PlannerPolicy(copy_env, rehearsals=0, settings=settings)
             script = []
             observations = dict.fromkeys(copy_env.agents)
-            terminated = False
+            terminated = cut = False
+            on_slots, progress_step = int(copy_env.done_mask.sum()), copy_env.steps
             while copy_env.agents:
                 positions = copy_env.world.positions.copy()
                 actions = planner(observations)
@@ -567,16 +576,24 @@ class PlannerPolicy:
                 terminated = any(terminations.values())
                 if planner.stalled:
                     break
+                if copy_env.done_mask.sum() > on_slots:
+                    on_slots, progress_step = int(copy_env.done_mask.sum()), copy_env.steps
+                elif copy_env.agents and copy_env.steps - progress_step >= REHEARSAL_PATIENCE:
+                    cut = True
+                    break
             success = terminated and bool(copy_env.episode_metrics()["success"])
-            on_slots = float(np.mean(copy_env.done_mask))
-            self.rehearsal_outcomes.append((success, on_slots, len(script)))
-            score = (success, on_slots, -len(script))
+            share = float(np.mean(copy_env.done_mask))
+            self.rehearsal_outcomes.append((success, share, len(script)))
+            score = (success, share, -len(script))
             if best is None or score > best[0]:
-                best = (score, settings, script, planner)
+                best = (score, settings, script, planner, cut)
             if success:
                 break
-        _, self.settings, self._script, planner = best
+        _, self.settings, self._script, planner, self._script_cut = best
         self._script_start = self.env.steps
+        self._take_counters(planner)
+
+    def _take_counters(self, planner: PlannerPolicy) -> None:
         for name in EPISODE_COUNTERS:
             setattr(self, name, getattr(planner, name))
         self.abort_reasons = dict(planner.abort_reasons)
@@ -586,6 +603,14 @@ class PlannerPolicy:
         stood; off it (it cannot happen in the deterministic world: a guard), the planner
         plans live from here on with the rehearsal's settings."""
         k = self.env.steps - self._script_start
+        if k >= len(self._script) and self._script_cut:
+            # the rehearsal was cut here for want of progress: on from here live, its
+            # settings and its counts kept
+            counts = copy.copy(self)
+            self._script = None
+            self._reset_planning()
+            self._take_counters(counts)
+            return self._plan_step(observations)
         if k >= len(self._script):  # the rehearsal stalled here: nothing moves any more
             self.movers = {}
             return {agent: np.array([0.0, 0.0, HOLD], dtype=np.float32) for agent in observations}

@@ -359,3 +359,17 @@ def test_rehearsals_are_bounded():
     env = freeform_reconfig.parallel_env(pair="line_to_L")
     with pytest.raises(ValueError):
         PlannerPolicy(env, rehearsals=-1)
+
+
+def test_a_rehearsal_cut_for_want_of_progress_goes_on_live_and_keeps_the_rules(monkeypatch):
+    import freeform_reconfig.planner as planner
+
+    # every rehearsal is cut after a few steps without a module coming onto its slot: the
+    # replay then hands over to the live planner where its script ends
+    monkeypatch.setattr(planner, "REHEARSAL_PATIENCE", 3)
+    env = freeform_reconfig.parallel_env(pair="line_to_L", max_steps=MAX_STEPS)
+    policy = PlannerPolicy(env)
+    metrics = run_checked(env, policy)
+    assert metrics["success"] == 1.0
+    assert policy._script is None and policy.replay_divergences == 0  # it went on live
+    assert len(policy.rehearsal_outcomes) == len(planner.REHEARSED_SETTINGS)
