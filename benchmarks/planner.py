@@ -7,7 +7,9 @@ For every library pair (one episode: the world and the planner are deterministic
 ``--seeds`` random pairs of each size in ``--sizes``: success (the target shape with its
 bonds), congruence, conflicts per kind, reconfiguration time, the step limit, the rolling-path
 lower bound on time (:mod:`freeform_reconfig.bounds`) and the ratio of time to bound, and the
-planner's own computing time per episode. An episode the planner cannot finish stops as soon
+planner's own computing time per episode: its rehearsals (the episode played in copies of the
+env with each of its settings until one completes the pair, env steps included) and the
+replay, and apart from that the one pass of the settings it replayed. An episode the planner cannot finish stops as soon
 as nothing moves and nothing can start (the world then stands still to the step limit), and
 its row says why (``stall``) and the class of that failure (``failure``): an enclosed slot, an
 unreachable part, a deadlock (every module still to move holds the structure together or
@@ -101,6 +103,12 @@ def run_episode(env, seed: int) -> dict:
         "euclidean_bound": bound.euclidean_steps,
         "ratio": time_taken / bound.steps if success and bound.steps else None,
         "planning_seconds": policy.planning_seconds,
+        # the planning of the replayed settings' one pass alone (no env steps, no other
+        # rehearsal): what planning the episode would cost without rehearsals, had the
+        # first settings been these
+        "one_pass_seconds": policy.one_pass_seconds
+        if policy.one_pass_seconds is not None
+        else policy.planning_seconds,
         # settings the planner played the episode through in a copy of the env before
         # acting (it replays the first that completes the pair), and the one it played
         "rehearsals": len(policy.rehearsal_outcomes),
@@ -205,6 +213,9 @@ def summarise(runs: list[dict]) -> dict:
         "max_ratio": float(np.max(ratios)) if ratios else None,
         "mean_planning_seconds": float(np.mean([r["planning_seconds"] for r in runs])),
         "mean_rehearsals": float(np.mean([r.get("rehearsals", 0) for r in runs])),
+        "mean_one_pass_seconds": float(
+            np.mean([r.get("one_pass_seconds", r["planning_seconds"]) for r in runs])
+        ),
         # episodes a setting other than the default completed (after the default failed in
         # its rehearsal)
         "completed_by_later_settings": int(
@@ -349,9 +360,10 @@ def report(result: dict) -> str:
             "",
             "| random pairs | episodes | success | congruence | collisions | loops | breaks "
             "| held by the shield | on slots at the end | time (mean / max) | mean time / bound "
-            "| planning s (mean / max) | settings rehearsed (mean) | successes by a later "
-            "setting | failures by class (episodes) | failures with the done part in pieces |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| planning s (mean / max) | of which one pass of the replayed settings (mean) "
+            "| settings rehearsed (mean) | successes by a later setting "
+            "| failures by class (episodes) | failures with the done part in pieces |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for size, entry in result["random"].items():
             m = entry["summary"]
@@ -363,6 +375,7 @@ def report(result: dict) -> str:
                 f"| {m['collisions']} | {m['loops']} | {m['breaks']} | {m['shielded']} "
                 f"| {m['mean_done_share']:.2f} | {times} | {ratio} | "
                 f"{m['mean_planning_seconds']:.2f} / {m['max_planning_seconds']:.2f} | "
+                f"{m.get('mean_one_pass_seconds', m['mean_planning_seconds']):.2f} | "
                 f"{m.get('mean_rehearsals', 0):.2f} | {m.get('completed_by_later_settings', '-')} "
                 f"| {failures} "
                 f"| {m.get('failures_in_pieces', '-')} |"

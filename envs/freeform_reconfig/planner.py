@@ -501,6 +501,7 @@ class PlannerPolicy:
         self._script_start = 0
         self._script_cut = False
         self.replay_divergences = 0
+        self.one_pass_seconds: float | None = None  # (planning live: planning_seconds)
         self._reset_planning()
 
     def _reset_planning(self) -> None:
@@ -592,6 +593,9 @@ class PlannerPolicy:
         _, self.settings, self._script, planner, self._script_cut = best
         self._script_start = self.env.steps
         self._take_counters(planner)
+        # what planning the replayed episode took in one pass (its rehearsal's own planning,
+        # without the env's steps and the other rehearsals)
+        self.one_pass_seconds = planner.planning_seconds
 
     def _take_counters(self, planner: PlannerPolicy) -> None:
         for name in EPISODE_COUNTERS:
