@@ -35,10 +35,11 @@ from freeform_reconfig.planner import CONFLICT, REHEARSED_SETTINGS, STALL_CLASSE
 
 STEP_LIMIT = "step limit"
 
-# Above the planner's successful times (library pairs under 170 steps, random pairs of 12
-# modules under 370, of 24 and 48 up to 1575: growing only from the done part waits more):
-# most episodes that fail have stalled (nothing moves and nothing can start) long before; the
-# table says when the limit did stop one (1 of the 20 at 48 modules in the committed run).
+# Above most of the planner's successful times (library pairs under 170 steps, random pairs
+# of 12 modules under 480, of 24 up to 1410, of 48 up to 1910: growing only from the done part
+# waits more): most episodes that fail have stalled (nothing moves and nothing can start)
+# long before; the table says when the limit did stop one (3 of the 20 at 48 modules in the
+# committed run, so at 48 the limit is not always large enough).
 MAX_STEPS = 2000
 SIZES = (12, 24, 48)
 SEEDS = 20

@@ -34,7 +34,9 @@ the modules already in place, in an order that encloses no free slot):
   is deterministic), two movers stay ``SEPARATION`` apart (two that start bonded may only
   draw apart), a mover that has arrived being an obstacle at its slot from then on (no
   collision, no bond between movers). A mover's path keeps off the settling zone of every
-  free slot but its own, so the env never settles it anywhere unplanned.
+  free slot but its own, so the env never settles it anywhere unplanned (not of a slot that
+  nothing but the mover lies within bond distance of: the env settles a module only where
+  it keeps a bond, so a crawl may pass over it).
 * **What the schedules cannot foresee**: the env settles a module that lies within
   ``slot_tolerance`` of the free slot its sharing of the slots gives it (the sharing that
   minimises the total distance, made again after every step in which something moved) the
@@ -85,7 +87,10 @@ the modules already in place, in an order that encloses no free slot):
   a module covering a free slot is parked on the surface next to it, or one is parked
   beside a clear slot no module is beside yet, as a scaffold (``_parking_plans``). Bridges
   and scaffolds try the ``MAX_CANDIDATES`` free modules nearest the joint or the lonely slot,
-  as goal searches do (each try is a search of the whole surface).
+  as goal searches do (each try is a search of the whole surface). A goal after which, with
+  the movers in flight arrived, every module still to move would be a joint (a deadlock one
+  move ahead: the chain between two done pieces) waits while others move, and with nothing
+  in flight comes after a bridge or a parking move.
 
 * **Rehearsals.** The rules above pick one of several workable moves at every decision, and
   the episode is chaotic in those picks: a different parking move, and the env settles
