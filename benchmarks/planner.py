@@ -1,13 +1,15 @@
 """The planner beside the lower bound on time: what a centralised reference reaches per pair.
 
     python benchmarks/planner.py [--pairs line_to_L ...] [--sizes 12 24 48] [--seeds 20]
-        [--max-steps N] [--out benchmarks/results/planner.json]
+        [--only-seeds 3 5 ...] [--max-steps N] [--out benchmarks/results/planner.json]
 
 For every library pair (one episode: the world and the planner are deterministic) and for
 ``--seeds`` random pairs of each size in ``--sizes``: success (the target shape with its
 bonds), congruence, conflicts per kind, reconfiguration time, the step limit, the rolling-path
 lower bound on time (:mod:`freeform_reconfig.bounds`) and the ratio of time to bound, and the
-planner's own computing time per episode. An episode the planner cannot finish stops as soon
+planner's own computing time per episode: its rehearsals (the episode played in copies of the
+env with each of its settings until one completes the pair, env steps included) and the
+replay, and apart from that the one pass of the settings it replayed. An episode the planner cannot finish stops as soon
 as nothing moves and nothing can start (the world then stands still to the step limit), and
 its row says why (``stall``) and the class of that failure (``failure``): an enclosed slot, an
 unreachable part, a deadlock (every module still to move holds the structure together or
@@ -29,14 +31,15 @@ from scipy.sparse.csgraph import connected_components
 
 import freeform_reconfig
 from freeform_reconfig.bounds import infeasibility, time_lower_bound
-from freeform_reconfig.planner import CONFLICT, STALL_CLASSES, PlannerPolicy
+from freeform_reconfig.planner import CONFLICT, REHEARSED_SETTINGS, STALL_CLASSES, PlannerPolicy
 
 STEP_LIMIT = "step limit"
 
-# Above the planner's successful times (library pairs under 170 steps, random pairs of 12
-# modules under 370, of 24 and 48 up to 1575: growing only from the done part waits more):
-# most episodes that fail have stalled (nothing moves and nothing can start) long before; the
-# table says when the limit did stop one (1 of the 20 at 48 modules in the committed run).
+# Above most of the planner's successful times (library pairs under 170 steps, random pairs
+# of 12 modules under 480, of 24 up to 1410, of 48 up to 1910: growing only from the done part
+# waits more): most episodes that fail have stalled (nothing moves and nothing can start)
+# long before; the table says when the limit did stop one (3 of the 20 at 48 modules in the
+# committed run, so at 48 the limit is not always large enough).
 MAX_STEPS = 2000
 SIZES = (12, 24, 48)
 SEEDS = 20
@@ -101,6 +104,18 @@ def run_episode(env, seed: int) -> dict:
         "euclidean_bound": bound.euclidean_steps,
         "ratio": time_taken / bound.steps if success and bound.steps else None,
         "planning_seconds": policy.planning_seconds,
+        # the planning of the replayed settings' one pass alone (no env steps, no other
+        # rehearsal): what planning the episode would cost without rehearsals, had the
+        # first settings been these
+        "one_pass_seconds": policy.one_pass_seconds
+        if policy.one_pass_seconds is not None
+        else policy.planning_seconds,
+        # settings the planner played the episode through in a copy of the env before
+        # acting (it replays the first that completes the pair), and the one it played
+        "rehearsals": len(policy.rehearsal_outcomes),
+        "settings": REHEARSED_SETTINGS.index(policy.settings)
+        if policy.settings in REHEARSED_SETTINGS
+        else None,
         "mean_movers": float(np.mean(in_flight)) if in_flight else 0.0,
         "max_movers": int(max(in_flight, default=0)),
         "moves": policy.moves_started,
@@ -198,6 +213,15 @@ def summarise(runs: list[dict]) -> dict:
         "mean_ratio": float(np.mean(ratios)) if ratios else None,
         "max_ratio": float(np.max(ratios)) if ratios else None,
         "mean_planning_seconds": float(np.mean([r["planning_seconds"] for r in runs])),
+        "mean_rehearsals": float(np.mean([r.get("rehearsals", 0) for r in runs])),
+        "mean_one_pass_seconds": float(
+            np.mean([r.get("one_pass_seconds", r["planning_seconds"]) for r in runs])
+        ),
+        # episodes a setting other than the default completed (after the default failed in
+        # its rehearsal)
+        "completed_by_later_settings": int(
+            sum(1 for r in runs if r["success"] and (r.get("settings") or 0) > 0)
+        ),
         "max_planning_seconds": float(np.max([r["planning_seconds"] for r in runs])),
         "stalls": stalls,
         "failures": failures,
@@ -241,6 +265,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--pairs", nargs="*", default=list(freeform_reconfig.PAIRS))
     parser.add_argument("--sizes", nargs="*", type=int, default=list(SIZES))
     parser.add_argument("--seeds", type=int, default=SEEDS)
+    parser.add_argument(
+        "--only-seeds",
+        nargs="*",
+        type=int,
+        help="run these random seeds only (to study failures one by one; marks the run partial)",
+    )
     parser.add_argument("--max-steps", type=int, default=MAX_STEPS)
     parser.add_argument("--partial", action="store_true", help="mark the result as partial")
     parser.add_argument(
@@ -253,6 +283,7 @@ def main(argv=None) -> dict:
         list(args.pairs) == list(freeform_reconfig.PAIRS)
         and list(args.sizes) == list(SIZES)
         and args.seeds == SEEDS
+        and args.only_seeds is None
     )
     result = {
         "benchmark": "planner",
@@ -281,7 +312,8 @@ def main(argv=None) -> dict:
         env = freeform_reconfig.parallel_env(
             num_modules=size, pair="random", max_steps=args.max_steps
         )
-        runs = [run_episode(env, seed=seed) for seed in range(args.seeds)]
+        seeds = range(args.seeds) if args.only_seeds is None else args.only_seeds
+        runs = [run_episode(env, seed=seed) for seed in seeds]
         summary = summarise(runs)
         result["random"][str(size)] = {"summary": summary, "episodes": runs}
         ratio = summary["mean_ratio"]
@@ -329,9 +361,10 @@ def report(result: dict) -> str:
             "",
             "| random pairs | episodes | success | congruence | collisions | loops | breaks "
             "| held by the shield | on slots at the end | time (mean / max) | mean time / bound "
-            "| planning s (mean / max) | failures by class (episodes) "
-            "| failures with the done part in pieces |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+            "| planning s (mean / max) | of which one pass of the replayed settings (mean) "
+            "| settings rehearsed (mean) | successes by a later setting "
+            "| failures by class (episodes) | failures with the done part in pieces |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for size, entry in result["random"].items():
             m = entry["summary"]
@@ -342,7 +375,10 @@ def report(result: dict) -> str:
                 f"| {size} modules | {m['episodes']} | {m['success']:.2f} | {m['congruence']:.3f} "
                 f"| {m['collisions']} | {m['loops']} | {m['breaks']} | {m['shielded']} "
                 f"| {m['mean_done_share']:.2f} | {times} | {ratio} | "
-                f"{m['mean_planning_seconds']:.2f} / {m['max_planning_seconds']:.2f} | {failures} "
+                f"{m['mean_planning_seconds']:.2f} / {m['max_planning_seconds']:.2f} | "
+                f"{m.get('mean_one_pass_seconds', m['mean_planning_seconds']):.2f} | "
+                f"{m.get('mean_rehearsals', 0):.2f} | {m.get('completed_by_later_settings', '-')} "
+                f"| {failures} "
                 f"| {m.get('failures_in_pieces', '-')} |"
             )
         lines += [
