@@ -567,8 +567,17 @@ def test_every_trial_is_evaluated_in_both_modes_on_its_own_env_settings(
         "    env_config: {turn_taking_observations: true, schedule_observation: true}",
     ).replace("module_counts: [12, 16]", "module_counts: [12]")
     file, out = write(tmp_path, text), tmp_path / "results"
-    exit_code, _, _ = run(capsys, "compare", file, "--out-dir", out)
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{report.README_BEGIN}\n{report.README_END}\nrest\n")
+    exit_code, _, _ = run(capsys, "compare", file, "--out-dir", out, "--readme", readme)
     assert exit_code == EXIT_OK
+    # the README's block is the report's, from the results just written; the rest is kept
+    written = json.loads((out / "comparison.json").read_text())
+    assert readme.read_text() == (
+        f"intro\n{report.README_BEGIN}\n{report.readme_table(written).strip()}\n"
+        f"{report.README_END}\nrest\n"
+    )
+    assert "| IPPO.turns | 3 |" in readme.read_text()
     record = json.loads((out / "trials" / "IPPO.turns" / "seed_0.json").read_text())
     # the file's stochastic: false leads with the mode; the sampled run sits beside it
     assert set(record["evaluations_by_mode"]) == {"sampled"}
