@@ -9,8 +9,10 @@ bonds), congruence, conflicts per kind, reconfiguration time, the step limit, th
 lower bound on time (:mod:`freeform_reconfig.bounds`) and the ratio of time to bound, and the
 planner's own computing time per episode: its rehearsals (the episode played in copies of the
 env with each of its settings until one completes the pair, env steps included) and the
-replay, and apart from that the one pass of the settings it replayed. An episode the planner cannot finish stops as soon
-as nothing moves and nothing can start (the world then stands still to the step limit), and
+replay, and apart from that the one pass of the settings it replayed. The step limit is 2000
+up to 24 modules and grows with the swarm beyond (`step_limit`). An episode the planner cannot
+finish stops as soon as nothing moves and nothing can start (the world then stands still to
+the step limit), and
 its row says why (``stall``) and the class of that failure (``failure``): an enclosed slot, an
 unreachable part, a deadlock (every module still to move holds the structure together or
 covers the slots the others need), a conflict, or the step limit; and how far it got (the
@@ -36,11 +38,22 @@ from freeform_reconfig.planner import CONFLICT, REHEARSED_SETTINGS, STALL_CLASSE
 STEP_LIMIT = "step limit"
 
 # Above most of the planner's successful times (library pairs under 170 steps, random pairs
-# of 12 modules under 480, of 24 up to 1410, of 48 up to 1910: growing only from the done part
-# waits more): most episodes that fail have stalled (nothing moves and nothing can start)
-# long before; the table says when the limit did stop one (3 of the 20 at 48 modules in the
-# committed run, so at 48 the limit is not always large enough).
+# of 12 modules under 480, of 24 up to 1410): most episodes that fail have stalled (nothing
+# moves and nothing can start) long before; the table says when the limit did stop one. It
+# grows with the swarm beyond 24 modules: at 48, with 2000 steps, 3 of the 20 episodes were
+# stopped by the limit and the successes took up to 1909 steps (the run of commit 23d03f1).
 MAX_STEPS = 2000
+STEP_LIMIT_SIZE = 24  # modules up to which MAX_STEPS is the limit; beyond, it grows with N
+
+
+def step_limit(num_modules: int, override: int | None = None) -> int:
+    """The episode's step limit: ``override`` if given, else MAX_STEPS times
+    ceil(N / STEP_LIMIT_SIZE) (2000 up to 24 modules, 4000 at 48)."""
+    if override is not None:
+        return override
+    return MAX_STEPS * max(1, -(-num_modules // STEP_LIMIT_SIZE))
+
+
 SIZES = (12, 24, 48)
 SEEDS = 20
 # A planner worth its name finishes a library pair within 3x the bound: the table marks it
@@ -271,7 +284,13 @@ def main(argv=None) -> dict:
         type=int,
         help="run these random seeds only (to study failures one by one; marks the run partial)",
     )
-    parser.add_argument("--max-steps", type=int, default=MAX_STEPS)
+    parser.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help=f"one step limit for every episode (default: {MAX_STEPS}, growing with N beyond "
+        f"{STEP_LIMIT_SIZE} modules)",
+    )
     parser.add_argument("--partial", action="store_true", help="mark the result as partial")
     parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "planner.json"
@@ -289,7 +308,12 @@ def main(argv=None) -> dict:
         "benchmark": "planner",
         "partial": args.partial or not whole,
         "python": platform.python_version(),
-        "settings": {"max_steps": args.max_steps, "seeds": args.seeds, "sizes": args.sizes},
+        "settings": {
+            "max_steps": step_limit(12, args.max_steps),  # the library pairs' (12 modules)
+            "max_steps_by_size": {str(n): step_limit(n, args.max_steps) for n in args.sizes},
+            "seeds": args.seeds,
+            "sizes": args.sizes,
+        },
         "pairs": {},
         "random": {},
     }
@@ -299,7 +323,7 @@ def main(argv=None) -> dict:
     )
     print(header)
     for pair in args.pairs:
-        env = freeform_reconfig.parallel_env(pair=pair, max_steps=args.max_steps)
+        env = freeform_reconfig.parallel_env(pair=pair, max_steps=result["settings"]["max_steps"])
         run = run_episode(env, seed=0)
         result["pairs"][pair] = run
         print(_row(pair, run))
@@ -310,7 +334,7 @@ def main(argv=None) -> dict:
         result["library_summary"]["within_3x_bound"] = len(within)
     for size in args.sizes:
         env = freeform_reconfig.parallel_env(
-            num_modules=size, pair="random", max_steps=args.max_steps
+            num_modules=size, pair="random", max_steps=step_limit(size, args.max_steps)
         )
         seeds = range(args.seeds) if args.only_seeds is None else args.only_seeds
         runs = [run_episode(env, seed=seed) for seed in seeds]
@@ -320,7 +344,7 @@ def main(argv=None) -> dict:
         print(
             f"{'random@' + str(size):>16} {summary['success']:>4.2f} {summary['congruence']:>6.3f} "
             f"{summary['collisions']:>5} {summary['loops']:>5} {summary['breaks']:>5} "
-            f"{summary['mean_time'] or 0:>5.0f} {args.max_steps:>5} {summary['mean_bound']:>5.0f} "
+            f"{summary['mean_time'] or 0:>5.0f} {env.max_steps:>5} {summary['mean_bound']:>5.0f} "
             f"{ratio if ratio is not None else 0:>5.2f} {summary['max_planning_seconds']:>6.2f}  "
             f"{summary['failures'] or ''}"
         )
@@ -333,13 +357,22 @@ def main(argv=None) -> dict:
     return result
 
 
+def _step_limits(settings: dict) -> str:
+    """The step limits, as the run used them (runs before the limit grew with N: one)."""
+    by_size = settings.get("max_steps_by_size")
+    if not by_size or len(set(by_size.values())) == 1 and settings["max_steps"] in by_size.values():
+        return str(settings["max_steps"])
+    sizes = ", ".join(f"{limit} at {size} modules" for size, limit in by_size.items())
+    return f"{settings['max_steps']} on the library pairs; {sizes} on random pairs"
+
+
 def report(result: dict) -> str:
     """The result as Markdown tables (made from the JSON only, so it can be redone)."""
     lines = [
         "# The planner beside the lower bound on time",
         "",
         f"`python benchmarks/planner.py` ({'PARTIAL run' if result['partial'] else 'full run'},"
-        f" {result['seconds']:.0f} s; step limit {result['settings']['max_steps']}).",
+        f" {result['seconds']:.0f} s; step limit {_step_limits(result['settings'])}).",
         "",
         "| pair | success | congruence | collisions | loops | breaks | held by the shield | time "
         "| bound | time / bound | movers at once (mean / max) | planning s | why not "

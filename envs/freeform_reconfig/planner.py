@@ -487,7 +487,9 @@ class PlannerPolicy:
         the env, before it acts (0: it plans live with ``settings``, the default's if None).
         """
         if not 0 <= rehearsals <= len(REHEARSED_SETTINGS):
-            raise ValueError(f"rehearsals must be in 0..{len(REHEARSED_SETTINGS)}, got {rehearsals}")
+            raise ValueError(
+                f"rehearsals must be in 0..{len(REHEARSED_SETTINGS)}, got {rehearsals}"
+            )
         self.env = env
         self.rehearsals = rehearsals
         self.settings = settings or PlannerSettings()
@@ -1071,9 +1073,7 @@ class PlannerPolicy:
             # see the fill order): the env may still settle it there, but not at our asking
             if done.any() and np.linalg.norm(done_positions - slot, axis=1).min() > BOND_DISTANCE:
                 continue
-            zones = [
-                j for j in self._open_slots(free_positions, module) if j != k and unclaimed[j]
-            ]
+            zones = [j for j in self._open_slots(free_positions, module) if j != k and unclaimed[j]]
             move = self._search(module, free_positions[[k]], [k], free, free_positions, zones)
             if move is not None and self._compatible(move):
                 self.movers[module] = move

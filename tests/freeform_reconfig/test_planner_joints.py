@@ -125,3 +125,14 @@ def test_a_stalled_episode_is_classed_by_its_reason():
         assert run["failure"] == STALL_CLASSES[run["stall"]]
     if not stalled:
         pytest.skip("the planner completes all of these: nothing stalls")
+
+
+def test_the_benchmarks_step_limit_grows_with_the_swarm_beyond_24_modules():
+    limit = planner_benchmark.step_limit
+    assert [limit(n) for n in (4, 12, 24, 25, 48, 96)] == [2000, 2000, 2000, 4000, 4000, 8000]
+    assert limit(48, override=300) == 300  # --max-steps: one limit for every episode
+    settings = {"max_steps": 2000, "max_steps_by_size": {"12": 2000, "48": 4000}}
+    assert planner_benchmark._step_limits(settings) == (
+        "2000 on the library pairs; 2000 at 12 modules, 4000 at 48 modules on random pairs"
+    )
+    assert planner_benchmark._step_limits({"max_steps": 2000}) == "2000"  # earlier runs
