@@ -688,3 +688,11 @@ def test_the_deterministic_rules_figures_are_the_committed_run():
     _has(readme, f"or {_r(run['coin_flip_best_per_pair_mean'], 3)} with the best p per", source)
     # "no deterministic rule that reads the state has been shown to beat chance"
     assert rules[reasoned]["mean_congruence"] < coin < run["coin_flip_best_per_pair_mean"]
+    # "the learned policies' modes ... all below the coin flip" (the ablation's arms)
+    ablation = _json("learning_ablation/learning_ablation.json")
+    modes = [
+        row["congruence_deterministic"]["mean"]
+        for row in ablation["rows"].values()
+        if "congruence_deterministic" in row
+    ]
+    assert modes and max(modes) < coin, (max(modes), coin)
