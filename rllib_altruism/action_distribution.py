@@ -218,14 +218,7 @@ class NeighbourPPOCatalog(PPOCatalog):
         head = super().build_pi_head(framework=framework)
         schedule = self._model_config_dict.get(MODEL_LOG_STD_SCHEDULE)
         if schedule is not None:
-            if (
-                not self._model_config_dict.get("free_log_std")
-                or self._distribution_name() != GAUSSIAN
-            ):
-                raise ValueError(
-                    f"model_config['{MODEL_LOG_STD_SCHEDULE}'] needs free_log_std: True and the "
-                    "gaussian action distribution (the log-std must be one parameter)"
-                )
+            # NeighbourPPOConfig.validate has checked it: free_log_std, the gaussian, the points
             with torch.no_grad():
                 head.log_std.fill_(log_std_at(schedule, 0))
             # a schedule, not a parameter PPO moves: its gradient is always zero (so Adam's
