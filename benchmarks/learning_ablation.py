@@ -40,7 +40,7 @@ import numpy as np
 from freeform_reconfig.infos import FROZEN_TAIL, GO_REQUEST_RATE
 from rllib_altruism.callbacks import CONGRUENCE, SUCCESS
 from rllib_altruism.studies.comparison import runner
-from rllib_altruism.studies.comparison.report import aggregate, best_floor_per_pair, mean_curve
+from rllib_altruism.studies.comparison.report import aggregate, mean_curve
 from rllib_altruism.studies.comparison.spec import TRAINING_SET, load_comparison_file
 from rllib_altruism.studies.evaluation import EVALUATION_MODES, mean_and_ci
 from rllib_altruism.studies.marked_blocks import MarkedBlockError, rewrite_marked_block
@@ -108,8 +108,7 @@ def final_level(curve: list[dict], key: str) -> float:
 def summarise(results: dict, records: dict[str, dict]) -> dict:
     """Per label: each mode's congruence and success, the gap, the margin, the end of training."""
     per_pair = results["per_pair"][TRAINING_SET]
-    best = best_floor_per_pair(per_pair)
-    best_floor_mean = float(np.mean(list(best.values())))
+    best = results["best_floors"][TRAINING_SET]  # the report's: each pair's best floor
     rows = {}
     for label, algorithm in results["algorithms"].items():
         trials = sorted(
@@ -125,8 +124,7 @@ def summarise(results: dict, records: dict[str, dict]) -> dict:
             for metric in (CONGRUENCE, SUCCESS, GO_REQUEST_RATE, FROZEN_TAIL):
                 if metric in cells:  # a metric only in the trials evaluated since it exists
                     row[f"{metric}_{mode}"] = cells[metric]
-            margins = [c - best_floor_mean for c in cells[CONGRUENCE]["per_seed"]]
-            row[f"margin_{mode}"] = _cell(margins)
+            row[f"margin_{mode}"] = algorithm["margins"][mode][TRAINING_SET]
         sampled = row.get(f"{CONGRUENCE}_sampled", {}).get("per_seed")
         deterministic = row.get(f"{CONGRUENCE}_deterministic", {}).get("per_seed")
         if sampled and deterministic:
@@ -137,8 +135,8 @@ def summarise(results: dict, records: dict[str, dict]) -> dict:
             row[f"final_{key}"] = _cell([final_level(t["curve"], key) for t in trials])
         rows[label] = row
     return {
-        "best_floor_per_pair": best,
-        "best_floor_mean": best_floor_mean,
+        "best_floor_per_pair": best["per_pair"],
+        "best_floor_mean": best["mean"],
         "floors_per_pair": per_pair["floors"],
         "rows": rows,
     }

@@ -87,14 +87,14 @@ def aggregate(comparison: Comparison, records: dict[str, dict], floors: dict) ->
         for set_name in PER_PAIR_SETS
     }
     reference, *others = list(spec.algorithms)
-    against_reference = _against_reference(algorithms, reference, others, headline_mode(spec))
-    # Each mode's own tables, each Holm-corrected over its own cells (the headline mode's are
-    # `against_reference`'s).
+    # Each mode's own tables, each Holm-corrected over its own cells; `against_reference` is
+    # the headline mode's (the key reports had before both modes were).
     against_reference_by_mode = {
         mode: _against_reference(algorithms, reference, others, mode)
         for mode in EVALUATION_MODES
         if mode in algorithms[reference]["modes"]
     }
+    against_reference = against_reference_by_mode[headline_mode(spec)]
     best_floors = {
         set_name: {"per_pair": best, "mean": float(np.mean(list(best.values())))}
         for set_name, pairs in per_pair.items()
