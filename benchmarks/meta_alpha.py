@@ -5,8 +5,9 @@ alpha regimes side by side.
         [--seeds 0 1 2 3 4] [--fixed-roles | --no-fixed-roles]
         [--regimes fixed_0 fixed_0.5 gradient gradient_shared population population+gradient]
         [--no-obs] [--env-steps 300000] [--population-size 4] [--perturbation-interval 2]
-        [--train-batch 4000] [--minibatch 2000] [--epochs 6] [--max-steps T]
-        [--num-worlds 8] [--role-episodes 3] [--out-dir benchmarks/results/meta_alpha_roles]
+        [--ppo-settings tuned_examples/comparison.yaml] [--train-batch B] [--minibatch M]
+        [--epochs E] [--max-steps T] [--num-worlds W] [--role-episodes 3]
+        [--out-dir benchmarks/results/meta_alpha_roles]
 
 Tasks (``--pairs``): each entry is one task, trained as one run: a library pair
 (``line_to_U``), a multi-pair set drawn from at every reset, named (``seven_pairs``: the
@@ -40,6 +41,15 @@ per robot, the other its mean over the robots. The regimes whose alpha moves als
 alpha in the observation (``+obs``: `AltruismPPOConfig.training(alpha_in_observation=True)`);
 with a fixed, shared alpha the appended entry is a constant, so the fixed regimes run
 without it.
+
+PPO settings: the comparison's (``--ppo-settings``, default ``tuned_examples/comparison.yaml``:
+its ``config:`` block's batch, minibatch, epochs, learning rate, entropy and clip
+coefficients, gamma, lambda, value-loss weight and model; the IPPO search's best, which the
+comparison uses for all four algorithms), so that the regimes are judged at the PPO that the
+comparison's rows train with; ``--train-batch``, ``--minibatch`` and ``--epochs`` override
+the file's. Sampling is this script's own: the EnvRunner in this process (a run takes one
+core, and a population's members can run side by side), ``--num-worlds`` worlds (the
+family's default unless given).
 
 Fair budgets: a population shares ``--env-steps`` among its members (``env_steps /
 population_size`` each, the population's steps summed equal a single run's); the table
@@ -84,6 +94,7 @@ read as single-pair tasks with re-shared roles and without role data.
 from __future__ import annotations
 
 import argparse
+import copy
 import itertools
 import json
 import platform
@@ -96,6 +107,7 @@ from pathlib import Path
 import numpy as np
 import ray
 import torch
+import yaml
 from floors import max_steps_of  # benchmarks/floors.py, beside this script
 from scipy import stats
 
@@ -191,12 +203,34 @@ CONTRASTS = (
 CONTRAST_METRICS = ((GLOBAL_RETURN, "global return"), (CONGRUENCE, "congruence"))
 # A run's level: the mean of its last iterations (one iteration's episodes are few).
 FINAL_ITERATIONS = 3
-# PPO settings of benchmarks/learning_curve.py (the README's benchmark section).
-TRAIN_BATCH = 4000
-MINIBATCH = 2000
-EPOCHS = 6
-LEARNING_RATE = 3e-4
-HIDDEN_LAYERS = [128, 128]
+# Where the PPO settings come from (see the module docstring), and which of its ``config:``
+# keys are PPO's learning settings (the rest, such as num_env_runners, is sampling layout).
+PPO_SETTINGS_FILE = Path(__file__).resolve().parent.parent / "tuned_examples" / "comparison.yaml"
+PPO_SETTING_KEYS = (
+    "train_batch_size_per_learner",
+    "minibatch_size",
+    "num_epochs",
+    "lr",
+    "entropy_coeff",
+    "clip_param",
+    "gamma",
+    "lambda",
+    "vf_loss_coeff",
+    "model_config",
+)
+# The command-line overrides of those settings: option attribute -> config key.
+PPO_OVERRIDES = {
+    "train_batch": "train_batch_size_per_learner",
+    "minibatch": "minibatch_size",
+    "epochs": "num_epochs",
+}
+# The settings of run files written before ``--ppo-settings`` (they recorded these keys).
+LEGACY_SETTING_KEYS = {
+    "train_batch_size": "train_batch_size_per_learner",
+    "minibatch_size": "minibatch_size",
+    "num_epochs": "num_epochs",
+    "lr": "lr",
+}
 INITIAL_ALPHA = 0.5
 DEFAULT_META_LR = 0.01
 # Role episodes after training: enough to see which robots ever move under sampled actions
@@ -234,6 +268,27 @@ def pairs_of(task: str) -> tuple[str, ...]:
     return pairs
 
 
+def ppo_settings_of(path: Path) -> dict:
+    """The PPO learning settings of a comparison file's ``config:`` block (see
+    `PPO_SETTING_KEYS`); ValueError naming the file if it has none."""
+    try:
+        block = (yaml.safe_load(Path(path).read_text()) or {}).get("config")
+    except (OSError, yaml.YAMLError) as error:
+        raise ValueError(f"--ppo-settings {path}: cannot read it: {error}") from None
+    if not isinstance(block, dict):
+        raise ValueError(f"--ppo-settings {path}: no config: block with PPO settings")
+    return {key: copy.deepcopy(block[key]) for key in PPO_SETTING_KEYS if key in block}
+
+
+def ppo_settings(args) -> dict:
+    """This invocation's PPO settings: the file's, with the command line's overrides."""
+    settings = ppo_settings_of(args.ppo_settings)
+    for option, key in PPO_OVERRIDES.items():
+        if getattr(args, option) is not None:
+            settings[key] = getattr(args, option)
+    return settings
+
+
 def env_config_of(task: str, *, fixed_roles: bool, max_steps: int | None = None) -> dict:
     """The env settings of a task: its pair(s), the longest of its pairs' step limits."""
     pairs = pairs_of(task)
@@ -246,30 +301,32 @@ def env_config_of(task: str, *, fixed_roles: bool, max_steps: int | None = None)
 
 
 def base_config(
-    args, task: str, regime: str, seed: int, *, fixed_roles: bool = False
+    args, task: str, regime: str, seed: int, *, fixed_roles: bool = False, ppo: dict | None = None
 ) -> AltruismPPOConfig:
-    """The AltruismPPO config of one run (a population's members share it)."""
+    """The AltruismPPO config of one run (a population's members share it), with the PPO
+    settings ``ppo`` (default: `ppo_settings` of the command line)."""
     base = regime.removesuffix(OBS_SUFFIX)
     initial_alpha = 0.0 if base == "fixed_0" else INITIAL_ALPHA
+    settings = ppo_settings(args) if ppo is None else copy.deepcopy(ppo)
+    model_config = settings.pop("model_config", None)
+    worlds = {} if args.num_worlds is None else {"num_envs_per_env_runner": args.num_worlds}
+    config = AltruismPPOConfig()
+    config.update_from_dict(settings)  # RLlib's names: "lambda" is lambda_, as in a YAML file
+    if model_config is not None:  # a property RLlib's update_from_dict cannot set
+        config.rl_module(model_config=model_config)
     return (
-        AltruismPPOConfig()
-        .environment(
+        config.environment(
             rllib_altruism.ENV_NAME,
             env_config=env_config_of(task, fixed_roles=fixed_roles, max_steps=args.max_steps),
         )
-        .env_runners(num_env_runners=0, num_envs_per_env_runner=args.num_worlds)
+        .env_runners(num_env_runners=0, **worlds)
         .training(
-            train_batch_size=args.train_batch,
-            minibatch_size=args.minibatch,
-            num_epochs=args.epochs,
-            lr=LEARNING_RATE,
             initial_alpha=initial_alpha,
             meta_step=base in META_STEP_REGIMES,
             meta_lr=args.meta_lr,
             alpha_in_observation=regime.endswith(OBS_SUFFIX),
             alpha_sharing=ALPHA_SHARED if base in SHARED_ALPHA_REGIMES else ALPHA_PERSONAL,
         )
-        .rl_module(model_config={"fcnet_hiddens": HIDDEN_LAYERS})
         .debugging(seed=seed)
     )
 
@@ -455,18 +512,34 @@ def run_path(runs_dir: Path, task: str, fixed_roles: bool, regime: str, seed: in
     return runs_dir / f"{task}__{roles_label(fixed_roles)}__{regime}__seed{seed}.json"
 
 
-def finished_run(path: Path, env_steps: int) -> bool:
-    """Whether ``path`` holds this run already; a run file made with another budget is
-    refused (its numbers would mix with this invocation's in the tables)."""
+def finished_run(path: Path, env_steps: int, ppo: dict | None = None) -> bool:
+    """Whether ``path`` holds this run already; a run file made with another budget or other
+    PPO settings (``ppo``, as `ppo_settings` gives them) is refused: its numbers would mix
+    with this invocation's in the tables."""
     if not path.exists():
         return False
-    found = json.loads(path.read_text())["env_steps"]
+    run = json.loads(path.read_text())
+    found = run["env_steps"]
     if found != env_steps:
         raise ValueError(
             f"{path} was run with --env-steps {found}, this invocation asks for {env_steps}: "
             "use another --out-dir (or the same budget)"
         )
+    recorded = recorded_ppo_settings(run.get("settings", {}))
+    for key in sorted(set(recorded) & set(ppo or {})):
+        if recorded[key] != ppo[key]:
+            raise ValueError(
+                f"{path} was run with PPO setting {key}={recorded[key]!r}, this invocation "
+                f"asks for {ppo[key]!r}: use another --out-dir (or the same settings)"
+            )
     return True
+
+
+def recorded_ppo_settings(settings: dict) -> dict:
+    """The PPO settings a run file records (older files: the keys they had)."""
+    if "ppo" in settings:
+        return settings["ppo"]
+    return {new: settings[old] for old, new in LEGACY_SETTING_KEYS.items() if old in settings}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -862,12 +935,21 @@ def _parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--population-size", type=int, default=4)
     parser.add_argument("--perturbation-interval", type=int, default=2, help="iterations")
-    parser.add_argument("--train-batch", type=int, default=TRAIN_BATCH, help="world steps")
-    parser.add_argument("--minibatch", type=int, default=MINIBATCH)
-    parser.add_argument("--epochs", type=int, default=EPOCHS)
+    parser.add_argument(
+        "--ppo-settings",
+        type=Path,
+        default=PPO_SETTINGS_FILE,
+        help="a comparison file whose config: block gives the PPO settings (default: the "
+        "comparison's)",
+    )
+    parser.add_argument("--train-batch", type=int, help="world steps (default: the file's)")
+    parser.add_argument("--minibatch", type=int, help="rows (default: the file's)")
+    parser.add_argument("--epochs", type=int, help="(default: the file's)")
     parser.add_argument("--meta-lr", type=float, default=DEFAULT_META_LR)
     parser.add_argument("--max-steps", type=int, default=None, help="episode length override")
-    parser.add_argument("--num-worlds", type=int, default=8, help="worlds per EnvRunner")
+    parser.add_argument(
+        "--num-worlds", type=int, help="worlds per EnvRunner (default: the family's)"
+    )
     parser.add_argument(
         "--role-episodes",
         type=int,
@@ -891,6 +973,10 @@ def parse_args(argv=None) -> argparse.Namespace:
             parser.error(str(error))
     if args.role_episodes < 1:
         parser.error(f"--role-episodes must be >= 1, got {args.role_episodes}")
+    try:
+        ppo_settings(args)
+    except ValueError as error:
+        parser.error(str(error))
     return args
 
 
@@ -901,13 +987,10 @@ def _settings(args, argv) -> dict:
         "fixed_roles": args.fixed_roles,
         "population_size": args.population_size,
         "perturbation_interval": args.perturbation_interval,
-        "train_batch_size": args.train_batch,
-        "minibatch_size": args.minibatch,
-        "num_epochs": args.epochs,
-        "lr": LEARNING_RATE,
+        "ppo_settings_file": str(args.ppo_settings),
+        "ppo": ppo_settings(args),
         "meta_lr": args.meta_lr,
         "initial_alpha": INITIAL_ALPHA,
-        "fcnet_hiddens": HIDDEN_LAYERS,
         "num_worlds_per_env_runner": args.num_worlds,
         "max_steps": args.max_steps,
         "role_episodes": args.role_episodes,
@@ -957,7 +1040,9 @@ def main(argv=None) -> dict:
         for regime in regimes
     ]
     try:
-        to_run = [step for step in plan if not finished_run(step[3], args.env_steps)]
+        to_run = [
+            step for step in plan if not finished_run(step[3], args.env_steps, settings["ppo"])
+        ]
     except ValueError as error:  # a run file of another budget: one line, before Ray starts
         sys.exit(f"meta_alpha.py: error: {error}")
     print(f"{len(plan)} runs, {len(plan) - len(to_run)} finished in an earlier run (skipped)")

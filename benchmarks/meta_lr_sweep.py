@@ -43,9 +43,7 @@ import torch
 from meta_alpha import (  # benchmarks/meta_alpha.py, beside this script
     DEFAULT_META_LR,
     FINAL_ITERATIONS,
-    HIDDEN_LAYERS,
     INITIAL_ALPHA,
-    LEARNING_RATE,
     OBS_SUFFIX,
     base_config,
     level,
@@ -58,6 +56,15 @@ from rllib_altruism.studies.evaluation import mean_and_ci
 from rllib_altruism.studies.launch import start_local_ray
 
 DEFAULT_META_LRS = (0.0, 0.01, 0.03, 0.1, 0.3)
+# The PPO settings of the alpha ablation's first version, which this sweep extends (its
+# committed runs trained with them; the ablation now takes the comparison's).
+ABLATION_V1_PPO = {
+    "train_batch_size_per_learner": 4000,
+    "minibatch_size": 2000,
+    "num_epochs": 6,
+    "lr": 3e-4,
+    "model_config": {"fcnet_hiddens": [128, 128]},
+}
 LEARNER_KEY = "learners/default_policy"
 KL, ENTROPY = "mean_kl_loss", "entropy"
 # Summary columns: (key, heading). Alpha's movement first, then PPO's health.
@@ -91,7 +98,7 @@ def run_one(args, pair: str, meta_lr: float, seed: int) -> list[dict]:
     regime = "gradient" if meta_lr > 0 else "fixed_0.5"
     if meta_lr > 0 and not args.no_obs:
         regime += OBS_SUFFIX
-    algorithm = base_config(run_args, pair, regime, seed).build_algo()
+    algorithm = base_config(run_args, pair, regime, seed, ppo=ABLATION_V1_PPO).build_algo()
     curve = []
     try:
         while not curve or curve[-1]["env_steps"] < args.env_steps:
@@ -247,8 +254,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     if any(lr < 0 for lr in args.meta_lrs):
         parser.error(f"--meta-lrs must be >= 0, got {args.meta_lrs}")
-    # base_config's remaining settings: the ablation's
-    args.max_steps, args.train_batch, args.minibatch, args.epochs = None, 4000, 2000, 6
+    args.max_steps = None  # base_config's remaining setting: the pair's own step limit
     torch.set_num_threads(1)  # the learner and the local EnvRunner share this process
     runs_dir = args.out_dir / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)
@@ -256,12 +262,12 @@ def main(argv=None) -> dict:
         "command": "python benchmarks/meta_lr_sweep.py " + " ".join(argv or sys.argv[1:]),
         "regime": "gradient" if args.no_obs else "gradient+obs",
         "env_steps_per_run": args.env_steps,
-        "train_batch_size": args.train_batch,
-        "minibatch_size": args.minibatch,
-        "num_epochs": args.epochs,
-        "lr": LEARNING_RATE,
+        "train_batch_size": ABLATION_V1_PPO["train_batch_size_per_learner"],
+        "minibatch_size": ABLATION_V1_PPO["minibatch_size"],
+        "num_epochs": ABLATION_V1_PPO["num_epochs"],
+        "lr": ABLATION_V1_PPO["lr"],
         "initial_alpha": INITIAL_ALPHA,
-        "fcnet_hiddens": HIDDEN_LAYERS,
+        "fcnet_hiddens": ABLATION_V1_PPO["model_config"]["fcnet_hiddens"],
         "num_worlds_per_env_runner": args.num_worlds,
     }
     start = time.perf_counter()

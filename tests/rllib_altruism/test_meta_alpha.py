@@ -9,7 +9,9 @@ import re
 
 import numpy as np
 import pytest
+import yaml
 from scipy import stats
+from test_readme_figures import ROOT as REPO
 from test_readme_figures import _benchmark
 
 import freeform_reconfig
@@ -51,6 +53,37 @@ def test_the_defaults_meet_the_issue(meta_alpha):
     assert args.fixed_roles is True
     assert {"line_to_U", "seven_pairs"} <= set(args.pairs)
     assert {"gradient", "gradient_shared", "fixed_0", "fixed_0.5"} <= set(args.regimes)
+
+
+def test_the_ppo_settings_are_the_comparisons_with_the_command_lines_overrides(meta_alpha):
+    block = yaml.safe_load((REPO / "tuned_examples" / "comparison.yaml").read_text())["config"]
+    config = meta_alpha.base_config(meta_alpha.parse_args([]), "line_to_U", "gradient", 0)
+    assert config.train_batch_size_per_learner == block["train_batch_size_per_learner"]
+    assert config.minibatch_size == block["minibatch_size"]
+    assert config.num_epochs == block["num_epochs"]
+    assert config.lr == block["lr"]
+    assert config.gamma == block["gamma"] and config.lambda_ == block["lambda"]
+    assert config.clip_param == block["clip_param"]
+    assert config.vf_loss_coeff == block["vf_loss_coeff"]
+    assert config.entropy_coeff == block["entropy_coeff"]
+    assert config.model_config["fcnet_hiddens"] == block["model_config"]["fcnet_hiddens"]
+    # sampling stays this script's: the EnvRunner in this process
+    assert config.num_env_runners == 0
+
+    args = meta_alpha.parse_args(["--epochs", "3", "--minibatch", "500"])
+    config = meta_alpha.base_config(args, "line_to_U", "gradient", 0)
+    assert (config.num_epochs, config.minibatch_size, config.lr) == (3, 500, block["lr"])
+
+
+def test_a_ppo_settings_file_without_a_config_block_exits_2_naming_it(
+    meta_alpha, tmp_path, capsys
+):
+    bad = tmp_path / "no_config.yaml"
+    bad.write_text("name: x\n")
+    with pytest.raises(SystemExit) as exit_info:
+        meta_alpha.parse_args(["--ppo-settings", str(bad)])
+    assert exit_info.value.code == 2
+    assert f"--ppo-settings {bad}: no config: block" in capsys.readouterr().err
 
 
 def test_a_bad_task_on_the_command_line_exits_2_naming_it(meta_alpha, capsys):
@@ -317,6 +350,21 @@ def test_a_finished_run_is_skipped_and_one_of_another_budget_refused(meta_alpha,
     assert meta_alpha.finished_run(path, 300_000)
     with pytest.raises(ValueError, match=f"{path} was run with --env-steps 300000.*asks for 1000"):
         meta_alpha.finished_run(path, 1000)
+
+
+def test_a_run_file_of_other_ppo_settings_is_refused_naming_the_setting(meta_alpha, tmp_path):
+    ppo = meta_alpha.ppo_settings(meta_alpha.parse_args([]))
+    path = tmp_path / "run.json"
+    path.write_text(json.dumps({"env_steps": 300_000, "settings": {"ppo": ppo}}))
+    assert meta_alpha.finished_run(path, 300_000, ppo)
+    other = {**ppo, "num_epochs": ppo["num_epochs"] + 1}
+    with pytest.raises(ValueError, match=f"{path} was run with PPO setting num_epochs="):
+        meta_alpha.finished_run(path, 300_000, other)
+    # a file of the version before --ppo-settings recorded its batch settings and lr
+    legacy = {"train_batch_size": 4000, "minibatch_size": 2000, "num_epochs": 6, "lr": 3e-4}
+    path.write_text(json.dumps({"env_steps": 300_000, "settings": legacy}))
+    with pytest.raises(ValueError, match="PPO setting lr=0.0003"):
+        meta_alpha.finished_run(path, 300_000, {**ppo, "minibatch_size": 2000, "num_epochs": 6})
 
 
 def test_a_run_of_the_version_before_roles_is_found_by_its_old_name(meta_alpha, tmp_path):
