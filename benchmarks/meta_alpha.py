@@ -47,9 +47,11 @@ its ``config:`` block's batch, minibatch, epochs, learning rate, entropy and cli
 coefficients, gamma, lambda, value-loss weight and model; the IPPO search's best, which the
 comparison uses for all four algorithms), so that the regimes are judged at the PPO that the
 comparison's rows train with; ``--train-batch``, ``--minibatch`` and ``--epochs`` override
-the file's. Sampling is this script's own: the EnvRunner in this process (a run takes one
-core, and a population's members can run side by side), ``--num-worlds`` worlds (the
-family's default unless given).
+the file's. Sampling as the comparison's trials sample: a single run with the file's
+EnvRunners (the comparison's one remote EnvRunner, so the learner takes both cores while it
+updates, `rllib_altruism.torch.learner.learner_threads`), a population's members with the
+EnvRunner in their own process (one CPU each, so that members run side by side); the
+family's worlds per EnvRunner unless ``--num-worlds`` sets them.
 
 Fair budgets: a population shares ``--env-steps`` among its members (``env_steps /
 population_size`` each, the population's steps summed equal a single run's); the table
@@ -204,7 +206,7 @@ CONTRAST_METRICS = ((GLOBAL_RETURN, "global return"), (CONGRUENCE, "congruence")
 # A run's level: the mean of its last iterations (one iteration's episodes are few).
 FINAL_ITERATIONS = 3
 # Where the PPO settings come from (see the module docstring), and which of its ``config:``
-# keys are PPO's learning settings (the rest, such as num_env_runners, is sampling layout).
+# keys are PPO's learning settings; `SAMPLING_KEY` is the one sampling setting read from it.
 PPO_SETTINGS_FILE = Path(__file__).resolve().parent.parent / "tuned_examples" / "comparison.yaml"
 PPO_SETTING_KEYS = (
     "train_batch_size_per_learner",
@@ -218,6 +220,7 @@ PPO_SETTING_KEYS = (
     "vf_loss_coeff",
     "model_config",
 )
+SAMPLING_KEY = "num_env_runners"
 # The command-line overrides of those settings: option attribute -> config key.
 PPO_OVERRIDES = {
     "train_batch": "train_batch_size_per_learner",
@@ -280,6 +283,12 @@ def ppo_settings_of(path: Path) -> dict:
     return {key: copy.deepcopy(block[key]) for key in PPO_SETTING_KEYS if key in block}
 
 
+def env_runners_of(path: Path) -> int:
+    """The comparison file's EnvRunners per trial (RLlib's default of 2 if it sets none)."""
+    block = yaml.safe_load(Path(path).read_text())["config"]
+    return int(block.get(SAMPLING_KEY, AltruismPPOConfig().num_env_runners))
+
+
 def ppo_settings(args) -> dict:
     """This invocation's PPO settings: the file's, with the command line's overrides."""
     settings = ppo_settings_of(args.ppo_settings)
@@ -301,15 +310,26 @@ def env_config_of(task: str, *, fixed_roles: bool, max_steps: int | None = None)
 
 
 def base_config(
-    args, task: str, regime: str, seed: int, *, fixed_roles: bool = False, ppo: dict | None = None
+    args,
+    task: str,
+    regime: str,
+    seed: int,
+    *,
+    fixed_roles: bool = False,
+    ppo: dict | None = None,
+    env_runners: int | None = None,
 ) -> AltruismPPOConfig:
     """The AltruismPPO config of one run (a population's members share it), with the PPO
-    settings ``ppo`` (default: `ppo_settings` of the command line)."""
+    settings ``ppo`` (default: `ppo_settings` of the command line) and ``env_runners``
+    EnvRunners (default: a population's members 0, a single run the file's)."""
     base = regime.removesuffix(OBS_SUFFIX)
     initial_alpha = 0.0 if base == "fixed_0" else INITIAL_ALPHA
     settings = ppo_settings(args) if ppo is None else copy.deepcopy(ppo)
     model_config = settings.pop("model_config", None)
     worlds = {} if args.num_worlds is None else {"num_envs_per_env_runner": args.num_worlds}
+    if env_runners is None:
+        population = base.startswith("population")
+        env_runners = 0 if population else env_runners_of(args.ppo_settings)
     config = AltruismPPOConfig()
     config.update_from_dict(settings)  # RLlib's names: "lambda" is lambda_, as in a YAML file
     if model_config is not None:  # a property RLlib's update_from_dict cannot set
@@ -319,7 +339,7 @@ def base_config(
             rllib_altruism.ENV_NAME,
             env_config=env_config_of(task, fixed_roles=fixed_roles, max_steps=args.max_steps),
         )
-        .env_runners(num_env_runners=0, **worlds)
+        .env_runners(num_env_runners=env_runners, **worlds)
         .training(
             initial_alpha=initial_alpha,
             meta_step=base in META_STEP_REGIMES,
@@ -989,6 +1009,7 @@ def _settings(args, argv) -> dict:
         "perturbation_interval": args.perturbation_interval,
         "ppo_settings_file": str(args.ppo_settings),
         "ppo": ppo_settings(args),
+        "env_runners_of_a_single_run": env_runners_of(args.ppo_settings),
         "meta_lr": args.meta_lr,
         "initial_alpha": INITIAL_ALPHA,
         "num_worlds_per_env_runner": args.num_worlds,
@@ -1025,8 +1046,8 @@ def run_one(args, task: str, regime: str, seed: int, settings: dict, path: Path)
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    # One torch thread in this process (learner, local EnvRunner): more spin against the
-    # Ray workers on a small machine.
+    # One torch thread for what else runs here (the role episodes' policy); each learner
+    # built here sets its own (`learner_threads`).
     torch.set_num_threads(1)
     runs_dir = args.out_dir / "runs"
     runs_dir.mkdir(parents=True, exist_ok=True)

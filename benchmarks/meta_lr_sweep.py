@@ -98,7 +98,8 @@ def run_one(args, pair: str, meta_lr: float, seed: int) -> list[dict]:
     regime = "gradient" if meta_lr > 0 else "fixed_0.5"
     if meta_lr > 0 and not args.no_obs:
         regime += OBS_SUFFIX
-    algorithm = base_config(run_args, pair, regime, seed, ppo=ABLATION_V1_PPO).build_algo()
+    config = base_config(run_args, pair, regime, seed, ppo=ABLATION_V1_PPO, env_runners=0)
+    algorithm = config.build_algo()
     curve = []
     try:
         while not curve or curve[-1]["env_steps"] < args.env_steps:

@@ -2,7 +2,7 @@
 
     python benchmarks/train_throughput.py [--rounds 3] [--algorithms IPPO AltruismPPO]
         [--multi-agent-worlds 1] [--no-comparison-row] [--out FILE]
-        [--code LABEL=TREE[@WORLDS] ... [--alternations 2]]
+        [--code LABEL=TREE[@WORLDS] ... [--alternations 2] [--code-only]]
 
 Each algorithm is built from its tuned example (``tuned_examples/<algorithm>/line_to_L.py``:
 12 robots, line_to_L, 120-step episodes, 4000 env steps = 48,000 rows per iteration, 6 epochs
@@ -198,6 +198,11 @@ def _parser() -> argparse.ArgumentParser:
         "variants alternate --alternations times",
     )
     parser.add_argument("--alternations", type=int, default=2)
+    parser.add_argument(
+        "--code-only",
+        action="store_true",
+        help="with --code: time only the comparison's row by code, not the paths' rows",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--out", type=Path, default=Path(__file__).parent / "results" / "train_throughput.json"
@@ -378,8 +383,10 @@ def main(argv=None) -> dict:
     if args.comparison_row_only:
         comparison_row_only(args)
         return {}
+    if args.code_only and not args.code:
+        raise SystemExit("--code-only needs --code LABEL=TREE ...")
     load_before = os.getloadavg()
-    totals, settings = measure_variants(args)
+    totals, settings = ({}, {}) if args.code_only else measure_variants(args)
     rows = throughput_rows(totals, args.rounds)
     code_totals, code_settings = measure_code_variants(args) if args.code else ({}, {})
     by_code = code_rows(code_totals, args.rounds)

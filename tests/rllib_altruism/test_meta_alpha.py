@@ -67,8 +67,10 @@ def test_the_ppo_settings_are_the_comparisons_with_the_command_lines_overrides(m
     assert config.vf_loss_coeff == block["vf_loss_coeff"]
     assert config.entropy_coeff == block["entropy_coeff"]
     assert config.model_config["fcnet_hiddens"] == block["model_config"]["fcnet_hiddens"]
-    # sampling stays this script's: the EnvRunner in this process
-    assert config.num_env_runners == 0
+    # sampled as the comparison's trials are; a population's members each in one process
+    assert config.num_env_runners == block["num_env_runners"]
+    member = meta_alpha.base_config(meta_alpha.parse_args([]), "line_to_U", "population", 0)
+    assert member.num_env_runners == 0
 
     args = meta_alpha.parse_args(["--epochs", "3", "--minibatch", "500"])
     config = meta_alpha.base_config(args, "line_to_U", "gradient", 0)
