@@ -48,10 +48,10 @@ coefficients, gamma, lambda, value-loss weight and model; the IPPO search's best
 comparison uses for all four algorithms), so that the regimes are judged at the PPO that the
 comparison's rows train with; ``--train-batch``, ``--minibatch`` and ``--epochs`` override
 the file's. Sampling as the comparison's trials sample: a single run with the file's
-EnvRunners (the comparison's one remote EnvRunner, so the learner takes both cores while it
-updates, `rllib_altruism.torch.learner.learner_threads`), a population's members with the
-EnvRunner in their own process (one CPU each, so that members run side by side); the
-family's worlds per EnvRunner unless ``--num-worlds`` sets them.
+EnvRunners (the comparison's one remote EnvRunner: sampling and learning in two processes,
+two CPUs), a population's members with the EnvRunner in their own process (one CPU each, so
+that members run side by side); the family's worlds per EnvRunner unless ``--num-worlds``
+sets them.
 
 Fair budgets: a population shares ``--env-steps`` among its members (``env_steps /
 population_size`` each, the population's steps summed equal a single run's); the table

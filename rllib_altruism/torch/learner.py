@@ -112,8 +112,8 @@ class NeighbourPPOTorchLearner(NeighbourPPOLearner, PPOTorchLearner):
     @override(PPOTorchLearner)
     def build(self) -> None:
         super().build()
-        # Torch's default is a thread per core of the machine, Ray's one per CPU of the
-        # actor; the learner takes the CPUs of its sampling loop (see `learner_threads`).
+        # Torch's default is a thread per core; a learner of small matrices that takes both
+        # cores of a shared machine spins against the other processes (`learner_threads`).
         torch.set_num_threads(learner_threads(self.config))
         self._parameters_before_update: dict[str, list] = {}
         self._meta_optimisers: dict[str, tuple[Any, Any]] = {}
@@ -367,52 +367,19 @@ def _reparameterised_lcf(parameter: Any, batch: dict) -> Any:
 
 
 def learner_threads(config: Any) -> int:
-    """Torch threads for a learner.
+    """Torch threads for a learner: the CPUs it was given (RLlib's "auto" means 1).
 
-    A number in ``num_cpus_per_learner`` is taken as it is; RLlib's ``"auto"`` gives a remote
-    learner (``num_learners > 0``) its one CPU. The local learner (``num_learners=0``, the
-    family's default) lives in the algorithm's process, and PPO's iteration samples, then
-    learns: while the learner updates, the training EnvRunners wait for the next ``sample()``
-    call, and their CPUs would idle. So it takes the CPUs that the process and those
-    EnvRunners hold on this machine (`cpus_of_the_sampling_loop`). Measured side by side on
-    this 2-core machine, with one EnvRunner: the comparison's iteration learns 1.3x faster
-    on 2 threads than on 1
-    (``benchmarks/results/train_throughput_learner_threads.json``).
+    Not the CPUs of its idle EnvRunners too, though PPO samples, then learns, and they wait
+    while it updates. Measured side by side, the comparison's iteration with one remote
+    EnvRunner (``benchmarks/results/train_throughput_learner_threads.json``, code
+    ``cpus_of_the_loop``, reverted): on 2 threads the learning half took 24.6 s per
+    iteration against 5.1 s on 1, at a load average of 3-4.6 on this 2-core machine; the
+    driver burnt 23.5 s of CPU per iteration against 4.7, torch's OpenMP threads spinning
+    at each barrier while the other was descheduled. These machines are shared: one
+    thread, unless ``num_cpus_per_learner`` asks for more (and Ray reserves them).
     """
     cpus = config.num_cpus_per_learner
-    if isinstance(cpus, (int, float)) and not isinstance(cpus, bool):
-        return max(1, int(cpus))
-    if config.num_learners > 0:
-        return 1
-    return cpus_of_the_sampling_loop(config)
-
-
-def cpus_of_the_sampling_loop(config: Any) -> int:
-    """The whole CPUs that the algorithm's process and its training EnvRunners hold on this
-    machine, at least 1 and at most the cores this process may run on.
-
-    Inside a Tune trial they are read from the trial's placement group: RLlib orders its
-    bundles as the main process, then the training EnvRunners (then evaluation EnvRunners and
-    remote learners, which are not counted: they may run while the learner updates); only the
-    bundles placed on this node count. Outside one (a script's driver), from the config.
-    """
-    import os
-
-    import ray
-
-    held = [config.num_cpus_for_main_process]
-    held += [config.num_cpus_per_env_runner] * config.num_env_runners
-    group = ray.util.get_current_placement_group() if ray.is_initialized() else None
-    if group is not None:
-        table = ray.util.placement_group_table(group)
-        node = ray.get_runtime_context().get_node_id()
-        held = [
-            table["bundles"][index].get("CPU", 0.0)
-            for index in range(min(len(held), len(table["bundles"])))
-            if table["bundles_to_node_id"].get(index) == node
-        ]
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    return max(1, min(int(sum(held)), cores or 1))
+    return max(1, int(cpus)) if isinstance(cpus, (int, float)) else 1
 
 
 def _standardised(advantages: Any, valid: Any) -> Any:
