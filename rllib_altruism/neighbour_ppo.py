@@ -50,6 +50,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import ray
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.algorithms.ppo import PPO, PPOConfig
 from ray.rllib.core import (
@@ -625,13 +626,33 @@ class NeighbourPPO(PPO):
         other = {SHARED_POLICY_ID, DEFAULT_MODULE_ID} - {ours}
         if component is not None or ours in theirs or theirs != other:
             super().restore_from_path(path, *args, component=component, **kwargs)
-            return
-        (their_id,) = theirs
-        target = f"{COMPONENT_LEARNER_GROUP}/{COMPONENT_LEARNER}/{COMPONENT_RL_MODULE}/{ours}"
-        super().restore_from_path(modules / their_id, *args, component=target, **kwargs)
+        else:
+            (their_id,) = theirs
+            target = f"{COMPONENT_LEARNER_GROUP}/{COMPONENT_LEARNER}/{COMPONENT_RL_MODULE}/{ours}"
+            super().restore_from_path(modules / their_id, *args, component=target, **kwargs)
+        self._push_learner_weights_to_env_runners()
+
+    def _push_learner_weights_to_env_runners(self) -> None:
+        """Every remote EnvRunner takes the learner's weights now, and this call waits for it.
+
+        RLlib's restore syncs them with an asynchronous ``set_state`` call that it drops while
+        another is still running on that EnvRunner (one request in flight at a time by
+        default): the build's own sync, while a remote EnvRunner of many worlds is still
+        constructing, as in `Algorithm.from_checkpoint` or a Tune trial restored in a fresh
+        actor (a resumed experiment). The first ``sample()`` after the restore then drew with
+        the weights the EnvRunner was built with (``tests/rllib_altruism/test_algorithms.py``
+        shows it). Ray runs one caller's calls to an actor in order, so this blocking call
+        lands after any still running.
+        """
+        state = self.learner_group.get_state(
+            components=[f"{COMPONENT_LEARNER}/{COMPONENT_RL_MODULE}"], inference_only=True
+        )[COMPONENT_LEARNER]
+        weights = ray.put({COMPONENT_RL_MODULE: state[COMPONENT_RL_MODULE]})
         for group in (self.env_runner_group, getattr(self, "eval_env_runner_group", None)):
-            if group is not None:
-                group.sync_weights(from_worker_or_learner_group=self.learner_group)
+            if group is not None and group.num_remote_env_runners():
+                group.foreach_env_runner(
+                    lambda runner: runner.set_state(ray.get(weights)), local_env_runner=False
+                )
 
 
 def _with_fast_twins(pipeline, fast_twin):

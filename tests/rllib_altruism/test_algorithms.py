@@ -212,6 +212,38 @@ def test_copo_meta_step_moves_the_lcf(ray_session):
         algo.stop()
 
 
+def test_a_restored_algorithm_samples_with_the_restored_weights(ray_session, tmp_path):
+    """`Algorithm.from_checkpoint` (and Tune's restore of a trial) builds, then restores.
+    RLlib syncs the restored weights to the EnvRunners with an async set_state that it drops
+    while the build's own is still running, which it is while a remote EnvRunner of many
+    worlds constructs: the first sample() then drew with the built weights."""
+    config = (
+        AltruismPPOConfig()
+        .environment("FreeformReconfig-v1", env_config={"num_modules": 12, "max_steps": 20})
+        .env_runners(num_env_runners=1, num_envs_per_env_runner=20)
+        .training(train_batch_size=200, minibatch_size=600, num_epochs=1)
+        .debugging(seed=0)
+    )
+    algo = config.build_algo()
+    try:
+        algo.train()
+        algo.save_to_path(tmp_path / "checkpoint")
+    finally:
+        algo.stop()
+    restored = Algorithm.from_checkpoint(tmp_path / "checkpoint")
+    try:
+        module_id = restored.config.module_id
+        learner = restored.learner_group.get_weights()[module_id]
+        (remote,) = restored.env_runner_group.foreach_env_runner(
+            lambda runner: shared_module(runner).get_state(inference_only=True),
+            local_env_runner=False,
+        )
+        for key in remote:
+            np.testing.assert_array_equal(np.asarray(remote[key]), np.asarray(learner[key]))
+    finally:
+        restored.stop()
+
+
 def test_alpha_reaches_remote_env_runners_and_survives_a_checkpoint(ray_session, tmp_path):
     algo = tiny(AltruismPPOConfig(), num_env_runners=1).build_algo()
     restored = None
