@@ -65,7 +65,9 @@ the modules already in place, in an order that encloses no free slot):
   While any module is done, that is a rule, not a preference: goals (and the joints' moves)
   come from beside the done part in a first round, then parking, and a slot apart from the
   done part only in a last round, when nothing else can start (so nothing is in flight
-  then). Why: done modules never move again, so if the done modules stand in two pieces,
+  then); there the slots nearest the done part by the target's bonds (the fewest free slots
+  between, ``_hops_to_done``) come first, so that the fewest fills join the new piece to
+  it. Why: done modules never move again, so if the done modules stand in two pieces,
   the only way to join them is to fill the slots between; left for last, the modules still
   to move end as the only chain between the pieces, each of them a joint, and none can
   leave (the commonest deadlock of random pairs, whose placement leaves done modules here
@@ -73,9 +75,15 @@ the modules already in place, in an order that encloses no free slot):
   joint: a leaf of a spanning tree of the rest with the done part contracted to one node).
   A goal whose filling would shut a module still to move or another free slot in a pocket
   of the standing modules (``enclosed``, a raster test that sees a ring closing round the
-  middle of a line, and a module wedged between done ones) is taken only in the last
-  round, when nothing else is in flight. A module lying a little off a free slot that only
-  it keeps from being clear may take that slot (the deepest in the target if it covers
+  middle of a line, and a module wedged between done ones), or a free slot in a pocket of
+  the lasting walls alone (done modules and movers' slots: a slot that modules still to
+  move stand round, inside a hollow start shape, is in a pocket of the standing modules
+  already, so only this test sees fills closing round it for good), is taken only in the
+  last round, when nothing else is in flight. The goals of one decision are tested
+  together too: one that would shut something in with the slots of the movers started
+  before it in the same decision waits (two goals each safe alone can close a ring). A
+  module lying a little off a free slot that only it keeps from being clear may take that
+  slot (the deepest in the target if it covers
   several). Among the goals the mover with the shortest crawl goes first, then the next, in
   parallel where allowed.
 * **Joints** (modules the still structure hangs on, the articulation points) do not move
@@ -788,6 +796,17 @@ class PlannerPolicy:
         # leave (most deadlocks of random pairs). Only when nothing else can start (no goal
         # beside the done part is reached, no joint beside it may move, nothing to park)
         # does a module go to a slot apart.
+        if env.done_mask.any():
+            # a slot apart from the done part (the last round) starts a new done piece:
+            # the nearest to the done part by the target's slots first, so that the fewest
+            # fills join it (the modules between two pieces end as their only chain)
+            hops = self._hops_to_done(free, unclaimed)
+            apart = [g for g in safe if not anchored[g]]
+            if apart:
+                nearest_apart = [g for g in apart if hops[g] == min(hops[a] for a in apart)]
+                if len(nearest_apart) < len(safe):
+                    at = tiers.index(safe)
+                    tiers = tiers[:at] + [nearest_apart] + tiers[at:]
         rounds = [(tiers, self._own_slots)]
         if env.done_mask.any():
             beside = {m: [g for g in own if anchored[g]] for m, own in self._own_slots.items()}
@@ -828,6 +847,20 @@ class PlannerPolicy:
         self._begin(plans)
         if not self.movers:
             self.stall_reason = STALL_CONFLICT
+
+    def _hops_to_done(self, free, unclaimed) -> np.ndarray:
+        """Per free slot, the fewest free slots of the target (itself included) a chain of
+        target bonds runs through from the done part to it (1: beside the done part or a
+        mover's slot)."""
+        env = self.env
+        slots = env._target_slots
+        near = np.linalg.norm(slots[:, None] - slots[None], axis=-1) <= BOND_DISTANCE
+        np.fill_diagonal(near, False)
+        held = list(env._assignment[env.done_mask])
+        held += [m.goal_slot for m in self.movers.values() if m.goal_slot >= 0]
+        passable = np.zeros(len(slots), dtype=bool)
+        passable[free[unclaimed]] = True
+        return _hops_from(near, held, passable)[free]
 
     def _unstranding(self, plans, candidates, free, free_positions, unclaimed) -> list[_Move]:
         """The goal plans that leave some module still to move free to go once they and the
@@ -924,8 +957,12 @@ class PlannerPolicy:
 
     def _begin(self, plans) -> None:
         plans.sort(key=lambda move: len(move.steps))
+        batch = 0  # goal movers started by this call
         for move in plans:
+            if batch and move.goal_slot >= 0 and self._shuts_with_the_batch(move):
+                continue
             if self._compatible(move):
+                batch += move.goal_slot >= 0
                 self.movers[move.module] = move
                 self.moves_started += 1
                 if move.goal_slot < 0:
@@ -935,6 +972,21 @@ class PlannerPolicy:
                 self.bridge_moves += move.bridge
                 self._version += 1  # a start: found crawls stay valid
                 self.stall_reason = None
+
+    def _shuts_with_the_batch(self, move: _Move) -> bool:
+        """Filling ``move``'s slot, with the slots of the movers started before it in the
+        same call, shuts a module still to move or a free slot in a pocket. The goals of a
+        decision are tested against the movers in flight before it (``_closes_no_pocket``),
+        not against the others of its batch: two goals that are each safe alone can close a
+        ring together (the last two openings of a pocket, taken at once)."""
+        free, free_positions = self._free_slots()
+        index = {int(slot): k for k, slot in enumerate(free)}
+        if move.goal_slot not in index:
+            return False
+        claimed = {other.goal_slot for other in self.movers.values()}
+        unclaimed = np.array([int(slot) not in claimed for slot in free], dtype=bool)
+        g = index[move.goal_slot]
+        return not self._closes_no_pocket([g], free_positions, unclaimed)
 
     def _may_start(self, move: _Move) -> bool:
         """The checks of ``_compatible`` that do not depend on when it starts (cheap: a
@@ -1098,7 +1150,9 @@ class PlannerPolicy:
         into a pocket of the modules that stand and the slots movers are bound for. A module
         beside the goal is also tested without its own disk: a module wedged between done
         ones and a filled slot is shut in, though a test with every module standing does
-        not see it."""
+        not see it; and every free slot is tested against the lasting walls alone (done
+        modules, the movers' slots, the goal), which a test with every module standing does
+        not see close round a slot that modules still to move stand round."""
         env = self.env
         if not goals:
             return []
@@ -1119,8 +1173,12 @@ class PlannerPolicy:
         )
         covered = (to_waiting < SLOT_CLEARANCE).any(axis=1)
         lasting = obstacles[~waits]
-        covered_points = free_positions[open_slots[covered]]
-        covered_before = enclosed(lasting, covered_points)
+        # every free slot is also tested against the lasting walls alone: one that modules
+        # still to move wall in (the inside of a hollow start shape) is in a pocket already
+        # by the test with every module standing, which so never sees the lasting walls
+        # closing round it for good (square_to_blob's inner slot, the start a hollow square)
+        walled_points = free_positions[open_slots]
+        walled_before = enclosed(lasting, walled_points)
         open_slots = open_slots[~covered]
         points = np.vstack([obstacles[waits], free_positions[open_slots]])
         shut_before = enclosed(obstacles, points)  # the same for every goal
@@ -1137,10 +1195,10 @@ class PlannerPolicy:
             newly[waits.sum() + np.flatnonzero(open_slots == g)] = False  # g itself
             if newly.any():
                 continue
-            if len(covered_points):
-                others = ~np.all(covered_points == slot, axis=1)  # g itself
+            if len(walled_points):
+                others = ~np.all(walled_points == slot, axis=1)  # g itself
                 lasting_g = np.vstack([lasting, slot[None]])
-                if (enclosed(lasting_g, covered_points) & ~covered_before & others).any():
+                if (enclosed(lasting_g, walled_points) & ~walled_before & others).any():
                     continue
             wedged = False
             for k in np.flatnonzero(waits & (to_slot < POCKET_NEAR)):
@@ -1915,6 +1973,22 @@ def _bridge_points(positions: np.ndarray, part: np.ndarray) -> np.ndarray:
     normal = np.stack([-unit[:, 1], unit[:, 0]], axis=1)
     base = a + along[:, None] * unit
     return np.vstack([base + across[:, None] * normal, base - across[:, None] * normal])
+
+
+def _hops_from(near: np.ndarray, sources, passable: np.ndarray) -> np.ndarray:
+    """Per node of the graph ``near`` (bool adjacency), the fewest passable nodes a path from
+    ``sources`` runs through to reach it, itself included (1: a passable neighbour of a
+    source); ``len(near) + 1`` where no such path exists (the sources, not passable
+    themselves, are walls of the paths)."""
+    far = len(near) + 1
+    hops = np.full(len(near), far)
+    frontier = near[np.asarray(sources, dtype=int)].any(axis=0) & passable
+    depth = 1
+    while frontier.any():
+        hops[frontier] = depth
+        depth += 1
+        frontier = near[frontier].any(axis=0) & passable & (hops == far)
+    return hops
 
 
 def _connected(adjacency: np.ndarray) -> bool:

@@ -8,6 +8,11 @@
 * The shield's copy of the world, re-posed body by body, stands where the env's world does.
 * A search skipped because one over fewer settling zones reached none of its goals
   (``surface.Reach``) would have found no crawl.
+* Pockets for good: a goal whose filling, with the slots of movers started before it in the
+  same decision, walls a free slot in by lasting walls (done modules, movers' slots) alone is
+  refused, though modules still to move stand round that slot too (a hollow start shape).
+* Slots apart from the done part are ranked by how many free slots of the target lie between
+  them and it (``_hops_from``).
 """
 
 import importlib.util
@@ -18,7 +23,14 @@ import pytest
 
 import freeform_reconfig
 from freeform_reconfig.configuration import BOND_DISTANCE
-from freeform_reconfig.planner import GOAL_REACH, PlannerPolicy, _env_velocities
+from freeform_reconfig.planner import (
+    GOAL_REACH,
+    PlannerPolicy,
+    _env_velocities,
+    _hops_from,
+    _Move,
+    enclosed,
+)
 from freeform_reconfig.surface import _CrawlGraph, shortest_crawls
 
 
@@ -207,3 +219,77 @@ def test_a_graph_with_fewer_zones_that_reaches_no_goal_means_no_crawl_with_more(
                         assert crawls  # over the same obstacles: the same answer
                         kept += 1
     assert skipped and kept  # both answers were checked
+
+
+def _claim(policy, module, slot):
+    """A mover bound for ``slot`` (only what the pocket tests read: its module and slot)."""
+    env = policy.env
+    point = env._target_slots[slot].copy()
+    policy.movers[module] = _Move(module, int(slot), point, point, [], point[None], 0)
+
+
+def test_a_goal_that_with_its_batch_walls_a_free_slot_in_for_good_is_refused():
+    env = freeform_reconfig.parallel_env(pair="square_to_blob")
+    env.reset(seed=0)
+    policy = PlannerPolicy(env, rehearsals=0)
+    slots, positions = env._target_slots, env.world.positions
+    free, _ = policy._free_slots()
+    near = np.linalg.norm(slots[:, None] - slots[None], axis=-1) <= BOND_DISTANCE
+    np.fill_diagonal(near, False)
+    # the blob's inner slot (a full ring of target neighbours) and its four free neighbours
+    inner = int(free[np.argmax(near[free].sum(axis=1))])
+    assert near[inner].sum() == 6
+    ring = [int(k) for k in np.flatnonzero(near[inner]) if k in set(free.tolist())]
+    assert len(ring) == 4
+    # the movers bound for them are the square's corners: without them the hollow square
+    # still stands closed round the inner slot, so a pocket test with every module standing
+    # finds that slot shut in already, and only the lasting walls show fills closing round it
+    lowest, highest = positions.min(axis=0), positions.max(axis=0)
+    corners = [
+        int(np.argmin(np.linalg.norm(positions - corner, axis=1)))
+        for corner in (lowest, highest, [lowest[0], highest[1]], [highest[0], lowest[1]])
+    ]
+    assert enclosed(np.delete(positions, corners, axis=0), slots[inner][None])[0]
+    for module, slot in zip(corners[:3], ring[:3], strict=True):
+        _claim(policy, module, slot)
+    point = slots[ring[3]].copy()
+    move = _Move(corners[3], ring[3], point, point, [], point[None], 0)
+    # with the three others claimed, taking the last walls the inner slot in for good
+    assert policy._shuts_with_the_batch(move)
+    # with one of the others open again, the inner slot keeps an opening: the goal may go
+    del policy.movers[corners[2]]
+    assert not policy._shuts_with_the_batch(move)
+
+
+def test_hops_count_the_free_slots_a_chain_runs_through():
+    # a path 0 - 1 - 2 - 3 - 4 and a node 5 joined to nothing; 0 and 2 are held (sources or
+    # walls, not passable), the others free
+    near = np.zeros((6, 6), dtype=bool)
+    for a in range(4):
+        near[a, a + 1] = near[a + 1, a] = True
+    passable = np.array([False, True, False, True, True, True])
+    far = len(near) + 1
+    # from 0: its neighbour 1 is one hop; 2 is held, so 3 and 4 are out of reach
+    assert _hops_from(near, [0], passable).tolist() == [far, 1, far, far, far, far]
+    # from 2 both ways; 4 lies behind 3; 5 is joined to nothing
+    assert _hops_from(near, [2], passable).tolist() == [far, 1, far, 1, 2, far]
+
+
+def test_hops_to_the_done_part_are_one_beside_it():
+    env = freeform_reconfig.parallel_env(num_modules=12, pair="random")
+    env.reset(seed=7)
+    policy = PlannerPolicy(env, rehearsals=0)
+    free, free_positions = policy._free_slots()
+    assert env.done_mask.any()
+    hops = policy._hops_to_done(free, np.ones(len(free), dtype=bool))
+    done = env.world.positions[env.done_mask]
+    beside = np.linalg.norm(free_positions[:, None] - done[None], axis=-1).min(axis=1)
+    assert (hops[beside <= BOND_DISTANCE] == 1).all()
+    # every other free slot is further, by one hop more than some free slot next to it
+    slots = env._target_slots
+    for k in np.flatnonzero(beside > BOND_DISTANCE):
+        if hops[k] > len(slots):
+            continue
+        neighbours = np.linalg.norm(free_positions - free_positions[k], axis=1) <= BOND_DISTANCE
+        neighbours[k] = False
+        assert hops[k] == hops[neighbours].min() + 1
