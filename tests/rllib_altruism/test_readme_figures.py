@@ -696,3 +696,31 @@ def test_the_deterministic_rules_figures_are_the_committed_run():
         if "congruence_deterministic" in row
     ]
     assert modes and max(modes) < coin, (max(modes), coin)
+
+
+def test_the_advantage_mixing_figures_are_the_committed_run():
+    run, source = _json("advantage_mixing.json"), "benchmarks/results/advantage_mixing.json"
+    table = run["table"]
+    assert {row["row"] for row in table} == {
+        "AltruismPPO",
+        "AltruismPPO.alpha_observed",
+        "AltruismPPO.fixed_alpha",
+    }
+    assert len(run["runs"]) == 9 and run["batches_per_trial"] == 4
+
+    def span(figure, scale=1.0, digits=3):
+        means = [row[figure][0] * scale for row in table]
+        return f"{_r(min(means), digits)}-{_r(max(means), digits)}"
+
+    readme = _prose()
+    _has(readme, f"advantage_mixing.py --batches {run['batches_per_trial']}`", source)
+    _has(readme, f"correlate {span('corr_own_neighbour')} (row means over seeds)", source)
+    _has(readme, f"has {span('neighbour_share')} of the own term's spread", source)
+    _has(readme, f"sign on {span('sign_agreement', 100, 1)}% of the rows", source)
+    _has(readme, f"a cosine of {span('cos_own_mixed')} with the selfish one", source)
+    _has(readme, f"goes from {span('cos_own_global')} (own) to {span('cos_mixed_global')}", source)
+    gains = [row["cos_gain_toward_global"] for row in table]
+    low, high = min(m for m, _ in gains), max(m for m, _ in gains)
+    _has(readme, f"(mix), +{_r(low, 3)} to +{_r(high, 3)}", source)
+    # "each row's 95% interval over seeds above 0"
+    assert all(mean - half > 0 for mean, half in gains), gains
