@@ -638,11 +638,11 @@ class NeighbourPPO(PPO):
         RLlib's restore syncs them with an asynchronous ``set_state`` call that it drops while
         another is still running on that EnvRunner (one request in flight at a time by
         default): the build's own sync, while a remote EnvRunner of many worlds is still
-        constructing, as in `Algorithm.from_checkpoint` or a Tune trial restored in a fresh
-        actor (a resumed experiment). The first ``sample()`` after the restore then drew with
-        the weights the EnvRunner was built with (``tests/rllib_altruism/test_algorithms.py``
-        shows it). Ray runs one caller's calls to an actor in order, so this blocking call
-        lands after any still running.
+        constructing, as in `Algorithm.from_checkpoint`, which restores right after it
+        builds (and any restore that comes as soon). The first ``sample()`` after the restore
+        then drew with the weights the EnvRunner was built with
+        (``tests/rllib_altruism/test_algorithms.py`` shows it). Ray runs one caller's calls to
+        an actor in order, so this blocking call lands after any still running.
         """
         state = self.learner_group.get_state(
             components=[f"{COMPONENT_LEARNER}/{COMPONENT_RL_MODULE}"], inference_only=True

@@ -213,10 +213,10 @@ def test_copo_meta_step_moves_the_lcf(ray_session):
 
 
 def test_a_restored_algorithm_samples_with_the_restored_weights(ray_session, tmp_path):
-    """`Algorithm.from_checkpoint` (and Tune's restore of a trial) builds, then restores.
-    RLlib syncs the restored weights to the EnvRunners with an async set_state that it drops
-    while the build's own is still running, which it is while a remote EnvRunner of many
-    worlds constructs: the first sample() then drew with the built weights."""
+    """`Algorithm.from_checkpoint` builds, then restores at once. RLlib syncs the restored
+    weights to the EnvRunners with an async set_state that it drops while the build's own is
+    still running, which it is while a remote EnvRunner of many worlds constructs: the first
+    sample() then drew with the built weights."""
     config = (
         AltruismPPOConfig()
         .environment("FreeformReconfig-v1", env_config={"num_modules": 12, "max_steps": 20})
