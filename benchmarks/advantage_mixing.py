@@ -3,7 +3,7 @@ trained AltruismPPO policies.
 
     python benchmarks/advantage_mixing.py [--comparison tuned_examples/comparison.yaml]
         [--rows AltruismPPO AltruismPPO.alpha_observed AltruismPPO.fixed_alpha]
-        [--batches 2] [--out benchmarks/results/advantage_mixing.json]
+        [--batches 2] [--out benchmarks/results/advantage_mixing.json] [--replot]
 
 AltruismPPO's policy update differs from IPPO's in one place: the advantage, ``A_i +
 alpha_i * A_MF`` (paper eq. (3); `rllib_altruism.mixing`) where IPPO has ``A_i``. If the mix
@@ -29,7 +29,8 @@ the rows whose robot acted:
   turns the update.
 
 Prints a table (mean and 95% t interval over seeds per row; a seed is one unit) and writes
-JSON with every batch's figures, the trial and its checkpoint.
+JSON with every batch's figures, the trial and its checkpoint, and a PNG beside it (the three
+gradient cosines per row); ``--replot`` redraws the PNG from the JSON alone.
 """
 
 from __future__ import annotations
@@ -186,6 +187,39 @@ def summary(runs: list[dict], rows: list[str]) -> list[dict]:
     return table
 
 
+PLOTTED = (
+    ("cos_own_mixed", "own vs mix"),
+    ("cos_own_global", "own vs global"),
+    ("cos_mixed_global", "mix vs global"),
+)
+
+
+def plot(result: dict, path: Path) -> None:
+    """Bars: each row's gradient cosines, mean and 95% interval over seeds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    table = result["table"]
+    width = 0.8 / len(PLOTTED)
+    figure, axes = plt.subplots(figsize=(7, 3.6))
+    for k, (figure_key, label) in enumerate(PLOTTED):
+        means = [row[figure_key][0] for row in table]
+        halves = [row[figure_key][1] for row in table]
+        positions = [i + (k - (len(PLOTTED) - 1) / 2) * width for i in range(len(table))]
+        axes.bar(positions, means, width, yerr=halves, capsize=3, label=label)
+    axes.set_xticks(range(len(table)))
+    axes.set_xticklabels([f"{row['row']}\n({row['seeds']} seeds)" for row in table], fontsize=8)
+    axes.set_ylim(0, 1.05)
+    axes.set_ylabel("cosine of the policy gradients")
+    axes.set_title("the update with the own advantage, the mix, the global advantage", fontsize=9)
+    axes.legend(fontsize=8, loc="upper right")
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--comparison", type=Path, default=DEFAULT_COMPARISON)
@@ -194,7 +228,13 @@ def main(argv=None) -> dict:
     parser.add_argument(
         "--out", type=Path, default=REPO / "benchmarks" / "results" / "advantage_mixing.json"
     )
+    parser.add_argument("--replot", action="store_true", help="redraw the PNG from --out")
     args = parser.parse_args(argv)
+    if args.replot:
+        result = json.loads(args.out.read_text())
+        plot(result, args.out.with_suffix(".png"))
+        print(f"wrote {args.out.with_suffix('.png')}")
+        return result
     if args.batches < 1:
         parser.error(f"--batches must be >= 1, got {args.batches}")
     trials = trials_of(args.comparison, args.rows)
@@ -229,7 +269,8 @@ def main(argv=None) -> dict:
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1) + "\n")
-    print(f"wrote {args.out}")
+    plot(result, args.out.with_suffix(".png"))
+    print(f"wrote {args.out} and {args.out.with_suffix('.png').name}")
     return result
 
 
