@@ -420,6 +420,55 @@ class FreeformReconfigEnv(ParallelEnv):
     # --- step: validate actions -> move -> bonds and conflicts -> rewards -> obs and infos ---
 
     def step(self, actions):
+        conflicts, rewards, neighbours, finished, truncated = self._advance(actions)
+        mean_field = mean_field_rewards(rewards, self._step_neighbours)
+        global_reward = float(rewards.mean())
+
+        agents = self.agents
+        observations = self._observations()
+        rows, columns = np.nonzero(neighbours)
+        neighbour_ids = np.split(columns, np.cumsum(np.bincount(rows, minlength=len(agents)))[:-1])
+        mean_field, conflict_rows, done = (
+            mean_field.tolist(),
+            conflicts.tolist(),
+            self._done.tolist(),
+        )
+        infos = {}
+        for i, agent in enumerate(agents):
+            infos[agent] = {
+                keys.MEAN_FIELD_REWARD: mean_field[i],
+                keys.GLOBAL_REWARD: global_reward,
+                keys.NEIGHBOURS: tuple(neighbour_ids[i].tolist()),
+                keys.CONFLICTS: dict(zip(CONFLICT_KINDS, conflict_rows[i], strict=True)),
+                keys.DONE: done[i],
+            }
+        if finished or truncated:
+            metrics = self.episode_metrics()
+            for agent in agents:
+                infos[agent][keys.EPISODE_METRICS] = metrics
+            self.agents = []
+        reward_dict = dict(zip(agents, rewards.tolist(), strict=True))
+        terminations = dict.fromkeys(agents, finished)
+        truncations = dict.fromkeys(agents, truncated)
+        if self.render_mode == "human":
+            self.render()
+        return observations, reward_dict, terminations, truncations, infos
+
+    def step_state(self, actions) -> bool:
+        """:meth:`step` without its outputs: the world, the slots, the conflicts and the
+        episode's end advance exactly as in ``step``, but no observation, reward or info is
+        made (a planner's copy of the env reads the state itself, and those cost a third of
+        a step at 48 modules). Whether the episode terminated (the shape formed)."""
+        _, _, _, finished, truncated = self._advance(actions)
+        if finished or truncated:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return finished
+
+    def _advance(self, actions):
+        """The part of a step that changes the env's state: (conflicts per module, rewards,
+        neighbours, finished, truncated)."""
         self._require_reset()
         if not self.agents:
             raise RuntimeError("step() called after the episode ended; call reset() first")
@@ -458,8 +507,6 @@ class FreeformReconfigEnv(ParallelEnv):
         neighbours = self._neighbours()
         self._contacts = outcome.contacts
         self._step_neighbours = neighbours | bonded_before | outcome.contacts
-        mean_field = mean_field_rewards(rewards, self._step_neighbours)
-        global_reward = float(rewards.mean())
 
         if outcome.moving.any():  # nothing moved: the optimal sharing of slots stands
             self._update_assignment()
@@ -470,36 +517,7 @@ class FreeformReconfigEnv(ParallelEnv):
             finished = bool(share >= self.congruence_threshold)
         truncated = not finished and self.steps >= self.max_steps
         self._succeeded = finished
-
-        agents = self.agents
-        observations = self._observations()
-        rows, columns = np.nonzero(neighbours)
-        neighbour_ids = np.split(columns, np.cumsum(np.bincount(rows, minlength=len(agents)))[:-1])
-        mean_field, conflict_rows, done = (
-            mean_field.tolist(),
-            conflicts.tolist(),
-            self._done.tolist(),
-        )
-        infos = {}
-        for i, agent in enumerate(agents):
-            infos[agent] = {
-                keys.MEAN_FIELD_REWARD: mean_field[i],
-                keys.GLOBAL_REWARD: global_reward,
-                keys.NEIGHBOURS: tuple(neighbour_ids[i].tolist()),
-                keys.CONFLICTS: dict(zip(CONFLICT_KINDS, conflict_rows[i], strict=True)),
-                keys.DONE: done[i],
-            }
-        if finished or truncated:
-            metrics = self.episode_metrics()
-            for agent in agents:
-                infos[agent][keys.EPISODE_METRICS] = metrics
-            self.agents = []
-        reward_dict = dict(zip(agents, rewards.tolist(), strict=True))
-        terminations = dict.fromkeys(agents, finished)
-        truncations = dict.fromkeys(agents, truncated)
-        if self.render_mode == "human":
-            self.render()
-        return observations, reward_dict, terminations, truncations, infos
+        return conflicts, rewards, neighbours, finished, truncated
 
     def _validated_actions(self, actions) -> np.ndarray:
         """(N, 3) array of clipped actions; zeros (hold still) for agents without one."""

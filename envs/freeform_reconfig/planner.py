@@ -104,7 +104,8 @@ the modules already in place, in an order that encloses no free slot):
   the episode is chaotic in those picks: a different parking move, and the env settles
   another module elsewhere (done modules never move again), so one set of choices deadlocks
   where another completes. Before it acts, the planner therefore plays the whole episode in
-  copies of the env (``copy_of_env``: the world is deterministic), planning live with each of
+  copies of the env (``copy_of_env``: the world is deterministic; a copy steps by
+  ``step_state``, without observations, rewards and infos), planning live with each of
   ``REHEARSED_SETTINGS`` in turn (how many movers a decision plans, how often a module may be
   parked, how finely parking points are spread) until one completes the pair, and then
   replays that rehearsal's actions in the real env, checking step by step that the env
@@ -539,6 +540,7 @@ class PlannerPolicy:
         self._cache: list[_Move] = []
         self._sim: World | None = None  # the shield's copy of the world
         self._circles: dict = {}  # free arcs of circles, shared by all searches
+        self._picks: dict = {}  # the pivots the world takes, per mover, in a decision
         # per mover and still structure, what its searches of this decision reached
         self._reaches: dict = {}
         # since the last search only movers started (none arrived, none gave up): the crawls
@@ -588,8 +590,9 @@ class PlannerPolicy:
                 script.append(
                     _ScriptStep(positions, actions, dict(planner.movers), planner.stall_reason)
                 )
-                observations, _, terminations, _, _ = copy_env.step(actions)
-                terminated = any(terminations.values())
+                # (the planner reads the copy's state, not its observations: only the keys,
+                # every agent's while the episode runs)
+                terminated = copy_env.step_state(actions)
                 if planner.stalled:
                     break
                 if copy_env.done_mask.sum() > on_slots:
@@ -722,6 +725,9 @@ class PlannerPolicy:
         env = self.env
         positions = env.world.positions
         self._reaches = {}  # (a decision's searches share their structure; bounds memory)
+        # the world stands still through a decision: which pivots it takes for a mover
+        # depends only on who moves, so the decision's searches share them
+        self._picks = {}
         still = ~self.active
         free, free_positions = self._free_slots()
         if not len(free):
@@ -765,10 +771,11 @@ class PlannerPolicy:
         occupied = np.vstack(
             [still_positions] + [move.slot_position[None] for move in self.movers.values()]
         )
+        open_before: dict = {}  # per point, open among ``occupied`` (the same for every g)
         safe = [
             g
             for g in np.flatnonzero(clear)
-            if not self._encloses(g, free_positions, unclaimed, occupied)
+            if not self._encloses(g, free_positions, unclaimed, occupied, open_before)
         ]
         candidates = self._candidates()
         reusable = {m.module: m for m in self._cache} if self._only_starts else {}
@@ -1216,7 +1223,7 @@ class PlannerPolicy:
                 safe.append(g)
         return safe
 
-    def _encloses(self, g, free_positions, unclaimed, occupied) -> bool:
+    def _encloses(self, g, free_positions, unclaimed, occupied, open_before=None) -> bool:
         """Filling free slot g would close the last opening of another free slot, or of a
         module off its slot that still has to get out. (Local: a ring that closes round a
         module far inside it is not seen; see the benchmark's line_to_ring row.)"""
@@ -1230,7 +1237,14 @@ class PlannerPolicy:
         # only points within OPEN_RADIUS of the slot can lose their opening to it
         near = np.linalg.norm(others - slot, axis=1) <= OPEN_RADIUS
         for point in others[near]:
-            if is_open(point, occupied) and not is_open(point, with_g):
+            if open_before is None:
+                was_open = is_open(point, occupied)
+            else:  # (the goals of a decision test the same points against ``occupied``)
+                key = point.tobytes()
+                was_open = open_before.get(key)
+                if was_open is None:
+                    was_open = open_before[key] = is_open(point, occupied)
+            if was_open and not is_open(point, with_g):
                 return True
         return False
 
@@ -1299,7 +1313,7 @@ class PlannerPolicy:
         extra += [free_positions[k] for k in zone_slots]
         clearances += [SETTLE_ZONE] * (len(extra) - len(clearances))
         picks = np.zeros(len(pivot_ids), dtype=bool)
-        picks[:still_count] = self._pivots_the_world_picks(module, pivot_ids[:still_count])
+        picks[:still_count] = self._picks_of(module, pivot_ids[:still_count])
         # a search of this mover over the same pivots and the same other obstacles, with
         # fewer settling zones, that did not reach these goals: this one cannot either
         # (``surface.Reach``), and is not made
@@ -1590,6 +1604,15 @@ class PlannerPolicy:
                 if self._keeps_connected(move):
                     return [move]
         return plans
+
+    def _picks_of(self, module, pivot_ids) -> np.ndarray:
+        """``_pivots_the_world_picks``, shared by the searches of a decision (the world does
+        not move during one; the movers started in it are part of the key)."""
+        key = (module, self.active.tobytes(), pivot_ids.tobytes())
+        picks = self._picks.get(key)
+        if picks is None:
+            picks = self._picks[key] = self._pivots_the_world_picks(module, pivot_ids)
+        return picks.copy()
 
     def _pivots_the_world_picks(self, module, pivot_ids) -> np.ndarray:
         """Per candidate pivot: asked to roll along its tangent, the world takes that pivot.

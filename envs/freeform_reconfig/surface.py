@@ -160,14 +160,23 @@ class _Circle:
         return None
 
 
-@dataclass
 class Crawl:
-    """The shortest crawl found: its arcs, length and the goal it ends at."""
+    """The shortest crawl found: its arcs, length and the goal it ends at.
 
-    arcs: list[Arc]
-    length: float
-    goal: int  # index into the goals given to :func:`shortest_crawl`
-    end: np.ndarray  # where the centre ends
+    ``arcs`` may be given as a function that makes them: a search finds a crawl to every
+    goal it reaches, and the planner schedules only the shortest ones (made on first use)."""
+
+    def __init__(self, arcs, length: float, goal: int, end: np.ndarray):
+        self._arcs = arcs
+        self.length = length
+        self.goal = goal  # index into the goals given to :func:`shortest_crawl`
+        self.end = end  # where the centre ends
+
+    @property
+    def arcs(self) -> list[Arc]:
+        if callable(self._arcs):
+            self._arcs = self._arcs()
+        return self._arcs
 
 
 def shortest_crawls(
@@ -229,15 +238,50 @@ def shortest_crawls(
     distances, predecessors = graph.search()
     if reach_out is not None and not forbidden:
         reach_out.append(Reach.of(graph, distances))
-    best: dict[int, tuple[float, int]] = {}
-    for node, g in goal_nodes.items():
-        if np.isfinite(distances[node]) and (g not in best or distances[node] < best[g][0]):
-            best[g] = (float(distances[node]), node)
+    best = nearest_goal_nodes(goal_nodes, distances)
     circles, _, angles = graph.node_table()
-    nodes = list(zip(circles.tolist(), angles.tolist(), strict=True))
+    # the arcs of a crawl are made when the planner first asks for them (most never are)
+    nodes = []  # (circle, angle) per node, as lists, made with the first crawl's arcs
+
+    def arcs_to(node):
+        def make():
+            if not nodes:
+                nodes.extend(zip(circles.tolist(), angles.tolist(), strict=True))
+            return _arcs(node, predecessors, nodes, graph.circles, pivot_ids)
+
+        return make
+
+    crawls = {}
+    for g, (length, node) in best.items():
+        circle = graph.circles[circles[node]]
+        angle = float(angles[node])
+        end = circle.centre + circle.radius * np.array([np.cos(angle), np.sin(angle)])
+        crawls[g] = Crawl(arcs_to(node), length, g, end)
+    return crawls
+
+
+def nearest_goal_nodes(goal_nodes: dict, distances: np.ndarray) -> dict[int, tuple[float, int]]:
+    """Per goal reached, (its distance, its node): of the goal's nodes (``goal_nodes``: node
+    -> goal, nodes ascending) the nearest, the first of equals; goals in the order of their
+    first reached node. As a loop over the nodes keeping each goal's best, at array speed
+    (parking searches have hundreds of goal points)."""
+    nodes = np.fromiter(goal_nodes.keys(), dtype=int, count=len(goal_nodes))
+    goals = np.fromiter(goal_nodes.values(), dtype=int, count=len(goal_nodes))
+    lengths = distances[nodes]
+    reached = np.isfinite(lengths)
+    nodes, goals, lengths = nodes[reached], goals[reached], lengths[reached]
+    if not len(nodes):
+        return {}
+    # by goal, then distance, then node order: each goal's first entry is its best
+    order = np.lexsort((np.arange(len(nodes)), lengths, goals))
+    first_of_goal = np.flatnonzero(np.r_[True, goals[order][1:] != goals[order][:-1]])
+    picks = order[first_of_goal]
+    # the goals in the order a loop over the nodes would first meet them
+    _, first_seen = np.unique(goals, return_index=True)
+    picks = picks[np.argsort(first_seen, kind="stable")]
     return {
-        g: _crawl(node, g, length, predecessors, nodes, graph.circles, pivot_ids)
-        for g, (length, node) in best.items()
+        int(g): (float(length), int(node))
+        for g, length, node in zip(goals[picks], lengths[picks], nodes[picks], strict=True)
     }
 
 
@@ -315,16 +359,22 @@ class _CrawlGraph:
         position_bytes, clearance_bytes = near_positions.tobytes(), near_clearances.tobytes()
         row, item = near_positions.itemsize * 2, near_clearances.itemsize
         near_ids = near.tolist()
+        # per circle as Python values, cut once (numpy scalars per circle cost more than the
+        # cache look-up itself)
+        bounds = bounds.tolist()
+        radii = clearances[:k].tolist()
+        centre_bytes = np.ascontiguousarray(pivots, dtype=float).tobytes()
+        centre_row = 2 * 8
         for j in range(k):
-            a, b = int(bounds[j]), int(bounds[j + 1])
+            a, b = bounds[j], bounds[j + 1]
             if cache is None:
                 intervals = free_intervals(
                     pivots[j], clearances[j], near_positions[a:b], near_clearances[a:b], near[a:b]
                 )
             else:
                 key = (
-                    pivots[j].tobytes(),
-                    float(clearances[j]),
+                    centre_bytes[j * centre_row : (j + 1) * centre_row],
+                    radii[j],
                     position_bytes[a * row : b * row],
                     clearance_bytes[a * item : b * item],
                 )
@@ -573,7 +623,8 @@ class _CrawlGraph:
         return dijkstra(graph, directed=False, indices=self.SOURCE, return_predecessors=True)
 
 
-def _crawl(goal_node, goal, length, predecessors, nodes, circles, pivot_ids) -> Crawl:
+def _arcs(goal_node, predecessors, nodes, circles, pivot_ids) -> list[Arc]:
+    """The arcs of the shortest crawl to ``goal_node``, from the search's predecessors."""
     chain = [goal_node]
     while predecessors[chain[-1]] >= 0:
         chain.append(int(predecessors[chain[-1]]))
@@ -589,7 +640,4 @@ def _crawl(goal_node, goal, length, predecessors, nodes, circles, pivot_ids) -> 
             arcs[-1].end = av
         else:
             arcs.append(Arc(pivot, circle.centre, circle.radius, au, av))
-    circle_index, angle = nodes[goal_node]
-    circle = circles[circle_index]
-    end = circle.centre + circle.radius * np.array([np.cos(angle), np.sin(angle)])
-    return Crawl(arcs, length, goal, end)
+    return arcs

@@ -13,6 +13,10 @@
   refused, though modules still to move stand round that slot too (a hollow start shape).
 * Slots apart from the done part are ranked by how many free slots of the target lie between
   them and it (``_hops_from``).
+* The planning-time fast paths: a search's nearest goal nodes picked with arrays are the plain
+  loop's, a crawl's arcs made on demand are its path's, the pivot picks a decision shares are
+  the world's own, and ``step_state`` (the rehearsals' step, without outputs) advances the env
+  exactly as ``step``.
 """
 
 import importlib.util
@@ -31,7 +35,7 @@ from freeform_reconfig.planner import (
     _Move,
     enclosed,
 )
-from freeform_reconfig.surface import _CrawlGraph, shortest_crawls
+from freeform_reconfig.surface import _CrawlGraph, nearest_goal_nodes, shortest_crawls
 
 
 def _load(name: str, path: Path):
@@ -293,3 +297,87 @@ def test_hops_to_the_done_part_are_one_beside_it():
         neighbours = np.linalg.norm(free_positions - free_positions[k], axis=1) <= BOND_DISTANCE
         neighbours[k] = False
         assert hops[k] == hops[neighbours].min() + 1
+
+
+def _nearest_by_loop(goal_nodes, distances):
+    """The plain loop ``nearest_goal_nodes`` stands for: nodes in order, a goal's best kept
+    unless a later node is strictly nearer."""
+    best = {}
+    for node, g in goal_nodes.items():
+        if np.isfinite(distances[node]) and (g not in best or distances[node] < best[g][0]):
+            best[g] = (float(distances[node]), node)
+    return best
+
+
+def test_nearest_goal_nodes_is_the_loop_over_the_nodes():
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        count = int(rng.integers(0, 30))
+        nodes = np.sort(rng.choice(100, size=count, replace=False)) + 1
+        goals = rng.integers(0, 8, size=count)
+        # few distinct values (ties between a goal's nodes) and unreached nodes
+        distances = rng.choice([0.5, 1.0, 1.5, np.inf], size=101)
+        goal_nodes = dict(zip(nodes.tolist(), goals.tolist(), strict=True))
+        fast = nearest_goal_nodes(goal_nodes, distances)
+        plain = _nearest_by_loop(goal_nodes, distances)
+        assert list(fast.items()) == list(plain.items())  # the same order, too
+
+
+def test_a_crawls_arcs_made_on_demand_are_the_arcs_of_its_path():
+    env = freeform_reconfig.parallel_env(num_modules=12, pair="random")
+    env.reset(seed=2)
+    positions = env.world.positions
+    for mover in range(0, 12, 4):
+        pivots = np.delete(positions, mover, axis=0)
+        ids = np.delete(np.arange(12), mover)
+        crawls = shortest_crawls(
+            positions[mover],
+            pivots,
+            ids,
+            np.zeros((0, 2)),
+            np.zeros(0),
+            env._target_slots,
+            GOAL_REACH,
+        )
+        for crawl in crawls.values():
+            arcs = crawl.arcs
+            assert arcs is crawl.arcs  # made once
+            assert sum(arc.length for arc in arcs) == pytest.approx(crawl.length)
+            if arcs:  # the path ends where the crawl says
+                assert np.allclose(arcs[-1].point(arcs[-1].end), crawl.end)
+
+
+def test_a_decisions_shared_pivot_picks_are_the_worlds_own():
+    env = freeform_reconfig.parallel_env(num_modules=12, pair="random")
+    env.reset(seed=4)
+    policy = PlannerPolicy(env, rehearsals=0)
+    policy._new_episode()
+    for module in range(12):
+        ids = np.delete(np.arange(12), module)
+        first = policy._picks_of(module, ids)
+        first[:] = ~first  # a caller writing into its copy changes nothing shared
+        again = policy._picks_of(module, ids)
+        assert np.array_equal(again, policy._pivots_the_world_picks(module, ids))
+
+
+def test_step_state_advances_the_env_as_step_does():
+    for seed in (0, 3):
+        envs = [freeform_reconfig.parallel_env(num_modules=12, pair="random") for _ in range(2)]
+        for env in envs:
+            env.reset(seed=seed)
+        policy = PlannerPolicy(envs[0], rehearsals=0)
+        observations = dict.fromkeys(envs[0].agents)
+        while envs[0].agents:
+            actions = policy(observations)
+            observations, _, terminations, _, _ = envs[0].step(actions)
+            finished = envs[1].step_state(actions)
+            assert finished == any(terminations.values())
+            a, b = envs
+            assert np.array_equal(a.world.positions, b.world.positions)
+            assert np.array_equal(a.world.adjacency, b.world.adjacency)
+            assert np.array_equal(a.done_mask, b.done_mask)
+            assert np.array_equal(a._assignment, b._assignment)
+            assert np.array_equal(a._conflict_counts, b._conflict_counts)
+            assert np.array_equal(a.last_step_neighbours, b.last_step_neighbours)
+            assert a.steps == b.steps and a.agents == b.agents
+        assert envs[0].episode_metrics() == envs[1].episode_metrics()
