@@ -738,10 +738,10 @@ class PlannerPolicy:
         if self._settle_pending(free, free_positions, unclaimed):
             return
         still_positions = positions[still]
-        gaps = np.linalg.norm(free_positions[:, None] - still_positions[None], axis=-1)
+        gaps = _norms(free_positions[:, None] - still_positions[None])
         parked = [m.slot_position for m in self.movers.values() if m.goal_slot < 0]
         if parked:
-            to_parked = np.linalg.norm(free_positions[:, None] - np.array(parked)[None], axis=-1)
+            to_parked = _norms(free_positions[:, None] - np.array(parked)[None])
             gaps = np.hstack([gaps, to_parked])
         clear = unclaimed & (gaps.min(axis=1) >= SLOT_CLEARANCE)
         # a slot that only one still module keeps from being clear is a goal for that module
@@ -760,7 +760,7 @@ class PlannerPolicy:
         # outer ones stay reachable from outside, the inner ones may not once those are
         # filled (square_to_blob: a column's module covers an inner and a corner slot)
         slots = env._target_slots
-        to_slots = np.linalg.norm(free_positions[:, None] - slots[None], axis=-1)
+        to_slots = _norms(free_positions[:, None] - slots[None])
         depth = (to_slots <= BOND_DISTANCE).sum(axis=1)
         # (a joint moves alone and only where it keeps every part bonded: it may take any slot
         # it covers alone, the deepest being often out of its reach, seed 17 of 12)
@@ -789,10 +789,7 @@ class PlannerPolicy:
             [positions[env.done_mask]]
             + [m.slot_position[None] for m in self.movers.values() if m.goal_slot >= 0]
         )
-        anchored = (
-            np.linalg.norm(free_positions[:, None] - anchors[None], axis=-1).min(axis=1)
-            <= BOND_DISTANCE
-        )
+        anchored = _norms(free_positions[:, None] - anchors[None]).min(axis=1) <= BOND_DISTANCE
         self._anchored = anchored
         grown = [g for g in safe if anchored[g]]
         if grown and len(grown) < len(safe):
@@ -861,7 +858,7 @@ class PlannerPolicy:
         mover's slot)."""
         env = self.env
         slots = env._target_slots
-        near = np.linalg.norm(slots[:, None] - slots[None], axis=-1) <= BOND_DISTANCE
+        near = _norms(slots[:, None] - slots[None]) <= BOND_DISTANCE
         np.fill_diagonal(near, False)
         held = list(env._assignment[env.done_mask])
         held += [m.goal_slot for m in self.movers.values() if m.goal_slot >= 0]
@@ -898,7 +895,7 @@ class PlannerPolicy:
         waiting[move.module] = False
         if not waiting.any() or any(waiting[m] for m in self._pending):
             return False
-        gaps = np.linalg.norm(positions[:, None] - positions[None], axis=-1)
+        gaps = _norms(positions[:, None] - positions[None])
         bonds = gaps <= BOND_DISTANCE
         np.fill_diagonal(bonds, False)
         return bool(articulation_points(bonds)[waiting].all())
@@ -935,10 +932,7 @@ class PlannerPolicy:
                     continue
                 # nearest candidates first (Euclidean), planned in full
                 nearest = np.array(
-                    [
-                        np.linalg.norm(free_positions[goals + own[m]] - positions[m], axis=1).min()
-                        for m in movers
-                    ]
+                    [_norms(free_positions[goals + own[m]] - positions[m]).min() for m in movers]
                 )
                 for k in np.argsort(nearest)[: self.settings.max_candidates]:
                     plan = self._reuse(movers[k], reusable)
@@ -1037,7 +1031,7 @@ class PlannerPolicy:
         overlaps them, and something it would bond to lies near (a passing mover keeps off
         their settling zones; a slot a still module covers settles no one)."""
         still = self.env.world.positions[~self.active]
-        gaps = np.linalg.norm(free_positions[:, None] - still[None], axis=-1)
+        gaps = _norms(free_positions[:, None] - still[None])
         uncovered = gaps.min(axis=1) >= MIN_CENTRE_DISTANCE
         return list(np.flatnonzero(uncovered & self._settleable(free_positions, mover)))
 
@@ -1062,7 +1056,7 @@ class PlannerPolicy:
             if other.module != mover:
                 near += [other.samples, other.slot_position[None]]
         near = np.vstack(near)
-        gaps = np.linalg.norm(points[:, None] - near[None], axis=-1).min(axis=1)
+        gaps = _norms(points[:, None] - near[None]).min(axis=1)
         return gaps <= BOND_DISTANCE + LONELY_SLOT_MARGIN
 
     def _pending_settlers(self, free_positions) -> dict[int, np.ndarray]:
@@ -1106,12 +1100,12 @@ class PlannerPolicy:
         keep = np.ones(len(positions), dtype=bool)
         keep[list(without)] = False
         kept = positions[keep]
-        gaps = np.linalg.norm(kept[:, None] - kept[None], axis=-1)
+        gaps = _norms(kept[:, None] - kept[None])
         return _connected(gaps <= BOND_DISTANCE)
 
     def _blockers(self, module, slot) -> set:
         """Modules that keep ``module`` from settling on ``slot`` (it would overlap them)."""
-        gaps = np.linalg.norm(self.env.world.positions - slot, axis=1)
+        gaps = _norms(self.env.world.positions - slot)
         gaps[module] = np.inf
         return set(np.flatnonzero(gaps < MIN_CENTRE_DISTANCE).tolist())
 
@@ -1125,12 +1119,12 @@ class PlannerPolicy:
         for module, slot in self._pending.items():
             if module not in candidates or module in self._blocked:
                 continue
-            k = int(np.argmin(np.linalg.norm(free_positions - slot, axis=1)))
+            k = int(np.argmin(_norms(free_positions - slot)))
             if not unclaimed[k]:
                 continue
             # not onto a slot apart from the done part (it would start a second done piece,
             # see the fill order): the env may still settle it there, but not at our asking
-            if done.any() and np.linalg.norm(done_positions - slot, axis=1).min() > BOND_DISTANCE:
+            if done.any() and _norms(done_positions - slot).min() > BOND_DISTANCE:
                 continue
             zones = [j for j in self._open_slots(free_positions, module) if j != k and unclaimed[j]]
             move = self._search(module, free_positions[[k]], [k], free, free_positions, zones)
@@ -1175,9 +1169,7 @@ class PlannerPolicy:
         # walled in by modules still to move, it opens when they go (seed 0 of 12: a slot
         # under two modules of a chain, the done part on one side). Only the walls that stay
         # (done modules, the movers' slots, the goal) can shut it in.
-        to_waiting = np.linalg.norm(
-            free_positions[open_slots][:, None] - obstacles[waits][None], axis=-1
-        )
+        to_waiting = _norms(free_positions[open_slots][:, None] - obstacles[waits][None])
         covered = (to_waiting < SLOT_CLEARANCE).any(axis=1)
         lasting = obstacles[~waits]
         # every free slot is also tested against the lasting walls alone: one that modules
@@ -1193,7 +1185,7 @@ class PlannerPolicy:
         safe = []
         for g in goals:
             slot = free_positions[g]
-            to_slot = np.linalg.norm(obstacles - slot, axis=1)
+            to_slot = _norms(obstacles - slot)
             if (to_slot < 2 * POCKET_RADIUS).sum() < 2:  # touching one obstacle: shuts nothing
                 safe.append(g)
                 continue
@@ -1235,7 +1227,7 @@ class PlannerPolicy:
         waiting = ~env.done_mask & ~self.active
         others = np.vstack([free_positions[others_slots], env.world.positions[waiting]])
         # only points within OPEN_RADIUS of the slot can lose their opening to it
-        near = np.linalg.norm(others - slot, axis=1) <= OPEN_RADIUS
+        near = _norms(others - slot) <= OPEN_RADIUS
         for point in others[near]:
             if open_before is None:
                 was_open = is_open(point, occupied)
@@ -1265,7 +1257,7 @@ class PlannerPolicy:
         if not candidates:
             return STALL_ALL_JOINTS
         still = env.world.positions[~self.active]
-        gaps = np.linalg.norm(free_positions[:, None] - still[None], axis=-1).min(axis=1)
+        gaps = _norms(free_positions[:, None] - still[None]).min(axis=1)
         beside = clear & (gaps <= GOAL_REACH)
         if not clear.any():
             return STALL_ALL_COVERED
@@ -1407,9 +1399,7 @@ class PlannerPolicy:
         pinned = [m for m in pinned if reach[m]]
         if not pinned:
             return []
-        nearest = [
-            np.linalg.norm(free_positions[reach[m]] - positions[m], axis=1).min() for m in pinned
-        ]
+        nearest = [_norms(free_positions[reach[m]] - positions[m]).min() for m in pinned]
         for k in np.argsort(nearest)[: self.settings.max_candidates]:
             move = self._plan(pinned[k], reach[pinned[k]], free, free_positions, unclaimed)
             if move is None:
@@ -1432,7 +1422,7 @@ class PlannerPolicy:
             coo_matrix(env.world.adjacency[np.ix_(ids, ids)]), directed=False
         )
         points = np.vstack([move.samples, move.slot_position[None]])
-        gaps = np.linalg.norm(points[:, None] - env.world.positions[ids][None], axis=-1)
+        gaps = _norms(points[:, None] - env.world.positions[ids][None])
         bonded = gaps <= BOND_DISTANCE - PATH_BOND_MARGIN
         touched = bonded.astype(int) @ np.eye(count, dtype=int)[part]
         return bool((touched > 0).all())
@@ -1479,9 +1469,7 @@ class PlannerPolicy:
             for m in still
             if cut[m]
             and not env.done_mask[m]
-            and (
-                np.linalg.norm(free_positions[open_] - positions[m], axis=1) < SLOT_CLEARANCE
-            ).any()
+            and (_norms(free_positions[open_] - positions[m]) < SLOT_CLEARANCE).any()
         ]
         if not covering:
             return []
@@ -1489,7 +1477,7 @@ class PlannerPolicy:
         # joint's and a mover's own are dropped for each pair below
         rings = _ring_points(positions[still], self.settings.parking_angles)
         owner = np.repeat(np.arange(len(still)), self.settings.parking_angles)
-        to_still = np.linalg.norm(rings[:, None] - positions[still][None], axis=-1)
+        to_still = _norms(rings[:, None] - positions[still][None])
         zones = [k for k in self._open_slots(free_positions) if unclaimed[k]]
         for joint in covering:
             # the nearest free modules to the joint first, as many as a goal search plans
@@ -1511,13 +1499,11 @@ class PlannerPolicy:
                 if count > 1:  # a bridge sits where two modules of different parts meet it
                     bridges = _bridge_points(positions[rest], part)
                     points = np.vstack([points, bridges])
-                    to_rest = np.vstack(
-                        [to_rest, np.linalg.norm(bridges[:, None] - positions[rest][None], axis=-1)]
-                    )
+                    to_rest = np.vstack([to_rest, _norms(bridges[:, None] - positions[rest][None])])
                 # (a bridge may cover a free slot: it is parked again when that slot's turn
                 # comes)
                 fine = to_rest.min(axis=1) >= HOP_DISTANCE - 1e-6
-                fine &= np.linalg.norm(points - positions[joint], axis=1) >= HOP_DISTANCE - 1e-6
+                fine &= _norms(points - positions[joint]) >= HOP_DISTANCE - 1e-6
                 bonded = (to_rest <= BOND_DISTANCE - PATH_BOND_MARGIN).astype(int)
                 fine &= ((bonded @ np.eye(count, dtype=int)[part]) > 0).all(axis=1)
                 if not fine.any():
@@ -1538,7 +1524,7 @@ class PlannerPolicy:
         count, part = connected_components(
             coo_matrix(env.world.adjacency[np.ix_(rest, rest)]), directed=False
         )
-        gaps = np.linalg.norm(env.world.positions[rest] - point, axis=1)
+        gaps = _norms(env.world.positions[rest] - point)
         touched = set(part[gaps <= BOND_DISTANCE - PATH_BOND_MARGIN].tolist())
         return len(touched) == count
 
@@ -1548,7 +1534,7 @@ class PlannerPolicy:
         env = self.env
         positions = env.world.positions
         still_all = positions[~self.active]
-        to_still_all = np.linalg.norm(free_positions[:, None] - still_all[None], axis=-1)
+        to_still_all = _norms(free_positions[:, None] - still_all[None])
         lonely = (to_still_all.min(axis=1) > GOAL_REACH) & unclaimed  # clear, out of reach
         if scaffold and not lonely.any():
             return []
@@ -1557,35 +1543,36 @@ class PlannerPolicy:
         if scaffold:
             # a scaffold may be any module: the nearest to a lonely slot first, as many as a
             # goal search plans (each is a search of the whole surface)
-            to_lonely = [
-                np.linalg.norm(free_positions[lonely] - positions[m], axis=1).min() for m in movable
-            ]
+            to_lonely = [_norms(free_positions[lonely] - positions[m]).min() for m in movable]
             movable = [
                 movable[k]
                 for k in np.argsort(to_lonely, kind="stable")[: self.settings.max_candidates]
             ]
+        if not movable:
+            return plans
         # the parking points round every still module and their distances, once: a
         # module's own points and its own column are dropped for it below
         still_ids = np.flatnonzero(~self.active)
         rings = _ring_points(positions[still_ids], self.settings.parking_angles)
         owner = np.repeat(np.arange(len(still_ids)), self.settings.parking_angles)
-        to_still_all = np.linalg.norm(rings[:, None] - positions[still_ids][None], axis=-1)
-        to_slots = np.linalg.norm(rings[:, None] - free_positions[None], axis=-1)
+        to_still_all = _norms(rings[:, None] - positions[still_ids][None])
+        to_slots = _norms(rings[:, None] - free_positions[None])
         off_slots = to_slots.min(axis=1) >= SLOT_CLEARANCE
         if scaffold:
             off_slots &= (to_slots[:, lonely] <= GOAL_REACH).any(axis=1)
+        least_but = _least_but_one(to_still_all)  # (not a copy of the table per module)
         zones = None
         for module in movable:
-            covers = np.linalg.norm(free_positions - positions[module], axis=1) < SLOT_CLEARANCE
+            covers = _norms(free_positions - positions[module]) < SLOT_CLEARANCE
             if not scaffold and not covers.any():
                 continue
             own = int(np.searchsorted(still_ids, module))
             keep = owner != own
             still = np.delete(still_ids, own)
             points = rings[keep]
-            to_still = np.delete(to_still_all[keep], own, axis=1)
-            fine = (to_still.min(axis=1) >= HOP_DISTANCE - 1e-6) & off_slots[keep]
+            fine = (least_but(own)[keep] >= HOP_DISTANCE - 1e-6) & off_slots[keep]
             if pinned:
+                to_still = np.delete(to_still_all[keep], own, axis=1)
                 count, part = connected_components(
                     coo_matrix(env.world.adjacency[np.ix_(still, still)]), directed=False
                 )
@@ -1672,9 +1659,7 @@ class PlannerPolicy:
             # own (shorter) crawl is among the candidates instead
             others = free_positions[[g for g in goals if g != slot]]
             others = others[self._settleable(others, module)]
-            if len(others) and (
-                np.linalg.norm(samples[:, None] - others[None], axis=-1).min() < SETTLE_ZONE
-            ):
+            if len(others) and (_norms(samples[:, None] - others[None]).min() < SETTLE_ZONE):
                 return None
             goal_slot, slot_position = int(free[slot]), free_positions[slot].copy()
         return _Move(
@@ -1836,20 +1821,25 @@ class PlannerPolicy:
         positions = np.broadcast_to(world.positions, (SUBSTEPS + 1, *world.positions.shape))
         positions = positions.copy()
         positions[:, movers] = path
-        gaps = np.linalg.norm(path[:, :, None] - positions[:, None, :], axis=-1)
+        gaps = _norms(path[:, :, None] - positions[:, None, :])
         gaps[:, np.arange(len(movers)), movers] = np.inf
         if gaps.min() < PENETRATION_DISTANCE + CLEAR_STEP_MARGIN:
             return False
         # every bond lost joins modules that stay in one part (the world's test of a break),
         # and no distance within rounding of the bond distance decides it
         final = positions[-1]
-        distances = np.linalg.norm(final[:, None] - final[None], axis=-1)
+        distances = _norms(final[:, None] - final[None])
         np.fill_diagonal(distances, np.inf)
         if (np.abs(distances - BOND_DISTANCE) < 1e-9).any():
             return False
         bonded = distances <= BOND_DISTANCE
         lost = world.adjacency & ~bonded
         if not lost.any():
+            return True
+        # a mover rolling off a neighbour mostly stays bonded to a module that neighbour is
+        # bonded to too (its pivot): then the two stay in one part, no component search
+        first, second = np.nonzero(lost)
+        if (bonded[first] & bonded[second]).any(axis=1).all():
             return True
         _, part = connected_components(coo_matrix(bonded), directed=False)
         return not (lost & (part[:, None] != part[None, :])).any()
@@ -1929,16 +1919,37 @@ def _env_velocities(commands: np.ndarray) -> np.ndarray:
     return velocities / np.maximum(norms, 1.0)
 
 
+def _least_but_one(distances: np.ndarray):
+    """A function of a column c: per row of ``distances``, its least entry outside column c
+    (``np.delete(distances, c, axis=1).min(axis=1)``, inf with no other column): the row's
+    least, or where that lies in column c, its second least."""
+    rows = np.arange(len(distances))
+    nearest = np.argmin(distances, axis=1) if distances.size else np.zeros(len(rows), int)
+    least = distances[rows, nearest] if distances.size else np.full(len(rows), np.inf)
+    others = distances.copy()
+    if distances.size:
+        others[rows, nearest] = np.inf
+    second = others.min(axis=1, initial=np.inf)
+    return lambda column: np.where(nearest == column, second, least)
+
+
+def _norms(offsets: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(offsets, axis=-1)`` of 2-vectors, the same floats (the square root
+    of x*x + y*y, as norm sums its two squares) without norm's general machinery."""
+    x, y = offsets[..., 0], offsets[..., 1]
+    return np.sqrt(x * x + y * y)
+
+
 def _segment_minima(relative: np.ndarray) -> np.ndarray:
     """Per pair of consecutive samples of a relative position, the least distance on the
     straight chord between them (closed form)."""
     if len(relative) < 2:
-        return np.linalg.norm(relative, axis=1)
+        return _norms(relative)
     a, b = relative[:-1], relative[1:]
     d = b - a
     length2 = np.einsum("nd,nd->n", d, d)
     t = np.clip(-np.einsum("nd,nd->n", a, d) / np.maximum(length2, 1e-300), 0.0, 1.0)
-    return np.linalg.norm(a + t[:, None] * d, axis=1)
+    return _norms(a + t[:, None] * d)
 
 
 def _first_unpicked_step(move: _Move, pivot_ids, still_positions, picks):

@@ -15,8 +15,9 @@
   them and it (``_hops_from``).
 * The planning-time fast paths: a search's nearest goal nodes picked with arrays are the plain
   loop's, a crawl's arcs made on demand are its path's, the pivot picks a decision shares are
-  the world's own, and ``step_state`` (the rehearsals' step, without outputs) advances the env
-  exactly as ``step``.
+  the world's own, the planner's norms are numpy's to the bit, a parking point's least
+  distance but to its own module is the table's without that column, and ``step_state``
+  (the rehearsals' step, without outputs) advances the env exactly as ``step``.
 """
 
 import importlib.util
@@ -32,7 +33,9 @@ from freeform_reconfig.planner import (
     PlannerPolicy,
     _env_velocities,
     _hops_from,
+    _least_but_one,
     _Move,
+    _norms,
     enclosed,
 )
 from freeform_reconfig.surface import _CrawlGraph, nearest_goal_nodes, shortest_crawls
@@ -381,3 +384,21 @@ def test_step_state_advances_the_env_as_step_does():
             assert np.array_equal(a.last_step_neighbours, b.last_step_neighbours)
             assert a.steps == b.steps and a.agents == b.agents
         assert envs[0].episode_metrics() == envs[1].episode_metrics()
+
+
+def test_norms_are_numpys_norms_to_the_bit():
+    rng = np.random.default_rng(7)
+    for shape in ((5, 3, 48, 2), (48, 48, 2), (200, 2), (0, 2)):
+        offsets = rng.normal(0.0, 3.0, shape)
+        assert np.array_equal(_norms(offsets), np.linalg.norm(offsets, axis=-1))
+
+
+def test_the_least_distance_but_one_column_is_the_table_without_it():
+    rng = np.random.default_rng(8)
+    for _ in range(100):
+        rows, columns = int(rng.integers(1, 20)), int(rng.integers(1, 6))
+        table = rng.choice([0.5, 1.0, 2.0], size=(rows, columns))  # ties
+        least_but = _least_but_one(table)
+        for column in range(columns):
+            plain = np.delete(table, column, axis=1).min(axis=1, initial=np.inf)
+            assert np.array_equal(least_but(column), plain)
