@@ -58,7 +58,7 @@ from rllib_altruism.connectors.columns import (
     ROBOT_INDEX,
 )
 from rllib_altruism.mixing import standardise
-from rllib_altruism.studies.comparison.runner import trial_path
+from rllib_altruism.studies.comparison.runner import results_folder, trial_path
 from rllib_altruism.studies.comparison.spec import load_comparison_file
 from rllib_altruism.studies.evaluation import mean_and_ci
 from rllib_altruism.studies.launch import start_local_ray
@@ -161,8 +161,7 @@ def trials_of(comparison_file: Path, rows: list[str]) -> list[tuple[str, int, st
     if unknown:
         labels = sorted({trial.label for trial in comparison.trials})
         raise SystemExit(f"{comparison_file}: no row {unknown}; its rows are {labels}")
-    spec = comparison.spec
-    folder = Path(comparison.source).parent / spec.out_dir
+    folder = results_folder(comparison)
     found = []
     for trial in comparison.trials:
         path = trial_path(folder, trial)

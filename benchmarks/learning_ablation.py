@@ -283,9 +283,7 @@ def plot(results: dict, path: Path) -> None:
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     comparison = load_comparison_file(args.file)
-    out_dir = args.out_dir
-    if out_dir is None:
-        out_dir = Path(comparison.source).parent / comparison.spec.out_dir
+    out_dir = runner.results_folder(comparison, args.out_dir)
     exit_code = 0
     if not args.report:
         has_trials = (Path(out_dir) / "trials").is_dir() or (Path(out_dir) / "tune").is_dir()

@@ -105,6 +105,16 @@ class Plan:
         return "\n".join(lines)
 
 
+def results_folder(comparison: Comparison, out_dir: str | os.PathLike | None = None) -> Path:
+    """Where a comparison's results go: ``out_dir`` if given, else the file's ``out_dir``
+    (relative to the file, as its other paths), else ``DEFAULT_RESULTS_DIR/<name>``."""
+    if out_dir is not None:
+        return Path(out_dir)
+    if comparison.spec.out_dir is not None:
+        return Path(comparison.source).parent / comparison.spec.out_dir
+    return DEFAULT_RESULTS_DIR / comparison.name
+
+
 def trial_path(out_dir: Path, trial: TrialSpec) -> Path:
     return out_dir / "trials" / trial.label / f"seed_{trial.seed}.json"
 
@@ -130,13 +140,7 @@ def plan(
             ``restart`` says what to do with them, or ``resume`` finds a trial made from a
             different comparison (other settings) or nothing to resume.
     """
-    spec = comparison.spec
-    if out_dir is not None:
-        folder = Path(out_dir)
-    elif spec.out_dir is not None:
-        folder = Path(comparison.source).parent / spec.out_dir  # as the file's other paths
-    else:
-        folder = DEFAULT_RESULTS_DIR / comparison.name
+    folder = results_folder(comparison, out_dir)
     saved = {}
     for trial in comparison.trials:
         path = trial_path(folder, trial)
